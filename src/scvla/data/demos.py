@@ -1,0 +1,348 @@
+"""Demonstrations: ManiSkill motion planners -> pd_ee_delta_pose by replay -> HDF5.
+
+For each seed a worker process (1) runs the task's Panda motion-planning solution in
+`pd_joint_pos` (holding the last pose with the gripper open for a few steps if success
+is not yet reached: PlaceSphere's sphere is often still rolling), (2) converts the plan
+to `pd_ee_delta_pose` by replaying it from the same initial simulator state with
+ManiSkill's own controller conversion, recording every frame, and (3) keeps the episode
+only if the converted replay succeeds at its last step.
+
+Seeds are tried in order; each finished episode is written atomically to its own file
+and every attempt is logged, so an interrupted run resumes without duplicates or losses.
+The dataset is the first N successful seeds, which makes it independent of timing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import h5py
+import numpy as np
+
+from scvla.data.format import (
+    CONTROL_MODE,
+    FORMAT_VERSION,
+    MANIFEST_FILE,
+    TRAJ_FILE,
+    Episode,
+    load_episode_file,
+    save_episode_file,
+    write_episode,
+)
+from scvla.envs.factory import EnvConfig, ScvlaEnv, make_maniskill_env
+from scvla.envs.tasks import get_task, motion_planning_solutions
+from scvla.errors import ScvlaError
+from scvla.io import append_jsonl, atomic_path, read_jsonl, write_json_atomic
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """`scvla demos`: make N successful pd_ee_delta_pose demonstrations of a task."""
+
+    task: str = "PlaceSphere-v1"
+    """ManiSkill task id."""
+    num: int = 100
+    """Number of successful demonstrations to keep."""
+    out: Path | None = None
+    """Output folder (default: data/demos/<task>)."""
+    obs: Literal["state", "rgb"] = "state"
+    """Record the state vector only, or also two camera views."""
+    camera_size: int = 128
+    """Camera width/height in rgb mode."""
+    seed_start: int = 0
+    """First seed tried; seeds go up from here. Keep evaluation seeds disjoint (>= 1_000_000)."""
+    workers: int = 2
+    """Worker processes (one simulator each)."""
+    max_attempts: int | None = None
+    """Stop after this many attempted seeds (default: 20 x num)."""
+
+    def folder(self) -> Path:
+        return self.out if self.out is not None else Path("data/demos") / self.task
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(task=self.task, obs_mode=self.obs, camera_size=self.camera_size)
+
+
+# -- one episode (runs inside a worker process) ------------------------------------------
+class _Recorder:
+    """Wraps the target env: records every action and the frame after it."""
+
+    def __init__(self, env: ScvlaEnv):
+        self.env = env
+        self.unwrapped = env.unwrapped
+        self.frames: list[dict] = []
+        self.actions: list[np.ndarray] = []
+        self.success: list[bool] = []
+        self.last_info: dict = {}
+
+    def start(self, obs: dict) -> None:
+        self.frames, self.actions, self.success = [obs], [], []
+
+    def step(self, action):
+        a = action.detach().cpu().numpy() if hasattr(action, "detach") else np.asarray(action)
+        obs, reward, term, trunc, info = self.env.step(a.reshape(-1))
+        self.frames.append(obs)
+        self.actions.append(a.reshape(-1).astype(np.float32))
+        self.success.append(info["success"])
+        self.last_info = info
+        return obs, reward, term, trunc, info
+
+
+class _PlanRecorder:
+    """Wraps the planning env: remembers the initial state and the joint-position actions."""
+
+    def __init__(self, env):
+        self.env = env
+        self.unwrapped = env.unwrapped
+        self.actions: list[np.ndarray] = []
+        self.init_state = None
+
+    def reset(self, **kw):
+        out = self.env.reset(**kw)
+        self.actions = []
+        self.init_state = self.env.unwrapped.get_state_dict()
+        return out
+
+    def step(self, action):
+        a = action.detach().cpu().numpy() if hasattr(action, "detach") else np.asarray(action)
+        self.actions.append(a.reshape(-1).astype(np.float32))
+        return self.env.step(action)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+class DemoWorker:
+    """Per-process simulators, built once and reused for every seed."""
+
+    def __init__(self, cfg: DemoConfig):
+        self.cfg = cfg
+        self.spec = get_task(cfg.task)
+        ecfg = cfg.env_config()
+        plan_cfg = EnvConfig(task=cfg.task, obs_mode="state", render_backend="none")
+        self.plan_env = _PlanRecorder(make_maniskill_env(plan_cfg, control_mode="pd_joint_pos", obs_mode="none"))
+        self.ori_env = make_maniskill_env(plan_cfg, control_mode="pd_joint_pos", obs_mode="none")
+        self.target = ScvlaEnv(ecfg)
+        self.solve = motion_planning_solutions()[cfg.task]
+
+    def _plan(self, seed: int) -> bool:
+        with contextlib.redirect_stdout(io.StringIO()):
+            try:
+                res = self.solve(self.plan_env, seed=seed, debug=False, vis=False)
+            except Exception:
+                return False
+        if res == -1:
+            return False
+        success = bool(np.asarray(res[-1]["success"]).reshape(-1)[0])
+        # Hold the final joint targets with the gripper open until success holds.
+        hold = self.plan_env.actions[-1].copy()
+        hold[-1] = 1.0
+        for _ in range(self.spec.settle_steps if not success else 0):
+            _, _, _, _, info = self.plan_env.step(hold)
+            if bool(np.asarray(info["success"]).reshape(-1)[0]):
+                return True
+        return success
+
+    def run(self, seed: int) -> dict:
+        """Attempt one seed. Returns the attempt record; writes the episode file on success."""
+        from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
+
+        t0 = time.time()
+        rec = dict(seed=seed, planned=False, replayed=False, length=0)
+        rec["planned"] = self._plan(seed)
+        if rec["planned"]:
+            init = self.plan_env.init_state
+            self.ori_env.reset(seed=seed)
+            self.ori_env.unwrapped.set_state_dict(init)
+            self.target.reset(seed=seed)
+            recorder = _Recorder(self.target)
+            recorder.start(self.target.set_state_dict(init))
+            with contextlib.redirect_stdout(io.StringIO()):
+                from_pd_joint_pos(CONTROL_MODE, np.stack(self.plan_env.actions), self.ori_env, recorder)
+            rec["replayed"] = bool(recorder.success and recorder.success[-1])
+            rec["length"] = len(recorder.actions)
+            if rec["replayed"]:
+                frames = recorder.frames
+                ep = Episode(
+                    seed=seed,
+                    actions=np.stack(recorder.actions),
+                    state=np.stack([f["state"] for f in frames]),
+                    tcp_pose=np.stack([f["tcp_pose"] for f in frames]),
+                    gripper=np.stack([f["gripper"][0] for f in frames]),
+                    qpos=np.stack([f["qpos"] for f in frames]),
+                    success=np.asarray(recorder.success),
+                    env_state_init=_to_numpy_tree(init),
+                    instruction=self.spec.instruction,
+                    rgb=np.stack([f["rgb"] for f in frames]) if "rgb" in frames[0] else None,
+                )
+                save_episode_file(episode_path(self.cfg.folder(), seed), ep)
+        rec["seconds"] = round(time.time() - t0, 3)
+        return rec
+
+
+def _to_numpy_tree(d):
+    if isinstance(d, dict):
+        return {k: _to_numpy_tree(v) for k, v in d.items()}
+    return d.detach().cpu().numpy() if hasattr(d, "detach") else np.asarray(d)
+
+
+_WORKER: DemoWorker | None = None  # one per worker process, built by its initializer
+
+
+def _init_worker(cfg: DemoConfig) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER = DemoWorker(cfg)
+
+
+def _run_seed(seed: int) -> dict:
+    assert _WORKER is not None
+    return _WORKER.run(seed)
+
+
+# -- the driver --------------------------------------------------------------------------
+def episode_path(folder: Path, seed: int) -> Path:
+    return folder / "episodes" / f"seed_{seed:08d}.h5"
+
+
+def _versions() -> dict:
+    from importlib.metadata import version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("scvla", "mani-skill", "sapien", "torch", "numpy", "mplib"):
+        try:
+            out[pkg] = version(pkg)
+        except Exception:
+            out[pkg] = None
+    return out
+
+
+def _check_settings(folder: Path, cfg: DemoConfig) -> None:
+    """A folder holds one kind of dataset: refuse to mix obs modes or tasks on resume."""
+    settings = dict(task=cfg.task, obs=cfg.obs, camera_size=cfg.camera_size, control_mode=CONTROL_MODE,
+                    format_version=FORMAT_VERSION)
+    spath = folder / "settings.json"
+    if spath.exists():
+        import json
+
+        try:
+            old = json.loads(spath.read_text())
+        except Exception:
+            old = None
+        if old is not None and old != settings:
+            diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+            raise ScvlaError(
+                f"{folder} already holds demos made with other settings {diff}: use another --out or delete the folder"
+            )
+    write_json_atomic(spath, settings)
+
+
+def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
+    """Make (or finish) the dataset; returns its folder."""
+    get_task(cfg.task)
+    if cfg.num < 1:
+        raise ScvlaError(f"--num {cfg.num}: ask for at least one demonstration")
+    folder = cfg.folder()
+    (folder / "episodes").mkdir(parents=True, exist_ok=True)
+    _check_settings(folder, cfg)
+    log_path = folder / "attempts.jsonl"
+    attempts = {r["seed"]: r for r in read_jsonl(log_path)}
+    # An attempt logged as successful counts only if its episode file is intact.
+    for seed, r in list(attempts.items()):
+        if r["replayed"] and load_episode_file(episode_path(folder, seed)) is None:
+            del attempts[seed]
+    successes = sorted(s for s, r in attempts.items() if r["replayed"])
+    max_attempts = cfg.max_attempts or 20 * cfg.num
+    t_start = time.time()
+
+    if len(successes) < cfg.num:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.num, initial=min(len(successes), cfg.num), desc=f"demos {cfg.task}",
+                   disable=not progress, dynamic_ncols=True)
+        todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+            pending: list = []
+
+            def submit() -> bool:
+                seed = next(todo, None)
+                if seed is None:
+                    return False
+                pending.append(pool.apply_async(_run_seed, (seed,)))
+                return True
+
+            for _ in range(cfg.workers * 2):
+                submit()
+            while pending:
+                res = pending.pop(0).get()
+                append_jsonl(log_path, res)
+                attempts[res["seed"]] = res
+                if res["replayed"]:
+                    successes.append(res["seed"])
+                    bar.update(1 if len(successes) <= cfg.num else 0)
+                n_att = len(attempts)
+                bar.set_postfix(ok=f"{len(successes)}/{n_att}", planner=f"{sum(r['planned'] for r in attempts.values())}/{n_att}")
+                if len(successes) < cfg.num:
+                    submit()
+        bar.close()
+        successes.sort()
+
+    if len(successes) < cfg.num:
+        raise ScvlaError(
+            f"only {len(successes)} of {cfg.num} demos succeeded in {len(attempts)} attempts for {cfg.task}: "
+            "raise --max-attempts or ask for fewer"
+        )
+    _write_dataset(folder, cfg, successes[: cfg.num], attempts, time.time() - t_start)
+    return folder
+
+
+def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: dict, seconds: float) -> None:
+    """Consolidate the chosen episodes into trajectories.h5 + manifest.json, atomically."""
+    records = []
+    with atomic_path(folder / TRAJ_FILE) as tmp:
+        with h5py.File(tmp, "w") as f:
+            for i, seed in enumerate(seeds):
+                ep = load_episode_file(episode_path(folder, seed))
+                if ep is None:
+                    raise ScvlaError(f"{episode_path(folder, seed)} is unreadable: delete it and re-run the same command")
+                write_episode(f.create_group(f"traj_{i}"), ep)
+                records.append(dict(episode_id=i, seed=seed, length=ep.length))
+    tried = [r for r in attempts.values() if r["seed"] <= max(seeds)]
+    lengths = [r["length"] for r in records]
+    manifest = dict(
+        format_version=FORMAT_VERSION,
+        task=cfg.task,
+        instruction=get_task(cfg.task).instruction,
+        control_mode=CONTROL_MODE,
+        obs_mode=cfg.obs,
+        camera_size=cfg.camera_size if cfg.obs == "rgb" else None,
+        max_episode_steps=get_task(cfg.task).max_episode_steps,
+        num_episodes=len(records),
+        mean_length=float(np.mean(lengths)),
+        stats=dict(
+            attempts=len(tried),
+            planner_successes=sum(r["planned"] for r in tried),
+            replay_successes=sum(r["replayed"] for r in tried),
+            planner_success_rate=sum(r["planned"] for r in tried) / max(len(tried), 1),
+            replay_success_rate=sum(r["replayed"] for r in tried) / max(sum(r["planned"] for r in tried), 1),
+            worker_seconds=round(sum(r.get("seconds", 0.0) for r in tried), 1),
+            wall_seconds_last_run=round(seconds, 1),
+        ),
+        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+        command=" ".join(["scvla"] + sys.argv[1:]) if sys.argv and sys.argv[0].endswith("scvla") else None,
+        versions=_versions(),
+        episodes=records,
+    )
+    write_json_atomic(folder / MANIFEST_FILE, manifest)

@@ -1,0 +1,7 @@
+from scvla.envs.factory import EnvConfig, ScvlaEnv, make_env, make_maniskill_env
+from scvla.envs.tasks import PAPER_TASKS, TaskSpec, get_task, resolve_tasks, supported_tasks
+
+__all__ = [
+    "EnvConfig", "ScvlaEnv", "make_env", "make_maniskill_env",
+    "PAPER_TASKS", "TaskSpec", "get_task", "resolve_tasks", "supported_tasks",
+]

@@ -1,0 +1,200 @@
+"""`SACConfig`: every knob of the residual SAC stage (paper Appendix D, Table 8), with named budgets.
+
+    cfg = sac_config_for("StackCube-v1", budget="cpu")
+    cfg = dataclasses.replace(cfg, eta_schedule="constant")   # an ablation
+
+Budgets:
+    paper  Table 8 as printed (sized for a GPU).
+    cpu    one task in well under 30 min on this 2-core machine, one thread (arithmetic below).
+    tiny   a few hundred steps and small networks, for tests; still reaches gradient updates.
+
+CPU arithmetic (measured here with `SACAgent.update`, one thread, 3x256 actor and twin
+critics; the numbers are noisy, the machine is shared):
+    batch 1024: ~85 ms per update; batch 256: ~27 ms per update.
+    At UTD 0.5 and batch 256: 13.5 ms of updates per env step, plus ~4 ms simulator step
+    (8.7 ms for PegInsertionSide), ~3.6 ms of base-policy inference (18 ms per chunk,
+    5 actions executed) and ~0.5 ms actor inference: ~22 ms per env step (~27 ms Peg).
+    40k steps * 22 ms = 880 s ~ 15 min (StackCube, PlaceSphere); 48k * 22 ms ~ 18 min
+    (LiftPegUpright, keeping Table 8's 6:5 ratio to StackCube); 40k * 27 ms ~ 18 min
+    (PegInsertionSide). That leaves ~10 min for evaluation rollouts and noise.
+    learning_starts and exploration_steps keep Table 8's fractions of the total steps.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import numbers
+from dataclasses import dataclass
+
+from scvla.rl.rewards import ETA_SCHEDULES
+
+OBS_DIM = 16
+"""o_w: TCP pose 7 + gripper 1 + ds_hat 7 + p_hat 1 (see `scvla.rl.sac.imagination_obs`)."""
+ACT_DIM = 7
+"""pd_ee_delta_pose: delta position 3, delta rotation 3, gripper 1."""
+
+CRITIC_INPUTS = ("executed", "base_res")
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    task: str
+    """ManiSkill task id, e.g. StackCube-v1."""
+    total_steps: int
+    """Environment transitions (summed over parallel envs) of the whole run."""
+    learning_starts: int
+    """Phase-1 length: lambda = 0, no gradient updates."""
+    exploration_steps: int
+    """Phase-2 length: lambda ramps linearly from 0 to residual_scale_train."""
+    residual_scale_train: float
+    """lambda in the main phase."""
+    residual_scale_eval: float
+    """lambda for evaluation rollouts."""
+    buffer_size: int
+    """Replay capacity in transitions (Table 8: the total steps)."""
+    seed: int = 0
+    """Seeds the networks, the agent's sampling generator and the replay sampler."""
+    gamma: float = 0.97
+    """Discount; bootstrapping is cut on termination only, never on truncation."""
+    tau: float = 0.01
+    """Polyak factor of the target critics: target <- (1 - tau) target + tau online."""
+    batch_size: int = 1024
+    """Transitions per gradient update."""
+    policy_lr: float = 1e-4
+    """Adam learning rate of the residual actor."""
+    q_lr: float = 1e-4
+    """Adam learning rate of the twin critics."""
+    alpha_lr: float = 1e-4
+    """Adam learning rate of log_alpha (auto-tuned entropy only)."""
+    autotune_alpha: bool = True
+    """True: tune alpha to the target entropy (reference code); False: alpha fixed (Table 8)."""
+    alpha: float = 0.2
+    """Fixed entropy coefficient, or the initial one when auto-tuned."""
+    target_entropy: float = -float(ACT_DIM)
+    """Entropy target of the auto-tuned alpha (-action_dim)."""
+    grad_clip: float = 50.0
+    """Max global gradient norm, actor and critics separately."""
+    utd: float = 0.5
+    """Update-to-data ratio: gradient updates per environment transition."""
+    training_freq: int = 64
+    """Every `training_freq` env transitions, run `int(training_freq * utd)` updates."""
+    hidden_dims: tuple[int, ...] = (256, 256, 256)
+    """Hidden widths of the actor and of each critic."""
+    log_std_min: float = -5.0
+    """Lower clamp of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clamp of the actor's log standard deviation."""
+    critic_input: str = "executed"
+    """"executed": Q(o_w, clip(a_base + lambda a_res)); "base_res": Q(o_w, a_base, lambda a_res)."""
+    action_low: float = -1.0
+    """Lower bound of the executed (normalised) action."""
+    action_high: float = 1.0
+    """Upper bound of the executed (normalised) action."""
+    w_guide: float = 0.6
+    """Guidance reward weight."""
+    time_penalty: float = 1.0
+    """c, the per-step time penalty (reference code: 1 with normalized_dense env reward)."""
+    eta_schedule: str = "reference"
+    """Name in scvla.rl.rewards.ETA_SCHEDULES; "constant" is the paper's ablation."""
+    use_guidance: bool = True
+    """False: the "no guidance reward" ablation (r = r_env - c)."""
+    guide_min_norm: float = 1e-4
+    """Moves or predicted offsets shorter than this (m) give guidance 0."""
+    guide_local_frame: bool = True
+    """ds_hat position is in the TCP frame at t (rotate by R_t); False: world frame."""
+
+    def __post_init__(self):
+        def bad(field: str, cond: str):
+            raise ValueError(f"SACConfig.{field} must be {cond}, got {getattr(self, field)!r}")
+
+        for f in ("total_steps", "buffer_size", "batch_size", "training_freq"):
+            if not (isinstance(getattr(self, f), numbers.Integral) and getattr(self, f) > 0):
+                bad(f, "a positive int")
+        for f in ("learning_starts", "exploration_steps"):
+            if not (isinstance(getattr(self, f), numbers.Integral) and getattr(self, f) >= 0):
+                bad(f, "an int >= 0")
+        if self.learning_starts < self.batch_size:
+            bad("learning_starts", f">= batch_size ({self.batch_size}) so the first update has a full batch")
+        if self.learning_starts + self.exploration_steps > self.total_steps:
+            bad("exploration_steps", f"<= total_steps - learning_starts ({self.total_steps - self.learning_starts})")
+        for f in ("residual_scale_train", "residual_scale_eval", "w_guide", "guide_min_norm"):
+            if not (math.isfinite(getattr(self, f)) and getattr(self, f) >= 0):
+                bad(f, "finite and >= 0")
+        if not 0.0 < self.gamma <= 1.0:
+            bad("gamma", "in (0, 1]")
+        if not 0.0 < self.tau <= 1.0:
+            bad("tau", "in (0, 1]")
+        for f in ("policy_lr", "q_lr", "alpha_lr", "alpha", "grad_clip", "utd"):
+            if not (math.isfinite(getattr(self, f)) and getattr(self, f) > 0):
+                bad(f, "finite and > 0")
+        if int(self.training_freq * self.utd) < 1:
+            bad("utd", f"large enough that training_freq * utd >= 1 (training_freq={self.training_freq})")
+        if not math.isfinite(self.target_entropy):
+            bad("target_entropy", "finite")
+        if not math.isfinite(self.time_penalty):
+            bad("time_penalty", "finite")
+        if not (len(self.hidden_dims) >= 1 and all(isinstance(h, numbers.Integral) and h > 0 for h in self.hidden_dims)):
+            bad("hidden_dims", "a non-empty tuple of positive ints")
+        if not self.log_std_min < self.log_std_max:
+            bad("log_std_min", f"< log_std_max ({self.log_std_max})")
+        if self.critic_input not in CRITIC_INPUTS:
+            bad("critic_input", f"one of {CRITIC_INPUTS}")
+        if not self.action_low < self.action_high:
+            bad("action_low", f"< action_high ({self.action_high})")
+        if self.eta_schedule not in ETA_SCHEDULES:
+            bad("eta_schedule", f"one of {sorted(ETA_SCHEDULES)}")
+
+    @property
+    def updates_per_train(self) -> int:
+        """Gradient updates run every `training_freq` env transitions (Table 8: 64 * 0.5 = 32)."""
+        return int(self.training_freq * self.utd)
+
+
+# Table 8, per task: total steps, learning starts, exploration steps, residual scale train / eval.
+PAPER_TASKS: dict[str, tuple[int, int, int, float, float]] = {
+    "StackCube-v1": (500_000, 30_000, 100_000, 0.01, 0.005),
+    "PlaceSphere-v1": (500_000, 8_000, 30_000, 0.01, 0.005),
+    "LiftPegUpright-v1": (600_000, 30_000, 100_000, 0.01, 0.005),
+    "PegInsertionSide-v1": (3_000_000, 60_000, 200_000, 0.1, 0.03),
+}
+
+# cpu budget: total env steps per task (see the module docstring for the arithmetic).
+CPU_TOTAL_STEPS: dict[str, int] = {
+    "StackCube-v1": 40_000,
+    "PlaceSphere-v1": 40_000,
+    "LiftPegUpright-v1": 48_000,
+    "PegInsertionSide-v1": 40_000,
+}
+
+BUDGETS = ("paper", "cpu", "tiny")
+
+
+def _did_you_mean(name: str, known) -> str:
+    close = difflib.get_close_matches(name, list(known), n=2)
+    return f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
+
+
+def sac_config_for(task: str, budget: str = "paper") -> SACConfig:
+    """The SAC configuration for `task` at a named budget ("paper", "cpu" or "tiny")."""
+    if task not in PAPER_TASKS:
+        raise KeyError(f"unknown task {task!r}; known: {sorted(PAPER_TASKS)}.{_did_you_mean(task, PAPER_TASKS)}")
+    if budget not in BUDGETS:
+        raise KeyError(f"unknown budget {budget!r}; known: {list(BUDGETS)}.{_did_you_mean(budget, BUDGETS)}")
+    total, starts, explore, scale_train, scale_eval = PAPER_TASKS[task]
+    common = dict(task=task, residual_scale_train=scale_train, residual_scale_eval=scale_eval)
+    if budget == "paper":
+        return SACConfig(total_steps=total, learning_starts=starts, exploration_steps=explore,
+                         buffer_size=total, **common)
+    if budget == "cpu":
+        cpu_total = CPU_TOTAL_STEPS[task]
+        frac = cpu_total / total  # keep Table 8's warm-up and injection fractions
+        return SACConfig(total_steps=cpu_total, learning_starts=round(starts * frac),
+                         exploration_steps=round(explore * frac), buffer_size=cpu_total,
+                         batch_size=256, **common)
+    # tiny: 320 steps; after 64 warm-up steps, 16 rounds of 8 updates (128 in all).
+    return SACConfig(total_steps=320, learning_starts=64, exploration_steps=64, buffer_size=320,
+                     batch_size=32, training_freq=16, hidden_dims=(32, 32), **common)
+
+
+__all__ = ["ACT_DIM", "BUDGETS", "CPU_TOTAL_STEPS", "OBS_DIM", "PAPER_TASKS", "SACConfig", "sac_config_for"]
