@@ -35,8 +35,13 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 def append_jsonl(path: str | os.PathLike, obj) -> None:
     """Append one record and flush it to disk (a torn last line is skipped by `read_jsonl`)."""
-    with open(path, "a") as f:
-        f.write(json.dumps(obj) + "\n")
+    with open(path, "a+b") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.write(b"\n")  # end a torn line left by a crash, so this record stays whole
+        f.write((json.dumps(obj) + "\n").encode())
         f.flush()
         os.fsync(f.fileno())
 

@@ -99,14 +99,15 @@ class Attention(nn.Module):
 
 
 class MLP(nn.Module):
-    def __init__(self, width: int, hidden: int, dropout: float):
+    """Linear -> SiLU -> Linear. (GR00T uses GELU-tanh; on this CPU build F.gelu costs 3x F.silu.)"""
+
+    def __init__(self, width: int, hidden: int):
         super().__init__()
         self.fc = nn.Linear(width, hidden)
         self.out = nn.Linear(hidden, width)
-        self.drop = nn.Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.drop(self.out(F.gelu(self.fc(x), approximate="tanh")))
+        return self.out(F.silu(self.fc(x)))
 
 
 class Block(nn.Module):
@@ -115,14 +116,20 @@ class Block(nn.Module):
     def __init__(self, cfg: "DiTConfig", cross: bool):
         super().__init__()
         self.attn = Attention(cfg.width, cfg.heads, cfg.obs_token_dim if cross else None, cfg.dropout)
-        self.mlp = MLP(cfg.width, int(cfg.width * cfg.mlp_ratio), cfg.dropout)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.mlp = MLP(cfg.width, int(cfg.width * cfg.mlp_ratio))
+        self.dropout = cfg.dropout
 
     def forward(self, x: Tensor, mod: Tensor, kv: Optional[tuple[Tensor, Tensor]] = None) -> Tensor:
-        # x (B, T, D); mod (B, 6, D) = shift1, 1+scale1, gate1, shift2, 1+scale2, gate2
-        sh1, sc1, g1, sh2, sc2, g2 = mod.unsqueeze(2).unbind(1)  # each (B, 1, D)
-        x = x + g1 * self.drop(self.attn(modulate(x, sh1, sc1), kv))  # (B, T, D)
-        return x + g2 * self.mlp(modulate(x, sh2, sc2))  # (B, T, D)
+        # x (B, T, D); mod (B, 6, 1, D) = shift1, 1+scale1, gate1, shift2, 1+scale2, gate2
+        sh1, sc1, g1, sh2, sc2, g2 = mod.unbind(1)  # each (B, 1, D)
+        y = self.attn(modulate(x, sh1, sc1), kv)  # (B, T, D)
+        if self.training and self.dropout > 0:
+            y = F.dropout(y, self.dropout)
+        x = torch.addcmul(x, g1, y)  # x + gate * y
+        y = self.mlp(modulate(x, sh2, sc2))  # (B, T, D)
+        if self.training and self.dropout > 0:
+            y = F.dropout(y, self.dropout)
+        return torch.addcmul(x, g2, y)  # (B, T, D)
 
 
 class NoisyValueEncoder(nn.Module):
@@ -163,7 +170,7 @@ class DiTConfig:
 
     width: int = 128
     """Hidden size D of every query token."""
-    depth: int = 6
+    depth: int = 4
     """Number of blocks (even = cross-attention, odd = self-attention)."""
     heads: int = 4
     """Attention heads; must divide width."""
@@ -186,7 +193,8 @@ class DiTConfig:
     use_progress: bool = True
     """Keep the progress query q_p and its head (False: ablation 'w/o progress')."""
     use_delta_state: bool = True
-    """Keep the delta-state query q_ds and its head (False: ablation 'w/o ds')."""
+    """Keep the delta-state query q_ds and its head (False: ablation 'w/o ds'; both flags False
+    is the plain flow-matching DiT, the paper's 'GR00T N1.5' row)."""
     spi_mode: Literal["regression", "flow"] = "regression"
     """'regression' (paper): MSE heads. 'flow' (reference code): p, ds flow-matched with the actions."""
     ds_dim: int = 7
@@ -211,8 +219,9 @@ class DiTConfig:
                 bad(name, "must be a positive int")
         if self.width % self.heads:
             bad("width", f"must be divisible by heads={self.heads}")
-        if (self.width // self.heads) % 2 or self.width % 2 or self.time_freq_dim % 2:
-            bad("width", "width, width/heads and time_freq_dim must be even")
+        for name in ("width", "time_freq_dim"):  # sinusoidal embeddings of this size
+            if getattr(self, name) % 2:
+                bad(name, "must be even")
         if not self.mlp_ratio > 0:
             bad("mlp_ratio", "must be > 0")
         if not 0.0 <= self.dropout < 1.0:
@@ -245,8 +254,9 @@ class DiTConfig:
 DIT_PRESETS: dict[str, DiTConfig] = {
     # For unit tests: trains in seconds.
     "tiny": DiTConfig(width=32, depth=2, heads=2, mlp_ratio=2.0, obs_token_dim=16, time_freq_dim=32),
-    # The CPU default (reference.md section 4: about 60 ms per batch-32 step on two threads).
-    "cpu": DiTConfig(width=128, depth=6, heads=4, obs_token_dim=128),
+    # The CPU default: 128 x 4 trains at about 40 ms per batch-32 step on two threads
+    # (reference.md section 4) and samples a chunk in about 5-6 ms on one thread.
+    "cpu": DiTConfig(width=128, depth=4, heads=4, obs_token_dim=128),
     # GR00T N1.5's action head: 16 blocks of width 1536 (32 heads x 48), 32 future tokens.
     "paper": DiTConfig(width=1536, depth=16, heads=32, dropout=0.2, obs_token_dim=1536, num_future_tokens=32),
 }
@@ -272,7 +282,8 @@ class DiT(nn.Module):
 
         self.time_mlp = nn.Sequential(nn.Linear(cfg.time_freq_dim, D), nn.SiLU(), nn.Linear(D, D))
         self.state_enc = nn.Sequential(nn.Linear(cfg.state_dim, D), nn.SiLU(), nn.Linear(D, D))
-        self.future_tokens = nn.Parameter(0.02 * torch.randn(cfg.num_future_tokens, D)) if cfg.num_future_tokens else None
+        F_ = cfg.num_future_tokens
+        self.future_tokens = nn.Parameter(0.02 * torch.randn(F_, D)) if F_ else None
         self.q_p = nn.Parameter(0.02 * torch.randn(1, D)) if cfg.use_progress else None
         self.q_ds = nn.Parameter(0.02 * torch.randn(1, D)) if cfg.use_delta_state else None
         self.action_enc = NoisyValueEncoder(cfg.action_dim, D)
@@ -307,28 +318,31 @@ class DiT(nn.Module):
     # ---- pieces -----------------------------------------------------------------
 
     def conditioning(self, tau: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """tau (B,) -> block modulations (B, depth, 6, D), final (B, 2, D), encoder sinusoid (B, D)."""
+        """tau (B,) -> block modulations (B, depth, 6, 1, D), final (B, 2, 1, D), encoder sinusoid (B, D)."""
         D, L = self.cfg.width, self.cfg.depth
         t = flow.discretize_tau(tau)  # (B,) int buckets
         temb = self.time_mlp(sinusoidal(t, self.cfg.time_freq_dim))  # (B, D)
         mod = self.adaln(F.silu(temb)) + self.scale_one  # (B, (6L + 2) D)
-        return mod[:, : 6 * L * D].view(-1, L, 6, D), mod[:, 6 * L * D :].view(-1, 2, D), sinusoidal(t, D)
+        return mod[:, : 6 * L * D].view(-1, L, 6, 1, D), mod[:, 6 * L * D :].view(-1, 2, 1, D), sinusoidal(t, D)
 
     def context_kv(self, obs_tokens: Tensor) -> list[Optional[tuple[Tensor, Tensor]]]:
         """Cross-attention keys/values per block (None for self-attention blocks)."""
         return [b.attn.context_kv(obs_tokens) if b.attn.cross else None for b in self.blocks]
 
-    def embed_prefix(self, state: Tensor, x_p: Optional[Tensor] = None, x_ds: Optional[Tensor] = None,
+    def embed_prefix(self, s_tok: Tensor, x_p: Optional[Tensor] = None, x_ds: Optional[Tensor] = None,
                      tau_feat: Optional[Tensor] = None) -> Tensor:
-        """[s_t, future, q_p, q_ds] -> (B, n_prefix, D). In flow mode q_p / q_ds embed noisy p / ds."""
-        B = state.shape[0]
-        toks = [self.state_enc(state).unsqueeze(1)]  # (B, 1, D)
+        """[s_t, future, q_p, q_ds] -> (B, n_prefix, D), s_tok = state_enc(state) (B, 1, D).
+
+        In regression mode q_p / q_ds are bare learned queries; in flow mode they add the
+        embedding of the noisy p / ds at this flow time.
+        """
+        B = s_tok.shape[0]
+        toks = [s_tok]  # (B, 1, D)
         if self.future_tokens is not None:
             toks.append(self.future_tokens.expand(B, -1, -1))  # (B, F, D)
-        if self.q_p is not None:
-            toks.append(self.q_p + self.p_enc(x_p.unsqueeze(1), tau_feat) if self.flow_spi else self.q_p.expand(B, 1, -1))
-        if self.q_ds is not None:
-            toks.append(self.q_ds + self.ds_enc(x_ds.unsqueeze(1), tau_feat) if self.flow_spi else self.q_ds.expand(B, 1, -1))
+        for q, enc, val in ((self.q_p, self.p_enc, x_p), (self.q_ds, self.ds_enc, x_ds)):
+            if q is not None:
+                toks.append(q + enc(val.unsqueeze(1), tau_feat) if self.flow_spi else q.expand(B, 1, -1))  # (B, 1, D)
         return torch.cat(toks, dim=1)  # (B, n_prefix, D)
 
     def transform(self, prefix: Tensor, x_a: Tensor, block_mod: Tensor, final_mod: Tensor, tau_feat: Tensor,
@@ -342,7 +356,7 @@ class DiT(nn.Module):
             x = blk(x, block_mod[:, i], kvs[i])  # (B, T, D)
             if i + 1 == k_spi:
                 h_spi = x
-        v = self.action_out(modulate(x[:, -H:], final_mod[:, 0:1], final_mod[:, 1:2]))  # (B, H, A)
+        v = self.action_out(modulate(x[:, -H:], final_mod[:, 0], final_mod[:, 1]))  # (B, H, A)
         p = self.progress_head(h_spi[:, self.idx_p]) if need_spi and self.progress_head is not None else None
         ds = self.ds_head(h_spi[:, self.idx_ds]) if need_spi and self.ds_head is not None else None
         return {"action": v, "progress": p, "delta_state": ds}
@@ -356,7 +370,7 @@ class DiT(nn.Module):
         flow mode their velocities (x_p (B, 1) and x_ds (B, ds_dim) are then the noisy inputs).
         """
         block_mod, final_mod, tau_feat = self.conditioning(tau)
-        prefix = self.embed_prefix(state, x_p, x_ds, tau_feat)
+        prefix = self.embed_prefix(self.state_enc(state).unsqueeze(1), x_p, x_ds, tau_feat)
         return self.transform(prefix, x_a, block_mod, final_mod, tau_feat, self.context_kv(obs_tokens))
 
     # ---- training -----------------------------------------------------------------
@@ -393,18 +407,13 @@ class DiT(nn.Module):
 
     def _initial_noise(self, B: int, ref: Tensor, noise, generator) -> dict[str, Tensor]:
         cfg = self.cfg
-        if isinstance(noise, Mapping):
-            x0 = {"action": noise["action"]}
-            if self.flow_spi:
-                x0.update({k: noise[k] for k in ("progress", "delta_state") if k in noise})
-        else:
-            x0 = {"action": noise if noise is not None else
-                  torch.randn(B, cfg.action_horizon, cfg.action_dim, generator=generator, device=ref.device, dtype=ref.dtype)}
+        given = dict(noise) if isinstance(noise, Mapping) else ({} if noise is None else {"action": noise})
+        shapes = {"action": (B, cfg.action_horizon, cfg.action_dim)}
         if self.flow_spi:
-            for k, on, d in (("progress", cfg.use_progress, 1), ("delta_state", cfg.use_delta_state, cfg.ds_dim)):
-                if on and k not in x0:
-                    x0[k] = torch.randn(B, d, generator=generator, device=ref.device, dtype=ref.dtype)
-        return x0
+            shapes.update({k: (B, d) for k, on, d in (("progress", cfg.use_progress, 1),
+                                                      ("delta_state", cfg.use_delta_state, cfg.ds_dim)) if on})
+        draw = lambda shp: torch.randn(shp, generator=generator, device=ref.device, dtype=ref.dtype)  # noqa: E731
+        return {k: given[k] if k in given else draw(shp) for k, shp in shapes.items()}
 
     @torch.no_grad()
     def sample(self, obs_tokens: Tensor, state: Tensor, noise: Tensor | Mapping[str, Tensor] | None = None,
@@ -422,36 +431,31 @@ class DiT(nn.Module):
         cache=True computes the observation keys/values, the time conditioning of all steps
         and (regression mode) the prefix tokens once; cache=False recomputes every step.
         """
-        n = num_steps or self.cfg.num_inference_steps
-        B = state.shape[0]
+        n, B = num_steps or self.cfg.num_inference_steps, state.shape[0]
         x0 = self._initial_noise(B, state, noise, generator)
-        taus = [i / n for i in range(n)]
-        spi: dict[str, Optional[Tensor]] = {"progress": None, "delta_state": None}
+        last: dict[str, Optional[Tensor]] = {}  # the outputs of the last step (regression-mode SPI)
+        if cache:
+            kvs = self.context_kv(obs_tokens)  # once per chunk
+            taus = torch.arange(n, device=state.device, dtype=state.dtype).div(n).repeat_interleave(B)  # (n B,)
+            block_mod, final_mod, tau_feat = (c.view(n, B, *c.shape[1:]) for c in self.conditioning(taus))
+            s_tok = self.state_enc(state).unsqueeze(1)  # (B, 1, D)
+            prefix = None if self.flow_spi else self.embed_prefix(s_tok)  # no tau in regression mode
 
-        if not cache:
-            def velocity(x, i, tau):
-                out = self(obs_tokens, state, x["action"], state.new_full((B,), tau), x.get("progress"), x.get("delta_state"))
-                if not self.flow_spi and i == n - 1:
-                    spi.update(progress=out["progress"], delta_state=out["delta_state"])
-                return out
-        else:
-            kvs = self.context_kv(obs_tokens)
-            tau_all = torch.tensor(taus, device=state.device, dtype=state.dtype).repeat_interleave(B)  # (n B,)
-            block_mod, final_mod, tau_feat = (c.view(n, B, *c.shape[1:]) for c in self.conditioning(tau_all))
-            prefix = None if self.flow_spi else self.embed_prefix(state)
-
-            def velocity(x, i, tau):
-                pre = prefix if prefix is not None else self.embed_prefix(state, x.get("progress"), x.get("delta_state"), tau_feat[i])
+        def velocity(x: Mapping[str, Tensor], i: int, tau: float) -> dict[str, Optional[Tensor]]:
+            x_p, x_ds = x.get("progress"), x.get("delta_state")
+            if cache:
+                pre = prefix if prefix is not None else self.embed_prefix(s_tok, x_p, x_ds, tau_feat[i])
                 out = self.transform(pre, x["action"], block_mod[i], final_mod[i], tau_feat[i], kvs,
                                      need_spi=self.flow_spi or i == n - 1)
-                if not self.flow_spi and i == n - 1:
-                    spi.update(progress=out["progress"], delta_state=out["delta_state"])
-                return out
+            else:
+                out = self(obs_tokens, state, x["action"], state.new_full((B,), tau), x_p, x_ds)
+            if i == n - 1:
+                last.update(out)
+            return out
 
         x = flow.euler_integrate(velocity, x0, n)
-        if self.flow_spi:
-            spi = {k: x.get(k) for k in ("progress", "delta_state")}
-        return {"actions": x["action"], **spi}
+        spi = x if self.flow_spi else last
+        return {"actions": x["action"], "progress": spi.get("progress"), "delta_state": spi.get("delta_state")}
 
     # ---- cost ---------------------------------------------------------------------
 
@@ -472,11 +476,11 @@ class DiT(nn.Module):
         heads = (spi_head(1) if c.use_progress else 0) + (spi_head(c.ds_dim) if c.use_delta_state else 0)
         enc = lambda rows, i: lin(rows, i, D) + lin(1, D, D) + lin(rows, D, D)  # noqa: E731
         step = enc(H, c.action_dim)
-        if self.flow_spi:
+        once += lin(1, c.state_dim, D) + lin(1, D, D)  # state token
+        if self.flow_spi:  # noisy p / ds embedded and their velocities decoded every step
             step += (enc(1, 1) if c.use_progress else 0) + (enc(1, c.ds_dim) if c.use_delta_state else 0) + heads
-            once += lin(1, c.state_dim, D) + lin(1, D, D)
-        else:
-            once += lin(1, c.state_dim, D) + lin(1, D, D) + heads
+        else:  # heads read once, at the last step
+            once += heads
         for i in range(c.depth):
             if i % 2 == 0:  # cross: q, out projection, scores and values against N keys
                 step += lin(T, D, D) * 2 + 2 * 2 * T * N * D

@@ -8,15 +8,16 @@ Budgets:
     cpu    one task in well under 30 min on this 2-core machine, one thread (arithmetic below).
     tiny   a few hundred steps and small networks, for tests; still reaches gradient updates.
 
-CPU arithmetic (measured here with `SACAgent.update`, one thread, 3x256 actor and twin
-critics; the numbers are noisy, the machine is shared):
-    batch 1024: ~85 ms per update; batch 256: ~27 ms per update.
-    At UTD 0.5 and batch 256: 13.5 ms of updates per env step, plus ~4 ms simulator step
-    (8.7 ms for PegInsertionSide), ~3.6 ms of base-policy inference (18 ms per chunk,
-    5 actions executed) and ~0.5 ms actor inference: ~22 ms per env step (~27 ms Peg).
-    40k steps * 22 ms = 880 s ~ 15 min (StackCube, PlaceSphere); 48k * 22 ms ~ 18 min
-    (LiftPegUpright, keeping Table 8's 6:5 ratio to StackCube); 40k * 27 ms ~ 18 min
-    (PegInsertionSide). That leaves ~10 min for evaluation rollouts and noise.
+CPU arithmetic (`SACAgent.update`, one thread, 3x256 actor and twin critics, measured here
+three times on the shared 2-core machine):
+    batch 1024: 62-86 ms per update (Table 8's setting: ~30-43 ms per env step at UTD 0.5);
+    batch 256: 21-27 ms per update; act() ~0.2 ms.
+    Per env step at batch 256, UTD 0.5: 10.5-13.5 ms of updates + ~4 ms simulator
+    (~8.7 ms PegInsertionSide) + ~3.6 ms base policy (18 ms per chunk, 5 actions executed)
+    + 0.2 ms actor = 18-21 ms (23-26 ms PegInsertionSide).
+    StackCube, PlaceSphere: 40k * 18-21 ms = 12-14 min; LiftPegUpright: 48k (Table 8's 6:5
+    ratio to StackCube) -> 14-17 min; PegInsertionSide: 40k * 23-26 ms = 15-17 min.
+    That leaves ~10 min of the 30 for evaluation rollouts and slower moments.
     learning_starts and exploration_steps keep Table 8's fractions of the total steps.
 """
 
@@ -134,7 +135,8 @@ class SACConfig:
             bad("target_entropy", "finite")
         if not math.isfinite(self.time_penalty):
             bad("time_penalty", "finite")
-        if not (len(self.hidden_dims) >= 1 and all(isinstance(h, numbers.Integral) and h > 0 for h in self.hidden_dims)):
+        hidden = self.hidden_dims
+        if not (len(hidden) >= 1 and all(isinstance(h, numbers.Integral) and h > 0 for h in hidden)):
             bad("hidden_dims", "a non-empty tuple of positive ints")
         if not self.log_std_min < self.log_std_max:
             bad("log_std_min", f"< log_std_max ({self.log_std_max})")

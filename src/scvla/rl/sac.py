@@ -147,7 +147,7 @@ class SACAgent:
 
     @property
     def alpha(self) -> float:
-        return float(self.log_alpha.exp())
+        return float(self.log_alpha.detach().exp())
 
     def num_params(self) -> int:
         return sum(p.numel() for m in (self.actor, self.critic) for p in m.parameters())

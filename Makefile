@@ -1,0 +1,27 @@
+# Two commands: `make demo` (set up, then run the main job) and `make test` (set up, then test).
+# Set-up is idempotent and quick once done: a stamp file records that the venv matches pyproject.toml.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.setup-stamp
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml scripts/setup_system.sh scripts/setup_venv.sh
+	bash scripts/setup_system.sh
+	PYTHON=$(PYTHON) bash scripts/setup_venv.sh $(VENV)
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/scvla demos --task PlaceSphere-v1 --num 10 --out outputs/demo/demos/PlaceSphere-v1
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/scvla bench env
+
+clean:
+	rm -rf $(VENV) outputs

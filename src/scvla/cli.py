@@ -1,0 +1,69 @@
+"""The `scvla` command: one entry point, one sub-command per pipeline stage."""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from typing import Annotated, Literal, Union
+
+import tyro
+
+from scvla.bench.env_bench import EnvBenchConfig
+from scvla.data.demos import DemoConfig
+from scvla.errors import ScvlaError
+
+
+@dataclass(frozen=True)
+class Demos(DemoConfig):
+    """Make N successful pd_ee_delta_pose demonstrations with ManiSkill's motion planners."""
+
+    def run(self) -> None:
+        from scvla.data.demos import make_demos
+        from scvla.data.format import load_manifest
+
+        folder = make_demos(self)
+        m = load_manifest(folder)
+        s = m["stats"]
+        print(
+            f"{m['task']}: {m['num_episodes']} demos in {folder}  mean length {m['mean_length']:.1f}  "
+            f"planner success {s['planner_success_rate']:.2f}  replay success {s['replay_success_rate']:.2f}  "
+            f"({s['attempts']} seeds tried)"
+        )
+
+
+@dataclass(frozen=True)
+class Bench(EnvBenchConfig):
+    """Benchmarks (ratios against a baseline measured in the same run). `env`: env steps/s per
+    task and the scvla wrapper's overhead against bare ManiSkill."""
+
+    what: tyro.conf.Positional[Literal["env"]] = "env"
+
+    def run(self) -> None:
+        from scvla.bench.env_bench import run_env_bench
+
+        run_env_bench(self)
+
+
+Commands = Union[
+    Annotated[Demos, tyro.conf.subcommand("demos")],
+    Annotated[Bench, tyro.conf.subcommand("bench")],
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    try:
+        cmd = tyro.cli(Commands, args=argv, prog="scvla")
+        cmd.run()
+    except ScvlaError as e:
+        print(f"scvla: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("scvla: interrupted; re-run the same command to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

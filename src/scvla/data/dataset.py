@@ -1,0 +1,170 @@
+"""The training dataset: one or more demo folders -> per-frame samples for the SPI policy.
+
+Each sample at frame t of an episode with T actions holds the observation, the
+proprioceptive state, the next `action_horizon` actions (repeating the last one past the
+episode end, with a mask), the progress target t / T and the delta-state target at
+t' = t + H + delta (see `targets.py`). Values are normalised with statistics computed
+once per folder and saved there (`norm_stats.json`). With several folders (multi-task)
+action and delta-state statistics are pooled; each task keeps its own state statistics
+and its state vector is zero-padded to the widest task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from scvla.data import keys
+from scvla.data.format import Episode, load_dataset_episodes
+from scvla.data.normalize import Stats, compute_folder_stats, load_stats, save_stats
+from scvla.data.targets import delta_state, future_index, progress
+from scvla.errors import ScvlaError
+
+STATS_FILE = "norm_stats.json"
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    action_horizon: int = 16
+    """Actions per chunk (the DiT's q_a tokens)."""
+    ds_horizon: int = 5
+    """H: the delta-state target looks H steps ahead (reference code: 5)."""
+    ds_jitter: int = 1
+    """D: t' = t + H + delta with delta ~ U{-D..D} during training (reference code: 1)."""
+    use_rgb: bool = False
+
+    def __post_init__(self):
+        if self.action_horizon < 1:
+            raise ScvlaError(f"action_horizon={self.action_horizon}: must be >= 1")
+        if self.ds_horizon < 1 or not (0 <= self.ds_jitter <= self.ds_horizon):
+            raise ScvlaError(f"ds_horizon={self.ds_horizon}, ds_jitter={self.ds_jitter}: need H >= 1 and 0 <= D <= H")
+
+
+@dataclass
+class Normalizer:
+    """Everything needed to map raw values to the model's units and back."""
+
+    tasks: list[str]
+    state: dict[str, Stats]  # per task
+    state_dim: int  # padded width
+    action: Stats
+    proprio: Stats
+    delta_state: Stats
+
+    def state_in(self, task: str, s: np.ndarray) -> np.ndarray:
+        x = self.state[task].normalize(s)
+        pad = self.state_dim - x.shape[-1]
+        return np.concatenate([x, np.zeros((*x.shape[:-1], pad), np.float32)], -1) if pad else x
+
+    def to_dict(self) -> dict:
+        return dict(
+            tasks=self.tasks,
+            state={k: v.to_dict() for k, v in self.state.items()},
+            state_dim=self.state_dim,
+            action=self.action.to_dict(),
+            proprio=self.proprio.to_dict(),
+            delta_state=self.delta_state.to_dict(),
+        )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalizer":
+        return cls(
+            tasks=list(d["tasks"]),
+            state={k: Stats.from_dict(v) for k, v in d["state"].items()},
+            state_dim=int(d["state_dim"]),
+            action=Stats.from_dict(d["action"]),
+            proprio=Stats.from_dict(d["proprio"]),
+            delta_state=Stats.from_dict(d["delta_state"]),
+        )
+
+
+def _folder_stats(folder: Path, episodes: list[Episode], cfg: DatasetConfig) -> dict[str, Stats]:
+    key = dict(ds_horizon=cfg.ds_horizon, seeds=[e.seed for e in episodes])
+    stats = load_stats(folder / STATS_FILE, key)
+    if stats is None:
+        # Delta-state stats over every frame with the jitter-free future index.
+        ds = [
+            delta_state(e.tcp_pose[:-1], e.gripper[:-1], e.tcp_pose[f], e.gripper[f])
+            for e in episodes
+            for f in [future_index(np.arange(e.length), e.length, cfg.ds_horizon, 0, None)]
+        ]
+        stats = compute_folder_stats(episodes, ds)
+        try:
+            save_stats(folder / STATS_FILE, stats, key)
+        except OSError:
+            pass  # a read-only dataset still trains; the stats are recomputed next time
+    return stats
+
+
+class DemoDataset(Dataset):
+    """Samples (episode, frame) pairs from one or more task folders."""
+
+    def __init__(self, folders: list[str | Path], cfg: DatasetConfig = DatasetConfig(), seed: int = 0):
+        if not folders:
+            raise ScvlaError("no dataset folders given: pass at least one folder made by `scvla demos`")
+        self.cfg = cfg
+        self.rng = np.random.default_rng(seed)
+        self.episodes: list[Episode] = []
+        self.episode_task: list[int] = []
+        self.manifests: list[dict] = []
+        folder_stats = []
+        for ti, folder in enumerate(folders):
+            manifest, eps = load_dataset_episodes(folder, load_rgb=cfg.use_rgb)
+            if cfg.use_rgb and eps[0].rgb is None:
+                raise ScvlaError(f"{folder} has no camera frames: re-make it with `scvla demos --obs rgb`")
+            self.manifests.append(manifest)
+            folder_stats.append(_folder_stats(Path(folder), eps, cfg))
+            self.episodes += eps
+            self.episode_task += [ti] * len(eps)
+        self.tasks = [m["task"] for m in self.manifests]
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ScvlaError(f"the same task appears twice among the folders: {self.tasks}")
+        self.instructions = [m["instruction"] for m in self.manifests]
+        self.normalizer = Normalizer(
+            tasks=self.tasks,
+            state={t: s["state"] for t, s in zip(self.tasks, folder_stats)},
+            state_dim=max(len(s["state"].mean) for s in folder_stats),
+            action=Stats.pool([s["action"] for s in folder_stats]),
+            proprio=Stats.pool([s["proprio"] for s in folder_stats]),
+            delta_state=Stats.pool([s["delta_state"] for s in folder_stats]),
+        )
+        # Pre-normalise once: __getitem__ only slices.
+        n = self.normalizer
+        self._state = [n.state_in(self.tasks[ti], e.state) for e, ti in zip(self.episodes, self.episode_task)]
+        self._proprio = [n.proprio.normalize(np.concatenate([e.tcp_pose, e.gripper[:, None]], 1)) for e in self.episodes]
+        self._actions = [n.action.normalize(e.actions) for e in self.episodes]
+        self.index = np.array([(ei, t) for ei, e in enumerate(self.episodes) for t in range(e.length)], dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def action_chunk(self, ei: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        acts = self._actions[ei]
+        idx = np.arange(t, t + self.cfg.action_horizon)
+        mask = (idx < len(acts)).astype(np.float32)
+        return acts[np.minimum(idx, len(acts) - 1)], mask
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ei, t = (int(v) for v in self.index[i])
+        ep = self.episodes[ei]
+        chunk, mask = self.action_chunk(ei, t)
+        tf = int(future_index(t, ep.length, self.cfg.ds_horizon, self.cfg.ds_jitter, self.rng))
+        ds = delta_state(ep.tcp_pose[t], ep.gripper[t], ep.tcp_pose[tf], ep.gripper[tf])
+        out = {
+            keys.STATE: torch.from_numpy(self._state[ei][t]),
+            keys.PROPRIO: torch.from_numpy(self._proprio[ei][t]),
+            keys.ACTION: torch.from_numpy(chunk),
+            keys.ACTION_MASK: torch.from_numpy(mask),
+            keys.PROGRESS: torch.from_numpy(progress(t, ep.length).reshape(1)),
+            keys.DELTA_STATE: torch.from_numpy(self.normalizer.delta_state.normalize(ds)),
+            keys.TASK_INDEX: torch.tensor(self.episode_task[ei]),
+            keys.EPISODE_INDEX: torch.tensor(ei),
+            keys.FRAME_INDEX: torch.tensor(t),
+        }
+        if self.cfg.use_rgb:
+            out[keys.RGB] = torch.from_numpy(ep.rgb[t])
+        return out

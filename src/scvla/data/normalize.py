@@ -1,0 +1,74 @@
+"""Normalisation statistics: computed once per dataset folder, saved beside it, and carried
+inside checkpoints so training and inference use the same transforms."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scvla.io import write_json_atomic
+
+STD_FLOOR = 1e-2  # dims that barely move (e.g. rotation deltas of a top-down grasp) stay O(1)
+
+
+@dataclass
+class Stats:
+    """Per-dimension mean / std and the count they came from (so stats can be pooled)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    count: int
+
+    @classmethod
+    def of(cls, x: np.ndarray) -> "Stats":
+        x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+        return cls(x.mean(0), x.std(0), len(x))
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / np.maximum(self.std, STD_FLOOR)).astype(np.float32)
+
+    def unnormalize(self, x: np.ndarray) -> np.ndarray:
+        return (x * np.maximum(self.std, STD_FLOOR) + self.mean).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return dict(mean=self.mean.tolist(), std=self.std.tolist(), count=int(self.count))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Stats":
+        return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64), int(d["count"]))
+
+    @staticmethod
+    def pool(parts: list["Stats"]) -> "Stats":
+        """Exact mean / std of the union of the samples behind each part."""
+        n = sum(p.count for p in parts)
+        mean = sum(p.mean * p.count for p in parts) / n
+        second = sum((p.std**2 + p.mean**2) * p.count for p in parts) / n
+        return Stats(mean, np.sqrt(np.maximum(second - mean**2, 0.0)), n)
+
+
+def compute_folder_stats(episodes, ds_targets: list[np.ndarray]) -> dict[str, Stats]:
+    """Stats of state, action, tcp pose + gripper (proprio) and delta-state over a dataset."""
+    return dict(
+        state=Stats.of(np.concatenate([e.state for e in episodes])),
+        action=Stats.of(np.concatenate([e.actions for e in episodes])),
+        proprio=Stats.of(np.concatenate([np.concatenate([e.tcp_pose, e.gripper[:, None]], 1) for e in episodes])),
+        delta_state=Stats.of(np.concatenate(ds_targets)),
+    )
+
+
+def save_stats(path: Path, stats: dict[str, Stats], key: dict) -> None:
+    write_json_atomic(path, dict(key=key, stats={k: v.to_dict() for k, v in stats.items()}))
+
+
+def load_stats(path: Path, key: dict) -> dict[str, Stats] | None:
+    """Saved stats if they exist, parse and were made with the same settings; else None."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if d.get("key") != key:
+        return None
+    return {k: Stats.from_dict(v) for k, v in d["stats"].items()}

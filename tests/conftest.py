@@ -1,0 +1,29 @@
+"""Shared fixtures: real ManiSkill demonstrations made once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from scvla.data.demos import DemoConfig, make_demos
+from scvla.envs.tasks import PAPER_TASKS
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def demo_root(tmp_path_factory) -> Path:
+    """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task."""
+    root = tmp_path_factory.mktemp("demos")
+    for task in PAPER_TASKS:
+        make_demos(DemoConfig(task=task, num=2, out=root / task, workers=2), progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def place_sphere_demos(demo_root) -> Path:
+    return demo_root / "PlaceSphere-v1"

@@ -1,0 +1,153 @@
+"""Real ManiSkill demonstrations end to end: planning, conversion, storage, resume, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from scvla.cli import main
+from scvla.data.demos import DemoConfig, make_demos
+from scvla.data.format import load_dataset_episodes, load_manifest
+from scvla.envs import EnvConfig, make_env
+from scvla.envs.tasks import PAPER_TASKS
+from scvla.errors import ScvlaError
+
+
+@pytest.mark.parametrize("task", list(PAPER_TASKS))
+def test_two_demos_per_task(demo_root, task):
+    manifest, eps = load_dataset_episodes(demo_root / task)
+    assert manifest["task"] == task and manifest["control_mode"] == "pd_ee_delta_pose"
+    assert manifest["num_episodes"] == 2 and len(eps) == 2
+    assert len({e.seed for e in eps}) == 2
+    assert manifest["versions"]["mani-skill"] == "3.0.1"
+    assert 0 < manifest["stats"]["planner_success_rate"] <= 1
+    for ep in eps:
+        assert ep.success[-1], "every kept demo succeeds at its last step"
+        assert ep.actions.shape == (ep.length, 7) and np.abs(ep.actions).max() <= 1.0 + 1e-6
+        assert ep.state.shape[0] == ep.tcp_pose.shape[0] == ep.gripper.shape[0] == ep.length + 1
+        assert ep.length < PAPER_TASKS[task].max_episode_steps
+        np.testing.assert_allclose(np.linalg.norm(ep.tcp_pose[:, 3:], axis=1), 1.0, atol=1e-4)
+
+
+def test_stored_actions_replay_to_the_same_states(place_sphere_demos):
+    """The dataset is a faithful pd_ee_delta_pose trajectory: replaying it reproduces it."""
+    _, eps = load_dataset_episodes(place_sphere_demos)
+    ep = eps[0]
+    env = make_env(EnvConfig(task="PlaceSphere-v1"))
+    env.reset(seed=ep.seed)
+    obs = env.set_state_dict(ep.env_state_init)
+    np.testing.assert_allclose(obs["tcp_pose"], ep.tcp_pose[0], atol=1e-5)
+    for t, a in enumerate(ep.actions):
+        obs, _, _, _, info = env.step(a)
+    np.testing.assert_allclose(obs["tcp_pose"][:3], ep.tcp_pose[-1][:3], atol=1e-3)
+    assert info["success"]
+    env.close()
+
+
+def test_resume_after_kill(tmp_path):
+    """SIGKILL mid-run, then the same command finishes: no lost or duplicated episodes."""
+    out = tmp_path / "StackCube-v1"
+    cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", "3",
+           "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 180
+    while time.time() < deadline and not list((out / "episodes").glob("*.h5")):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    first = sorted((out / "episodes").glob("*.h5"))
+    assert first, "the run was killed before any episode was written"
+    assert not (out / "manifest.json").exists()
+    with pytest.raises(ScvlaError, match="manifest.json is missing"):
+        load_manifest(out)
+    mtimes = {p.name: p.stat().st_mtime_ns for p in first}
+    with open(out / "attempts.jsonl", "a") as f:
+        f.write('{"seed": 99, "plann')  # a torn last line, as a crash can leave
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1), progress=False)
+    manifest, eps = load_dataset_episodes(out)
+    seeds = [e.seed for e in eps]
+    assert len(seeds) == 3 and len(set(seeds)) == 3
+    assert seeds == sorted(seeds)
+    for p in first:  # the episode made before the kill was kept, not re-made
+        assert p.stat().st_mtime_ns == mtimes[p.name]
+    assert {int(p.stem.split("_")[1]) for p in first} <= set(seeds)
+    # Asking again for the same number does nothing new; asking for more extends.
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1), progress=False)
+    assert [e.seed for e in load_dataset_episodes(out)[1]] == seeds
+
+
+def _copy_dataset(src: Path, dst: Path) -> Path:
+    dst.mkdir(parents=True)
+    for name in ("manifest.json", "trajectories.h5"):
+        (dst / name).write_bytes((src / name).read_bytes())
+    return dst
+
+
+def test_corrupt_and_wrong_datasets_fail_clearly(place_sphere_demos, tmp_path, capsys):
+    bad = _copy_dataset(place_sphere_demos, tmp_path / "bad_manifest")
+    (bad / "manifest.json").write_text("{not json")
+    with pytest.raises(ScvlaError, match="manifest.json is corrupt"):
+        load_dataset_episodes(bad)
+
+    trunc = _copy_dataset(place_sphere_demos, tmp_path / "truncated_h5")
+    data = (trunc / "trajectories.h5").read_bytes()
+    (trunc / "trajectories.h5").write_bytes(data[: len(data) // 3])
+    with pytest.raises(ScvlaError, match="trajectories.h5 is corrupt"):
+        load_dataset_episodes(trunc)
+
+    other = _copy_dataset(place_sphere_demos, tmp_path / "joint_pos")
+    m = json.loads((other / "manifest.json").read_text())
+    m["control_mode"] = "pd_joint_pos"
+    (other / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ScvlaError, match="control mode is 'pd_joint_pos'"):
+        load_dataset_episodes(other)
+
+    empty = _copy_dataset(place_sphere_demos, tmp_path / "empty")
+    m = json.loads((empty / "manifest.json").read_text())
+    m["episodes"] = []
+    (empty / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ScvlaError, match="no episodes"):
+        load_dataset_episodes(empty)
+
+    with pytest.raises(ScvlaError, match="does not exist"):
+        load_dataset_episodes(tmp_path / "nowhere")
+
+    with h5py.File(trunc / "trajectories.h5", "w") as f:
+        f.create_group("traj_0")  # readable file, wrong content
+    with pytest.raises(ScvlaError, match="trajectories.h5"):
+        load_dataset_episodes(trunc)
+
+
+def test_mixing_settings_in_one_folder_is_refused(place_sphere_demos, tmp_path):
+    out = tmp_path / "mixed"
+    (out / "episodes").mkdir(parents=True)
+    (out / "settings.json").write_text((place_sphere_demos / "settings.json").read_text())
+    with pytest.raises(ScvlaError, match="other settings"):
+        make_demos(DemoConfig(task="PlaceSphere-v1", num=1, out=out, obs="rgb"), progress=False)
+
+
+def test_cli_errors_are_one_line(capsys):
+    assert main(["demos", "--task", "StackCub-v1", "--num", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "unknown task 'StackCub-v1'" in err and "Did you mean StackCube-v1?" in err
+    assert "PegInsertionSide-v1" in err
+
+
+def test_rgb_demo_records_two_views(tmp_path):
+    out = tmp_path / "rgb"
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=1, out=out, obs="rgb", camera_size=32, workers=1), progress=False)
+    manifest, eps = load_dataset_episodes(out)
+    assert manifest["obs_mode"] == "rgb"
+    rgb = eps[0].rgb
+    assert rgb.shape == (eps[0].length + 1, 2, 32, 32, 3) and rgb.dtype == np.uint8
+    assert rgb.std() > 1.0, "camera frames are not blank"

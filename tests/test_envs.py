@@ -1,0 +1,56 @@
+"""The env factory on real ManiSkill: limits, observations, what the method reads."""
+
+import numpy as np
+import pytest
+
+from scvla.envs import EnvConfig, get_task, make_env, supported_tasks
+from scvla.errors import ScvlaError
+
+
+def test_unknown_task_lists_supported():
+    with pytest.raises(ScvlaError) as e:
+        EnvConfig(task="PlaceSpheres-v1")
+    msg = str(e.value)
+    assert "Did you mean PlaceSphere-v1?" in msg
+    for t in ("StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"):
+        assert t in msg
+
+
+def test_paper_limits_and_generic_task():
+    assert [get_task(t).max_episode_steps for t in
+            ("StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1")] == [800, 500, 800, 800]
+    assert "PickCube-v1" in supported_tasks()
+    env = make_env(task="PickCube-v1")  # a task outside the paper works without code changes
+    obs, _ = env.reset(seed=0)
+    assert obs["state"].ndim == 1
+    env.close()
+
+
+def test_state_env_exposes_tcp_gripper_success():
+    env = make_env(task="PlaceSphere-v1")
+    obs, _ = env.reset(seed=0)
+    assert env.env._max_episode_steps == 500 == env.cfg.episode_limit  # ManiSkill defaults to 50
+    assert set(obs) == {"state", "tcp_pose", "qpos", "gripper"}
+    p0 = obs["tcp_pose"][:3].copy()
+    for _ in range(5):
+        obs, r, term, trunc, info = env.step(np.array([0.5, 0, 0, 0, 0, 0, 1], np.float32))
+    assert obs["tcp_pose"][0] > p0[0] + 0.01, "a +x action moves the TCP along world +x"
+    assert 0.0 <= obs["gripper"][0] <= 0.041
+    assert isinstance(info["success"], bool) and not info["success"]
+    assert isinstance(r, float)
+    env.close()
+
+
+def test_episode_limit_truncates():
+    env = make_env(task="StackCube-v1", max_episode_steps=10)
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(7, np.float32))[3] for _ in range(10)]
+    assert flags == [False] * 9 + [True]
+    env.close()
+
+
+def test_rgb_env_two_views():
+    env = make_env(task="StackCube-v1", obs_mode="rgb", camera_size=48)
+    obs, _ = env.reset(seed=0)
+    assert obs["rgb"].shape == (2, 48, 48, 3) and obs["rgb"].dtype == np.uint8
+    env.close()
