@@ -12,6 +12,7 @@ import tyro
 from scvla.bench.env_bench import EnvBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
+from scvla.train.base import TrainBaseConfig
 
 
 @dataclass(frozen=True)
@@ -45,9 +46,20 @@ class Bench(EnvBenchConfig):
         run_env_bench(self)
 
 
+@dataclass(frozen=True)
+class TrainBase(TrainBaseConfig):
+    """Train the Stage I SPI base policy (flow-matching DiT with progress / delta-state heads)."""
+
+    def run(self) -> None:
+        from scvla.train.base import train_base
+
+        train_base(self)
+
+
 Commands = Union[
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
+    Annotated[TrainBase, tyro.conf.subcommand("train-base")],
 ]
 
 

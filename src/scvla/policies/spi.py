@@ -1,0 +1,150 @@
+"""The SC-VLA base policy: observation encoders + the SPI DiT, in and out of env units.
+
+Observation tokens (what the DiT cross-attends to): the robot/object state vector
+(`state`), optionally camera views (`rgb`) and the language instruction (`language`,
+for one multi-task policy). The query's state token s_t is the proprioceptive state:
+TCP pose (7) + gripper (1). Normalisation statistics travel inside the checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from scvla.data import keys
+from scvla.data.dataset import Normalizer
+from scvla.models import dit as D
+from scvla.models.dit import DiT, DiTConfig
+from scvla.models.encoders import LanguageEncoder, ObservationEncoder, RGBEncoder, StateEncoder
+
+Ablation = Literal["full", "no_ds", "no_progress", "no_both"]
+ABLATIONS: dict[str, tuple[bool, bool]] = {  # (use_progress, use_delta_state)
+    "full": (True, True),
+    "no_ds": (True, False),
+    "no_progress": (False, True),
+    "no_both": (False, False),  # the plain flow-matching DiT: our "GR00T N1.5" row
+}
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The base policy's architecture (the DiT part is a named preset plus overrides)."""
+
+    dit_preset: str = "cpu"
+    """DiT size: 'tiny' (tests), 'cpu' (default), 'paper' (1536 x 16, for GPUs)."""
+    ablation: Ablation = "full"
+    """SPI queries: 'full' (progress + delta-state), 'no_ds', 'no_progress', 'no_both'."""
+    spi_mode: Literal["regression", "flow"] = "regression"
+    """'regression' (paper: MSE heads) or 'flow' (reference code: flow-matched with the actions)."""
+    depth: int | None = None
+    """Override the preset's number of blocks."""
+    width: int | None = None
+    """Override the preset's width (obs token size follows)."""
+    obs_encoders: tuple[str, ...] = ("state",)
+    """Observation token sources: any of 'state', 'rgb', 'language'."""
+    state_tokens: int = 4
+    """Tokens made from the state vector."""
+    num_views: int = 2
+    lambda_prog: float = 0.1
+    lambda_ds: float = 0.1
+
+    def dit_config(self, state_dim: int = 8) -> DiTConfig:
+        over = {k: v for k, v in dict(depth=self.depth, width=self.width).items() if v is not None}
+        if "width" in over:
+            over["obs_token_dim"] = over["width"]
+        use_p, use_ds = ABLATIONS[self.ablation]
+        return DiTConfig.preset(self.dit_preset, use_progress=use_p, use_delta_state=use_ds, spi_mode=self.spi_mode,
+                                state_dim=state_dim, lambda_prog=self.lambda_prog, lambda_ds=self.lambda_ds, **over)
+
+
+class SPIPolicyModel(nn.Module):
+    """Encoders + DiT. Works on normalised tensors; `SPIPolicy` handles env units."""
+
+    def __init__(self, cfg: PolicyConfig, normalizer: Normalizer, instructions: list[str]):
+        super().__init__()
+        self.cfg, self.normalizer, self.instructions = cfg, normalizer, instructions
+        self.dit_cfg = cfg.dit_config(state_dim=8)
+        tok = self.dit_cfg.obs_token_dim
+        encs: dict[str, nn.Module] = {}
+        if "state" in cfg.obs_encoders:
+            encs["state"] = StateEncoder(normalizer.state_dim, tok, num_tokens=cfg.state_tokens)
+        if "rgb" in cfg.obs_encoders:
+            encs["rgb"] = RGBEncoder(cfg.num_views, tok)
+        if "language" in cfg.obs_encoders:
+            encs["instruction"] = LanguageEncoder(tok)
+        self.obs_encoder = ObservationEncoder(encs, tok)
+        self.dit = DiT(self.dit_cfg)
+
+    def obs_tokens(self, batch: dict) -> torch.Tensor:
+        encs = self.obs_encoder.encoders
+        obs = {name: batch[key] for name, key in (("state", keys.STATE), ("rgb", keys.RGB)) if name in encs}
+        if "instruction" in encs:
+            obs["instruction"] = [self.instructions[int(i)] for i in batch[keys.TASK_INDEX]]
+        return self.obs_encoder(obs)
+
+    def loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        return self.dit.loss({
+            D.OBS_TOKENS: self.obs_tokens(batch),
+            D.STATE: batch[keys.PROPRIO],
+            D.ACTION: batch[keys.ACTION],
+            D.ACTION_MASK: batch[keys.ACTION_MASK],
+            D.PROGRESS: batch[keys.PROGRESS],
+            D.DELTA_STATE: batch[keys.DELTA_STATE],
+        })
+
+    forward = loss  # DDP wraps forward()
+
+    @torch.no_grad()
+    def sample(self, batch: dict, noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict:
+        return self.dit.sample(self.obs_tokens(batch), batch[keys.PROPRIO], noise=noise, generator=generator)
+
+
+class SPIPolicy:
+    """A `Policy`: env observation -> action chunk, progress and delta-state in env units."""
+
+    def __init__(self, model: SPIPolicyModel, task: str, seed: int = 0):
+        if task not in model.normalizer.tasks:
+            from scvla.errors import ScvlaError
+
+            raise ScvlaError(f"this checkpoint was trained on {model.normalizer.tasks}, not {task!r}: "
+                             "evaluate it on one of those tasks or train a policy for this one")
+        self.model = model.eval()
+        self.task, self.task_index = task, model.normalizer.tasks.index(task)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.seed = seed
+
+    def reset(self) -> None:
+        pass  # stateless between chunks; the noise stream continues so episodes differ
+
+    def batch_from_obs(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
+        n = self.model.normalizer
+        state = np.stack([n.state_in(self.task, o["state"]) for o in obs_list])
+        proprio = np.stack([n.proprio.normalize(np.concatenate([o["tcp_pose"], o["gripper"]])) for o in obs_list])
+        batch = {keys.STATE: torch.from_numpy(state), keys.PROPRIO: torch.from_numpy(proprio),
+                 keys.TASK_INDEX: torch.full((len(obs_list),), self.task_index)}
+        if "rgb" in self.model.cfg.obs_encoders:
+            batch[keys.RGB] = torch.from_numpy(np.stack([o["rgb"] for o in obs_list]))
+        return batch
+
+    def infer_batch(self, obs_list: list[dict]) -> list[dict[str, np.ndarray]]:
+        """One chunk for each of several observations (one forward pass for all envs)."""
+        n = self.model.normalizer
+        out = self.model.sample(self.batch_from_obs(obs_list), generator=self.generator)
+        actions = n.action.unnormalize(out["actions"].numpy())
+        results = []
+        for i in range(len(obs_list)):
+            r = {"actions": np.clip(actions[i], -1.0, 1.0)}
+            if out["progress"] is not None:
+                r["progress"] = np.clip(out["progress"][i].numpy(), 0.0, 1.0)
+            if out["delta_state"] is not None:
+                r["delta_state"] = n.delta_state.unnormalize(out["delta_state"][i].numpy())
+            results.append(r)
+        return results
+
+    def infer(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return self.infer_batch([obs])[0]

@@ -1,0 +1,283 @@
+"""Stage I training: the SPI base policy on demonstrations (`scvla train-base`).
+
+Single process by default; under `torchrun --nproc_per_node N` the same command trains
+with PyTorch DDP (gloo on CPU, nccl on GPUs), each rank drawing its own batches.
+Checkpoints hold the weights, config, normaliser and the full training state (optimiser,
+schedule, every random stream), so `--resume` continues exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from scvla.provenance import code_version
+from scvla.checkpoint import dataclass_dict, load_train_state, load_weights, read_meta, save_checkpoint
+from scvla.data import keys
+from scvla.data.dataset import DatasetConfig, DemoDataset
+from scvla.envs.tasks import resolve_tasks
+from scvla.errors import ScvlaError
+from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+
+Budget = Literal["paper", "cpu", "tiny"]
+# steps, batch, val/ckpt period. `cpu`: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32
+# step on one thread (measured here; reference.md section 4) is 12-22 min per task, so the
+# eight per-task trainings of Tables 1 and 3 fit in an afternoon two at a time.
+BUDGETS: dict[str, dict] = {
+    "paper": dict(steps=50_000, batch_size=32, val_every=2_500, ckpt_every=2_500),
+    "cpu": dict(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000),
+    "tiny": dict(steps=40, batch_size=8, val_every=20, ckpt_every=20),
+}
+
+
+@dataclass(frozen=True)
+class TrainBaseConfig:
+    """`scvla train-base`: train the SPI flow-matching DiT base policy."""
+
+    task: str = "PlaceSphere-v1"
+    """Task id, a comma-separated list, or 'all' (one multi-task, language-conditioned policy)."""
+    data_root: Path = Path("data/demos")
+    """Folder holding one demo folder per task (made by `scvla demos`)."""
+    out: Path | None = None
+    """Run folder (default: runs/base/<task>__<ablation>__s<seed>)."""
+    budget: Budget = "cpu"
+    """Named budget: 'paper' (50k steps, batch 32), 'cpu' (fits this machine), 'tiny' (tests)."""
+    steps: int | None = None
+    """Override the budget's number of optimiser steps."""
+    batch_size: int | None = None
+    """Override the budget's (global) batch size."""
+    lr: float = 1e-4
+    weight_decay: float = 1e-5
+    warmup_frac: float = 0.05
+    """Linear warm-up fraction of the cosine schedule."""
+    seed: int = 42
+    val_fraction: float = 0.05
+    """Episodes per task held out to report validation errors of p_hat / ds_hat (0: none)."""
+    val_frames: int = 256
+    num_threads: int = 1
+    """Torch threads per process (run independent trainings side by side, one thread each)."""
+    resume: bool = True
+    """Continue an interrupted run found in --out (False: refuse to touch an existing run)."""
+    progress: bool = True
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    data: DatasetConfig = field(default_factory=DatasetConfig)
+
+    def run_dir(self) -> Path:
+        if self.out is not None:
+            return self.out
+        name = "all" if self.task == "all" else self.task.replace(",", "+")
+        return Path("runs/base") / f"{name}__{self.policy.ablation}__s{self.seed}"
+
+    def resolved(self) -> dict:
+        b = dict(BUDGETS[self.budget])
+        if self.steps is not None:
+            b["steps"] = self.steps
+        if self.batch_size is not None:
+            b["batch_size"] = self.batch_size
+        return b
+
+
+def lr_at(step: int, total: int, warmup_frac: float) -> float:
+    """Multiplier: linear warm-up, then cosine decay to 0."""
+    warm = max(1, int(total * warmup_frac))
+    if step < warm:
+        return (step + 1) / warm
+    return 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
+
+
+def _split(ds: DemoDataset, frac: float) -> tuple[np.ndarray, np.ndarray]:
+    """Train / validation frame indices: the last `frac` of each task's episodes are held out."""
+    val_eps = set()
+    if frac > 0:
+        tasks = np.array(ds.episode_task)
+        for ti in range(len(ds.tasks)):
+            eps = np.flatnonzero(tasks == ti)
+            n_val = int(round(len(eps) * frac))
+            if n_val == 0 and len(eps) >= 2:
+                n_val = 1
+            val_eps.update(eps[len(eps) - n_val:].tolist())
+    is_val = np.isin(ds.index[:, 0], list(val_eps))
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _collate(ds: DemoDataset, idx) -> dict[str, torch.Tensor]:
+    items = [ds[int(i)] for i in idx]
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+@torch.no_grad()
+def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int, seed: int) -> dict[str, float]:
+    """Errors of sampled actions, p_hat and ds_hat on held-out frames (env units)."""
+    if len(val_idx) == 0:
+        return {}
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(val_idx, size=min(n, len(val_idx)), replace=False)
+    saved = ds.rng
+    ds.rng = np.random.default_rng(seed)
+    batch = _collate(ds, idx)
+    ds.rng = saved
+    was_training = model.training
+    model.eval()
+    out = model.sample(batch, generator=torch.Generator().manual_seed(seed))
+    model.train(was_training)
+    norm = ds.normalizer
+    mask = batch[keys.ACTION_MASK].numpy()[..., None]
+    act_err = np.abs(norm.action.unnormalize(out["actions"].numpy()) - norm.action.unnormalize(batch[keys.ACTION].numpy()))
+    res = {"val/action_mae": float((act_err * mask).sum() / (mask.sum() * 7))}
+    if out["progress"] is not None:
+        res["val/progress_mae"] = float(np.abs(out["progress"].numpy() - batch[keys.PROGRESS].numpy()).mean())
+    if out["delta_state"] is not None:
+        err = np.abs(norm.delta_state.unnormalize(out["delta_state"].numpy())
+                     - norm.delta_state.unnormalize(batch[keys.DELTA_STATE].numpy()))
+        res["val/ds_pos_mae_m"] = float(err[:, :3].mean())
+        res["val/ds_rot_mae_rad"] = float(err[:, 3:6].mean())
+        res["val/ds_grip_mae"] = float(err[:, 6].mean())
+    return res
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    return rank, world
+
+
+def train_base(cfg: TrainBaseConfig) -> Path:
+    """Train (or resume, or skip if finished) and return the checkpoint folder."""
+    torch.set_num_threads(cfg.num_threads)
+    rank, world = _dist_info()
+    budget = cfg.resolved()
+    steps, batch_size = budget["steps"], budget["batch_size"]
+    if batch_size % world:
+        raise ScvlaError(f"batch size {batch_size} is not divisible by the {world} processes")
+    run = cfg.run_dir()
+    ckpt = run / "checkpoint"
+    tasks = resolve_tasks(cfg.task)
+    folders = [cfg.data_root / t for t in tasks]
+    data_cfg = dataclasses.replace(cfg.data, use_rgb="rgb" in cfg.policy.obs_encoders)
+    policy_cfg = cfg.policy
+    if len(tasks) > 1 and "language" not in policy_cfg.obs_encoders:
+        policy_cfg = dataclasses.replace(policy_cfg, obs_encoders=(*policy_cfg.obs_encoders, "language"))
+    config_record = dict(cfg=json.loads(json.dumps(dataclass_dict(cfg), default=str)), budget=budget, tasks=tasks)
+
+    resume_state = None
+    if (ckpt / "config.json").exists():
+        meta = read_meta(ckpt)
+        if not cfg.resume:
+            raise ScvlaError(f"{run} already holds a run: pass --resume or choose another --out")
+        if meta.get("train_config") != config_record:
+            raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
+        if meta.get("done"):
+            if rank == 0:
+                print(f"[train-base] {run} already finished ({meta['step']} steps); nothing to do")
+            return ckpt
+        resume_state = load_train_state(ckpt)
+
+    ds = DemoDataset(folders, data_cfg, seed=cfg.seed + 1000 * rank)
+    obs_mode = ds.manifests[0]["obs_mode"]
+    train_idx, val_idx = _split(ds, cfg.val_fraction)
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    model = SPIPolicyModel(policy_cfg, ds.normalizer, ds.instructions)
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, steps, cfg.warmup_frac))
+    gen = torch.Generator().manual_seed(cfg.seed + 7919 * rank)
+    start = 0
+    if resume_state is not None:
+        load_weights(ckpt, model)
+        opt.load_state_dict(resume_state["optimizer"])
+        sched.load_state_dict(resume_state["scheduler"])
+        gen.set_state(resume_state["generators"][rank]["sampler"])
+        ds.rng.bit_generator.state = resume_state["generators"][rank]["dataset"]
+        torch.set_rng_state(resume_state["generators"][rank]["torch"])
+        start = resume_state["step"]
+    elif rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+    train_model = model
+    if world > 1:
+        train_model = torch.nn.parallel.DistributedDataParallel(model)
+
+    meta_base = dict(kind="spi_base", policy=dataclass_dict(policy_cfg), normalizer=ds.normalizer.to_dict(),
+                     instructions=ds.instructions, tasks=ds.tasks, obs_mode=obs_mode, train_config=config_record,
+                     num_parameters=sum(p.numel() for p in model.parameters()), code=code_version(),
+                     demos=[dict(task=m["task"], episodes=m["num_episodes"]) for m in ds.manifests])
+
+    def gather_generators() -> list[dict]:
+        mine = dict(sampler=gen.get_state(), dataset=ds.rng.bit_generator.state, torch=torch.get_rng_state())
+        if world == 1:
+            return [mine]
+        out = [None] * world
+        torch.distributed.all_gather_object(out, mine)
+        return out
+
+    def save(step: int, done: bool) -> None:
+        gens = gather_generators()
+        if rank == 0:
+            state = dict(step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(), generators=gens)
+            save_checkpoint(ckpt, model, dict(meta_base, step=step, done=done), state)
+
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run / "tb"), purge_step=start if start else None)
+        if start == 0:
+            writer.add_text("config", "```\n" + json.dumps(config_record, indent=2) + "\n```")
+            print(f"[train-base] {', '.join(tasks)}: {len(train_idx)} train / {len(val_idx)} val frames, "
+                  f"{meta_base['num_parameters'] / 1e6:.2f}M parameters, {steps} steps x batch {batch_size}, "
+                  f"{world} process(es) -> {run}")
+    from tqdm import tqdm
+
+    bar = tqdm(total=steps, initial=start, desc="train-base", disable=not (cfg.progress and rank == 0),
+               dynamic_ncols=True)
+    model.train()
+    per_rank = batch_size // world
+    t0 = time.time()
+    for step in range(start, steps):
+        idx = train_idx[torch.randint(len(train_idx), (per_rank,), generator=gen).numpy()]
+        batch = _collate(ds, idx)
+        losses = train_model(batch)  # forward() is the loss, so DDP syncs the gradients
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        done_steps = step + 1
+        if rank == 0:
+            bar.update(1)
+            if done_steps % 25 == 0 or done_steps == steps:
+                vals = {k: float(v.detach()) for k, v in losses.items()}
+                bar.set_postfix(loss=f"{vals['loss']:.4f}", fm=f"{vals['fm']:.4f}", prog=f"{vals['prog']:.4f}",
+                                ds=f"{vals['ds']:.4f}")
+                for k, v in vals.items():
+                    writer.add_scalar(f"losses/{k}", v, done_steps)
+                writer.add_scalar("charts/lr", sched.get_last_lr()[0], done_steps)
+                writer.add_scalar("charts/steps_per_s", (done_steps - start) / (time.time() - t0), done_steps)
+            if done_steps % budget["val_every"] == 0 or done_steps == steps:
+                for k, v in validate(model, ds, val_idx, cfg.val_frames, cfg.seed).items():
+                    writer.add_scalar(k, v, done_steps)
+        if done_steps % budget["ckpt_every"] == 0 or done_steps == steps:
+            save(done_steps, done=done_steps == steps)
+    bar.close()
+    if rank == 0:
+        final = validate(model, ds, val_idx, cfg.val_frames, cfg.seed)
+        (run / "train_summary.json").write_text(json.dumps(dict(steps=steps, seconds=round(time.time() - t0, 1),
+                                                                 **final), indent=2))
+        writer.close()
+        print(f"[train-base] done: {ckpt}  " + "  ".join(f"{k}={v:.4f}" for k, v in final.items()))
+    if world > 1:
+        torch.distributed.barrier()
+    return ckpt
