@@ -18,7 +18,9 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory) -> Path:
     """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task."""
-    root = tmp_path_factory.mktemp("demos")
+    # SCVLA_TEST_DEMO_CACHE=/some/dir reuses demos across local runs (CI always makes them afresh).
+    cache = os.environ.get("SCVLA_TEST_DEMO_CACHE")
+    root = Path(cache) if cache else tmp_path_factory.mktemp("demos")
     for task in PAPER_TASKS:
         make_demos(DemoConfig(task=task, num=2, out=root / task, workers=2), progress=False)
     return root

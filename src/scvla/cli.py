@@ -12,6 +12,7 @@ import tyro
 from scvla.bench.env_bench import EnvBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
+from scvla.eval.rollout import EvalConfig
 from scvla.train.base import TrainBaseConfig
 
 
@@ -56,10 +57,21 @@ class TrainBase(TrainBaseConfig):
         train_base(self)
 
 
+@dataclass(frozen=True)
+class Eval(EvalConfig):
+    """Closed-loop evaluation in ManiSkill: success rate (95% interval), completion length, imagination error."""
+
+    def run(self) -> None:
+        from scvla.eval.rollout import run_eval
+
+        run_eval(self)
+
+
 Commands = Union[
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],
+    Annotated[Eval, tyro.conf.subcommand("eval")],
 ]
 
 

@@ -119,7 +119,11 @@ class SPIPolicy:
         self.seed = seed
 
     def reset(self) -> None:
-        pass  # stateless between chunks; the noise stream continues so episodes differ
+        pass  # stateless between chunks
+
+    def reseed(self, seed: int) -> None:
+        """Fix the flow noise stream (the harness does this per episode seed)."""
+        self.generator.manual_seed(seed)
 
     def batch_from_obs(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
         n = self.model.normalizer

@@ -1,0 +1,238 @@
+"""Closed-loop evaluation in ManiSkill (`scvla eval`).
+
+Each worker process builds its own env and policy from a picklable `PolicySpec`, then
+runs whole episodes for the seeds it is handed; the policy's noise is re-seeded from the
+episode seed, so results do not depend on which worker ran what. An episode ends at the
+first success (ManiSkill terminates on success) or at the task's step limit. Recorded per
+episode: seed, success, length; for SPI policies also the imagination quality: predicted
+progress against the realised t / T (successful episodes), and predicted delta-state
+against the TCP motion that actually followed.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scvla.data.targets import delta_state
+from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.errors import ScvlaError
+from scvla.eval.stats import wilson_interval
+from scvla.io import write_json_atomic
+from scvla.policies.base import ChunkedPolicy
+from scvla.provenance import code_version
+
+EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """How a worker builds the policy: picklable, so it crosses process boundaries."""
+
+    kind: str  # "spi"
+    checkpoint: str
+
+
+def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
+    if spec.kind == "spi":
+        from scvla.policies.loading import load_policy
+
+        return load_policy(spec.checkpoint, task, obs_mode=obs_mode)
+    raise ScvlaError(f"unknown policy kind {spec.kind!r}")
+
+
+def run_episode(env: ScvlaEnv, policy, seed: int, execute: int, ds_horizon: int = 5,
+                frames: list | None = None) -> dict:
+    """One closed-loop episode; returns its record (and appends rendered frames if asked)."""
+    chunked = ChunkedPolicy(policy, execute=execute)
+    chunked.reset()
+    if hasattr(policy, "reseed"):
+        policy.reseed(seed)
+    obs, _ = env.reset(seed=seed)
+    tcp, grip, preds = [obs["tcp_pose"]], [obs["gripper"][0]], []
+    success, length = False, env.cfg.episode_limit
+    for t in range(env.cfg.episode_limit):
+        action, planned = chunked.act(obs)
+        if planned and ("progress" in chunked.last or "delta_state" in chunked.last):
+            preds.append((t, chunked.last.get("progress"), chunked.last.get("delta_state")))
+        obs, _, _, truncated, info = env.step(action)
+        tcp.append(obs["tcp_pose"])
+        grip.append(obs["gripper"][0])
+        if frames is not None:
+            frames.append(env.render_frame())
+        if info["success"]:
+            success, length = True, t + 1
+            break
+        if truncated:
+            break
+    rec = dict(seed=seed, success=success, length=length)
+    prog_err, ds_pos_err, ds_rot_err = [], [], []
+    steps = len(tcp) - 1
+    for t, p_hat, ds_hat in preds:
+        if p_hat is not None and success:
+            prog_err.append(abs(float(p_hat[0]) - t / length))
+        if ds_hat is not None:
+            tf = min(t + ds_horizon, steps)
+            real = delta_state(tcp[t].astype(np.float64), grip[t], tcp[tf].astype(np.float64), grip[tf])
+            ds_pos_err.append(float(np.linalg.norm(ds_hat[:3] - real[:3])))
+            ds_rot_err.append(float(np.abs(ds_hat[3:6] - real[3:6]).mean()))
+    if prog_err:
+        rec["progress_mae"] = float(np.mean(prog_err))
+    if ds_pos_err:
+        rec["ds_pos_err_m"] = float(np.mean(ds_pos_err))
+        rec["ds_rot_mae_rad"] = float(np.mean(ds_rot_err))
+    return rec
+
+
+_STATE: dict = {}  # per worker process: its env and policy, built once by the initializer
+
+
+def _init_worker(spec: PolicySpec, env_cfg: EnvConfig, execute: int, ds_horizon: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _STATE.update(env=ScvlaEnv(env_cfg), policy=build_policy(spec, env_cfg.task, env_cfg.obs_mode),
+                  execute=execute, ds_horizon=ds_horizon)
+
+
+def _run_seed(seed: int) -> dict:
+    return run_episode(_STATE["env"], _STATE["policy"], seed, _STATE["execute"], _STATE["ds_horizon"])
+
+
+def summarize(records: list[dict]) -> dict:
+    n = len(records)
+    succ = [r for r in records if r["success"]]
+    lo, hi = wilson_interval(len(succ), n)
+    out = dict(episodes=n, successes=len(succ), success_rate=len(succ) / max(n, 1), success_ci95=[lo, hi],
+               mean_length_success=float(np.mean([r["length"] for r in succ])) if succ else None,
+               std_length_success=float(np.std([r["length"] for r in succ])) if succ else None)
+    for key in ("progress_mae", "ds_pos_err_m", "ds_rot_mae_rad"):
+        vals = [r[key] for r in records if key in r]
+        if vals:
+            out[f"imagination_{key}"] = float(np.mean(vals))
+    return out
+
+
+def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, execute: int = 5,
+             workers: int = 2, ds_horizon: int = 5, progress: bool = True) -> tuple[dict, list[dict]]:
+    """Run `episodes` episodes with seeds seed, seed + 1, ...; returns (summary, records)."""
+    from tqdm import tqdm
+
+    seeds = list(range(seed, seed + episodes))
+    records: list[dict] = []
+    bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not progress, dynamic_ncols=True)
+    if workers <= 1:
+        _init_worker(spec, env_cfg, execute, ds_horizon)
+        results = map(_run_seed, seeds)
+        pool = None
+    else:
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                            initargs=(spec, env_cfg, execute, ds_horizon))
+        results = pool.imap_unordered(_run_seed, seeds)
+    try:
+        for rec in results:
+            records.append(rec)
+            bar.update(1)
+            ok = sum(r["success"] for r in records)
+            bar.set_postfix(success=f"{ok}/{len(records)}")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+    records.sort(key=lambda r: r["seed"])
+    return summarize(records), records
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """`scvla eval`: closed-loop success rate and completion length of a policy in ManiSkill."""
+
+    checkpoint: Path
+    """Checkpoint folder (e.g. runs/base/<run>/checkpoint)."""
+    task: str = "PlaceSphere-v1"
+    episodes: int = 50
+    seed: int = EVAL_SEED_START
+    """First evaluation seed; seeds seed .. seed + episodes - 1 (disjoint from demo seeds)."""
+    execute: int = 5
+    """Actions executed from each 16-step chunk before re-planning (reference code: 5)."""
+    workers: int = 2
+    obs: str | None = None
+    """Observation mode (default: the checkpoint's)."""
+    max_episode_steps: int | None = None
+    """Default: the paper's limit for the task."""
+    out: Path | None = None
+    """Result JSON (default: <checkpoint>/../eval/<task>__s<seed>__n<episodes>.json)."""
+    video: bool = False
+    """Also render the first episode to <out>.mp4 (rgb rendering; slow)."""
+    progress: bool = True
+
+    def out_path(self) -> Path:
+        if self.out is not None:
+            return self.out
+        return Path(self.checkpoint).parent / "eval" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    from scvla.checkpoint import read_meta
+
+    meta = read_meta(cfg.checkpoint)
+    obs_mode = cfg.obs or meta.get("obs_mode", "state")
+    if meta.get("obs_mode") and obs_mode != meta["obs_mode"]:
+        raise ScvlaError(f"{cfg.checkpoint} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
+                         f"drop --obs or pass --obs {meta['obs_mode']}")
+    if cfg.task not in meta.get("tasks", []):
+        raise ScvlaError(f"{cfg.checkpoint} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
+                         "evaluate it on one of those tasks")
+    env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
+    spec = PolicySpec("spi", str(cfg.checkpoint))
+    t0 = time.time()
+    summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, cfg.execute, cfg.workers,
+                                ds_horizon=meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5),
+                                progress=cfg.progress)
+    result = dict(
+        kind="eval", task=cfg.task, policy=dict(kind="spi", checkpoint=str(cfg.checkpoint),
+                                                ablation=meta["policy"]["ablation"], steps=meta.get("step"),
+                                                budget=meta.get("train_config", {}).get("cfg", {}).get("budget"),
+                                                train_code=meta.get("code"), tasks=meta.get("tasks")),
+        summary=summary, config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+        command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
+        episodes=records,
+    )
+    out = cfg.out_path()
+    write_json_atomic(out, result)
+    if cfg.video:
+        save_video(spec, env_cfg, cfg.seed, cfg.execute, out.with_suffix(".mp4"))
+    s = summary
+    ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
+    print(f"{cfg.task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
+          f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]  mean length (successes) {ml}  -> {out}")
+    return result
+
+
+def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:
+    """Render one episode to an mp4 (falls back to a PNG strip without an mp4 writer)."""
+    import dataclasses
+
+    env = ScvlaEnv(dataclasses.replace(env_cfg, render_mode="rgb_array"))
+    policy = build_policy(spec, env_cfg.task, env_cfg.obs_mode)
+    frames: list = []
+    run_episode(env, policy, seed, execute, frames=frames)
+    env.close()
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(path, frames, fps=20)
+        return path
+    except Exception:
+        import matplotlib.pyplot as plt
+
+        picks = np.linspace(0, len(frames) - 1, 8).astype(int)
+        strip = np.concatenate([frames[i] for i in picks], axis=1)
+        png = path.with_suffix(".png")
+        plt.imsave(png, strip)
+        return png

@@ -1,0 +1,162 @@
+"""Stage I on real demos: overfitting, ablations, checkpoints, exact resume, DDP, eval harness."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scvla.checkpoint import WEIGHTS
+from scvla.data import keys
+from scvla.data.dataset import DemoDataset
+from scvla.errors import ScvlaError
+from scvla.eval.rollout import EvalConfig, run_eval
+from scvla.policies.loading import load_model, load_policy
+from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+from scvla.train.base import TrainBaseConfig, _collate, train_base
+
+
+def test_tiny_model_overfits_real_frames(place_sphere_demos):
+    torch.manual_seed(0)
+    ds = DemoDataset([place_sphere_demos])
+    idx = np.linspace(0, len(ds) - 1, 6).astype(int)
+    ds.cfg = dataclasses.replace(ds.cfg, ds_jitter=0)
+    batch = _collate(ds, idx)
+    model = SPIPolicyModel(PolicyConfig(dit_preset="tiny", state_tokens=2), ds.normalizer, ds.instructions)
+    noise = torch.randn(len(idx), 16, 7, generator=torch.Generator().manual_seed(1))
+
+    def errors():
+        out = model.sample(batch, noise=noise)
+        return (float((out["actions"] - batch[keys.ACTION]).abs().mean()),
+                float((out["progress"] - batch[keys.PROGRESS]).abs().mean()),
+                float((out["delta_state"] - batch[keys.DELTA_STATE]).abs().mean()))
+
+    before = errors()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(600):
+        loss = model.loss(batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = errors()
+    assert before[0] > 0.4 and before[2] > 0.3, before
+    assert after[0] < 0.25, (before, after)  # normalised action error
+    assert before[1] > 0.2 and after[1] < 0.1, (before, after)  # progress (in [0, 1])
+    assert after[2] < 0.15, (before, after)  # normalised delta-state error
+
+
+@pytest.mark.parametrize("ablation,extra", [("full", 2), ("no_ds", 1), ("no_progress", 1), ("no_both", 0)])
+def test_ablation_changes_query_sequence(place_sphere_demos, ablation, extra):
+    ds = DemoDataset([place_sphere_demos])
+    m = SPIPolicyModel(PolicyConfig(dit_preset="tiny", ablation=ablation), ds.normalizer, ds.instructions)
+    assert m.dit.seq_len == 1 + extra + 16  # [s_t, (q_p), (q_ds), q_a x 16]
+    out = m.sample(_collate(ds, [0, 1]))
+    assert (out["progress"] is None) == (ablation in ("no_progress", "no_both"))
+    assert (out["delta_state"] is None) == (ablation in ("no_ds", "no_both"))
+
+
+def _tiny_cfg(demos: Path, out: Path, **kw) -> TrainBaseConfig:
+    base = dict(task="PlaceSphere-v1", data_root=demos.parent, out=out, budget="tiny", progress=False,
+                policy=PolicyConfig(dit_preset="tiny", state_tokens=2))
+    base.update(kw)
+    return TrainBaseConfig(**base)
+
+
+def test_train_checkpoint_resume_exact_and_eval(place_sphere_demos, tmp_path):
+    # Straight 40 steps vs 20 steps, "crash", then --resume to 40: identical weights.
+    straight = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "straight", steps=40))
+    meta = json.loads((straight / "config.json").read_text())
+    assert meta["step"] == 40 and meta["done"] and meta["code"]["scvla"]
+    assert (straight.parent / "tb").is_dir() and (straight.parent / "train_summary.json").exists()
+
+    # Same weights + same noise -> same actions, after loading from disk.
+    policy = load_policy(straight, "PlaceSphere-v1")
+    ds = DemoDataset([place_sphere_demos])
+    obs = dict(state=ds.episodes[0].state[0], tcp_pose=ds.episodes[0].tcp_pose[0],
+               gripper=ds.episodes[0].gripper[:1])
+    policy.reseed(3)
+    a1 = policy.infer(obs)
+    policy2 = load_policy(straight, "PlaceSphere-v1")
+    policy2.reseed(3)
+    a2 = policy2.infer(obs)
+    np.testing.assert_array_equal(a1["actions"], a2["actions"])
+    assert a1["actions"].shape == (16, 7) and a1["delta_state"].shape == (7,) and a1["progress"].shape == (1,)
+
+    # Eval harness end to end on real ManiSkill, valid JSON.
+    out = tmp_path / "eval.json"
+    res = run_eval(EvalConfig(checkpoint=straight, task="PlaceSphere-v1", episodes=2, workers=2,
+                              max_episode_steps=60, out=out, progress=False))
+    data = json.loads(out.read_text())
+    assert data == json.loads(json.dumps(res))
+    s = data["summary"]
+    assert s["episodes"] == 2 and 0.0 <= s["success_rate"] <= 1.0
+    assert s["success_ci95"][0] <= s["success_rate"] <= s["success_ci95"][1]
+    assert [e["seed"] for e in data["episodes"]] == [1_000_000, 1_000_001]
+    assert all(e["length"] <= 60 for e in data["episodes"])
+    assert "imagination_ds_pos_err_m" in s and np.isfinite(s["imagination_ds_pos_err_m"])
+    assert data["code"]["scvla"] and data["command"]
+
+    # Mismatches are one clear error, not a traceback.
+    with pytest.raises(ScvlaError, match="trained on"):
+        run_eval(EvalConfig(checkpoint=straight, task="StackCube-v1", episodes=1, workers=1, progress=False))
+    with pytest.raises(ScvlaError, match="obs mode"):
+        run_eval(EvalConfig(checkpoint=straight, task="PlaceSphere-v1", obs="rgb", episodes=1, workers=1,
+                            progress=False))
+
+
+def test_resume_continues_exactly(place_sphere_demos, tmp_path):
+    """Interrupt a run after its step-20 checkpoint; --resume ends with the same weights."""
+    straight = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "a", steps=40))
+    out_b = tmp_path / "b"
+    code = (
+        "import sys, scvla.checkpoint as c, scvla.train.base as tb\n"
+        "orig = c.save_checkpoint\n"
+        "def save_then_die(folder, model, meta, state=None):\n"
+        "    orig(folder, model, meta, state)\n"
+        "    if meta['step'] == 20: import os; os._exit(9)\n"
+        "tb.save_checkpoint = save_then_die\n"
+        "from tests.test_base_policy import _tiny_cfg\n"
+        "from pathlib import Path\n"
+        f"tb.train_base(_tiny_cfg(Path({str(place_sphere_demos)!r}), Path({str(out_b)!r}), steps=40))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True, text=True)
+    assert r.returncode == 9, r.stderr[-2000:]
+    assert json.loads((out_b / "checkpoint" / "config.json").read_text())["step"] == 20
+    resumed = train_base(_tiny_cfg(place_sphere_demos, out_b, steps=40))
+    a, _ = load_model(straight)
+    b, _ = load_model(resumed)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert ka == kb
+        torch.testing.assert_close(va, vb, rtol=0, atol=0)
+    # A finished run is not re-trained; another config in the same folder is refused.
+    assert train_base(_tiny_cfg(place_sphere_demos, out_b, steps=40)) == resumed
+    with pytest.raises(ScvlaError, match="another config"):
+        train_base(_tiny_cfg(place_sphere_demos, out_b, steps=41))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(place_sphere_demos, tmp_path):
+    ckpt = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "c", steps=2))
+    (ckpt / WEIGHTS).write_bytes(b"garbage")
+    with pytest.raises(ScvlaError, match="missing or corrupt"):
+        load_model(ckpt)
+    with pytest.raises(ScvlaError, match="no checkpoint"):
+        load_model(tmp_path / "nothing")
+
+
+def test_ddp_two_processes_gloo(place_sphere_demos, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "scvla.cli", "train-base",
+           "--task", "PlaceSphere-v1", "--data-root", str(place_sphere_demos.parent), "--out", str(out),
+           "--budget", "tiny", "--steps", "6", "--policy.dit-preset", "tiny", "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert meta["step"] == 6 and meta["done"]
+    assert "2 process(es)" in r.stdout
