@@ -10,6 +10,7 @@ from typing import Annotated, Literal, Union
 import tyro
 
 from scvla.bench.env_bench import EnvBenchConfig
+from scvla.bench.model_bench import ModelBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig
@@ -35,16 +36,29 @@ class Demos(DemoConfig):
 
 
 @dataclass(frozen=True)
-class Bench(EnvBenchConfig):
-    """Benchmarks (ratios against a baseline measured in the same run). `env`: env steps/s per
-    task and the scvla wrapper's overhead against bare ManiSkill."""
+class Bench:
+    """Benchmarks, printed as ratios against a baseline measured in the same run.
+    env: env steps/s per task and the scvla wrapper's overhead against bare ManiSkill.
+    latency: one action chunk (p50/p95, one thread) against its FLOP / matmul lower bound.
+    train: base-policy training steps/s and samples/s."""
 
-    what: tyro.conf.Positional[Literal["env"]] = "env"
+    what: tyro.conf.Positional[Literal["env", "latency", "train"]] = "env"
+    env: EnvBenchConfig = EnvBenchConfig()
+    model: ModelBenchConfig = ModelBenchConfig()
 
     def run(self) -> None:
-        from scvla.bench.env_bench import run_env_bench
+        if self.what == "env":
+            from scvla.bench.env_bench import run_env_bench
 
-        run_env_bench(self)
+            run_env_bench(self.env)
+        elif self.what == "latency":
+            from scvla.bench.model_bench import bench_latency
+
+            bench_latency(self.model)
+        else:
+            from scvla.bench.model_bench import bench_train
+
+            bench_train(self.model)
 
 
 @dataclass(frozen=True)

@@ -144,6 +144,14 @@ def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int
     return res
 
 
+def _comparable(record: dict | None) -> dict | None:
+    """A run's identity: its config without the switches that don't change the result."""
+    if record is None:
+        return None
+    cfg = {k: v for k, v in record["cfg"].items() if k not in ("progress", "resume", "num_threads")}
+    return dict(record, cfg=cfg)
+
+
 def _dist_info() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -176,7 +184,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         meta = read_meta(ckpt)
         if not cfg.resume:
             raise ScvlaError(f"{run} already holds a run: pass --resume or choose another --out")
-        if meta.get("train_config") != config_record:
+        if _comparable(meta.get("train_config")) != _comparable(config_record):
             raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
         if meta.get("done"):
             if rank == 0:

@@ -1,0 +1,124 @@
+"""`scvla bench latency` / `scvla bench train`: the base policy's speed, as ratios.
+
+latency: p50 / p95 of one action chunk (batch 1, one thread, the full policy: state
+encoder + DiT, 4 Euler steps), next to the lower bound FLOPs / matmul throughput, the
+throughput measured in the same run on matmuls of the model's own shapes.
+train: optimiser steps/s and samples/s at the default config, data loading included.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from scvla.data.dataset import DatasetConfig, Normalizer
+from scvla.data.normalize import Stats
+from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+
+
+@dataclass(frozen=True)
+class ModelBenchConfig:
+    dit_preset: str = "cpu"
+    state_dim: int = 48
+    """Width of the state vector (StackCube's is 48)."""
+    iters: int = 300
+    threads: int = 1
+    batch_size: int = 32
+    data: Path | None = None
+    """Demo folder for `bench train` (default: synthetic batches, data loading excluded)."""
+
+
+def _synthetic_normalizer(state_dim: int) -> Normalizer:
+    one = lambda d: Stats(np.zeros(d), np.ones(d), 1)  # noqa: E731
+    return Normalizer(["bench"], {"bench": one(state_dim)}, state_dim, one(7), one(8), one(7))
+
+
+def _matmul_gflops(shapes: list[tuple[int, int, int]], reps: int = 400) -> float:
+    """Single-thread GFLOP/s over a mix of (rows, in, out) matmuls, distinct weights each."""
+    mats = [(torch.randn(r, i), torch.randn(i, o)) for r, i, o in shapes]
+    for a, b in mats:
+        a @ b
+    flops = sum(2 * r * i * o for r, i, o in shapes)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for a, b in mats:
+            a @ b
+    return flops * reps / (time.perf_counter() - t0) / 1e9
+
+
+def bench_latency(cfg: ModelBenchConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    model = SPIPolicyModel(PolicyConfig(dit_preset=cfg.dit_preset), _synthetic_normalizer(cfg.state_dim), ["bench"])
+    model.eval()
+    batch = {"observation.state": torch.randn(1, cfg.state_dim), "observation.proprio": torch.randn(1, 8)}
+    dit = model.dit
+    n_obs = model.cfg.state_tokens
+    for _ in range(20):
+        model.sample(batch)
+    times = []
+    for _ in range(cfg.iters):
+        t0 = time.perf_counter()
+        model.sample(batch)
+        times.append(time.perf_counter() - t0)
+    p50, p95 = (float(np.percentile(times, q) * 1e3) for q in (50, 95))
+    c = dit.cfg
+    T, D, hid = dit.seq_len, c.width, int(c.width * c.mlp_ratio)
+    shapes = [(T, D, D), (T, D, 3 * D), (T, D, hid), (T, hid, D)] * c.depth
+    gflops = _matmul_gflops(shapes)
+    enc_flops = sum(2 * m.in_features * m.out_features for m in model.obs_encoder.modules()
+                    if isinstance(m, torch.nn.Linear))
+    flops = dit.flops_per_chunk(n_obs) + enc_flops
+    bound_ms = flops / (gflops * 1e9) * 1e3
+    res = dict(preset=cfg.dit_preset, params_m=sum(p.numel() for p in model.parameters()) / 1e6,
+               mflop_per_chunk=flops / 1e6, matmul_gflops=gflops, bound_ms=bound_ms, p50_ms=p50, p95_ms=p95,
+               ratio_p50_to_bound=p50 / bound_ms)
+    print(f"preset {cfg.dit_preset}: {res['params_m']:.2f}M params, {res['mflop_per_chunk']:.0f} MFLOP/chunk | "
+          f"matmul {gflops:.1f} GFLOP/s -> bound {bound_ms:.2f} ms | chunk p50 {p50:.2f} ms, p95 {p95:.2f} ms | "
+          f"p50 / bound = {p50 / bound_ms:.2f}x")
+    return res
+
+
+def bench_train(cfg: ModelBenchConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    from scvla.train.base import _collate
+
+    if cfg.data is not None:
+        from scvla.data.dataset import DemoDataset
+
+        ds = DemoDataset([cfg.data], DatasetConfig())
+        norm, instr = ds.normalizer, ds.instructions
+        get = lambda: _collate(ds, np.random.randint(0, len(ds), cfg.batch_size))  # noqa: E731
+    else:
+        norm, instr = _synthetic_normalizer(cfg.state_dim), ["bench"]
+        fixed = {"observation.state": torch.randn(cfg.batch_size, cfg.state_dim),
+                 "observation.proprio": torch.randn(cfg.batch_size, 8),
+                 "action": torch.randn(cfg.batch_size, 16, 7), "action_mask": torch.ones(cfg.batch_size, 16),
+                 "progress": torch.rand(cfg.batch_size, 1), "delta_state": torch.randn(cfg.batch_size, 7)}
+        get = lambda: fixed  # noqa: E731
+    model = SPIPolicyModel(PolicyConfig(dit_preset=cfg.dit_preset), norm, instr)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    n = max(20, cfg.iters // 10)
+
+    def step():
+        loss = model.loss(get())["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for _ in range(5):
+        step()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    dt = (time.perf_counter() - t0) / n
+    res = dict(preset=cfg.dit_preset, batch_size=cfg.batch_size, threads=cfg.threads, ms_per_step=dt * 1e3,
+               samples_per_s=cfg.batch_size / dt, with_data=cfg.data is not None)
+    print(f"train {cfg.dit_preset}: batch {cfg.batch_size}, {cfg.threads} thread(s): {dt * 1e3:.1f} ms/step, "
+          f"{cfg.batch_size / dt:.0f} samples/s" + (" (data loading included)" if cfg.data else " (synthetic batch)"))
+    return res
