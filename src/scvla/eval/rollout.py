@@ -34,8 +34,10 @@ EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overl
 class PolicySpec:
     """How a worker builds the policy: picklable, so it crosses process boundaries."""
 
-    kind: str  # "spi"
+    kind: str  # "spi" or "residual"
     checkpoint: str
+    lam: float | None = None
+    """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
 
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
@@ -43,13 +45,28 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
         from scvla.policies.loading import load_policy
 
         return load_policy(spec.checkpoint, task, obs_mode=obs_mode)
+    if spec.kind == "residual":
+        from scvla.policies.residual import load_residual_policy
+
+        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam)
     raise ScvlaError(f"unknown policy kind {spec.kind!r}")
 
 
 def run_episode(env: ScvlaEnv, policy, seed: int, execute: int, ds_horizon: int = 5,
                 frames: list | None = None) -> dict:
-    """One closed-loop episode; returns its record (and appends rendered frames if asked)."""
-    chunked = ChunkedPolicy(policy, execute=execute)
+    """One closed-loop episode; returns its record (and appends rendered frames if asked).
+
+    A policy with its own per-step `act(obs) -> (action, planned)` (base + residual) is driven
+    step by step and keeps its own re-planning period, which must equal `execute`; any other
+    policy is a chunk policy, executed through `ChunkedPolicy`.
+    """
+    if hasattr(policy, "act"):
+        if getattr(policy, "execute", execute) != execute:
+            raise ScvlaError(f"this policy re-plans every {policy.execute} steps, not {execute}: "
+                             f"evaluate it with --execute {policy.execute}")
+        chunked = policy
+    else:
+        chunked = ChunkedPolicy(policy, execute=execute)
     chunked.reset()
     if hasattr(policy, "reseed"):
         policy.reseed(seed)
