@@ -15,6 +15,7 @@ from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig
 from scvla.train.base import TrainBaseConfig
+from scvla.train.residual import TrainResidualConfig
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,16 @@ class TrainBase(TrainBaseConfig):
 
 
 @dataclass(frozen=True)
+class TrainResidual(TrainResidualConfig):
+    """Train the Stage II residual SAC policy (online action refinement) on top of a frozen SPI base policy."""
+
+    def run(self) -> None:
+        from scvla.train.residual import train_residual
+
+        train_residual(self)
+
+
+@dataclass(frozen=True)
 class Eval(EvalConfig):
     """Closed-loop evaluation in ManiSkill: success rate (95% interval), completion length, imagination error."""
 
@@ -85,6 +96,7 @@ Commands = Union[
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],
+    Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
 ]
 

@@ -53,6 +53,20 @@ class PolicyConfig:
     lambda_prog: float = 0.1
     lambda_ds: float = 0.1
 
+    def __post_init__(self):
+        from scvla.errors import ScvlaError
+        from scvla.models.dit import DIT_PRESETS
+
+        if self.dit_preset not in DIT_PRESETS:
+            raise ScvlaError(f"policy.dit_preset={self.dit_preset!r} is unknown: use one of {sorted(DIT_PRESETS)}")
+        bad = [e for e in self.obs_encoders if e not in ("state", "rgb", "language")]
+        if bad or not self.obs_encoders:
+            raise ScvlaError(f"policy.obs_encoders={self.obs_encoders!r}: use a non-empty subset of state, rgb, language")
+        try:
+            self.dit_config()
+        except ValueError as e:
+            raise ScvlaError(str(e)) from None
+
     def dit_config(self, state_dim: int = 8) -> DiTConfig:
         over = {k: v for k, v in dict(depth=self.depth, width=self.width).items() if v is not None}
         if "width" in over:

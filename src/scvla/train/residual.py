@@ -153,7 +153,9 @@ class TrainResidualConfig:
         return "+".join(parts) or "oar"
 
     def run_dir(self) -> Path:
-        return self.out if self.out is not None else Path("runs/residual") / f"{self.task}__{self.variant}__s{self.seed}"
+        if self.out is not None:
+            return self.out
+        return Path("runs/residual") / f"{self.task}__{self.variant}__s{self.seed}"
 
     def sac_config(self) -> SACConfig:
         """The budget's SACConfig with this config's overrides, seed and reward settings."""
@@ -266,8 +268,9 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         raise ScvlaError(f"--base {cfg.base} is a {base_meta.get('kind')!r} checkpoint, not an SPI base policy")
     if cfg.task not in base_meta["tasks"]:
         raise ScvlaError(f"--base {cfg.base} was trained on {base_meta['tasks']}, not {cfg.task!r}")
-    record = dict(cfg=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)), sac=dataclass_dict(sac),
-                  base_checkpoint=str(base_ckpt), base_step=base_meta.get("step"))
+    record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
+                  base_step=base_meta.get("step"))
+    record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
     state = None
     if (ckpt / "config.json").exists():
@@ -324,7 +327,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     # Everything logged at step <= start came before that checkpoint: purge only what came after it.
     writer = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
     if start == 0:
-        rows = {**{f"cfg.{k}": v for k, v in record["cfg"].items()}, **{f"sac.{k}": v for k, v in record["sac"].items()}}
+        rows = {**{f"cfg.{k}": v for k, v in record["cfg"].items()},
+                **{f"sac.{k}": v for k, v in record["sac"].items()}}
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in rows.items()))
         print(f"[train-residual] {cfg.task} ({cfg.variant}): {sac.total_steps} steps, {n_envs} envs, "
               f"{agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
@@ -468,10 +472,10 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                              "updates": updates}.items():
                     writer.add_scalar(f"charts/{k}", v, step)
             bar.update(n_envs)
-            if recent:
-                bar.set_postfix(sps=f"{sps:.0f}", succ=f"{np.mean([s for s, _ in recent]):.2f}",
-                                len=f"{np.mean([n for _, n in recent]):.0f}", lam=f"{lam:.4f}",
-                                phase=schedule.phase(step).name.lower(), refresh=False)
+            post = dict(sps=f"{sps:.0f}", lam=f"{lam:.4f}", phase=schedule.phase(step).name.lower())
+            if recent:  # the latest 20 training episodes
+                post.update(succ=f"{np.mean([s for s, _ in recent]):.2f}", len=f"{np.mean([n for _, n in recent]):.0f}")
+            bar.set_postfix(post, refresh=False)
     finally:
         bar.close()
         venv.close()

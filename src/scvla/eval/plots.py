@@ -1,0 +1,80 @@
+"""Learning curves of residual runs (like the paper's Fig. 6), from the CSV logs alone.
+
+    plot_learning_curves({"OAR": "runs/residual/PlaceSphere-v1__oar__s0",
+                          "w/o guidance": "runs/residual/PlaceSphere-v1__no_guide+sparse__s0"},
+                         "fig6_placesphere.png")
+
+Each run is a run folder (or a CSV file) written by `scvla.train.residual`. Two panels share
+the env-step axis: success rate and episode length. source="train" reads episodes.csv and
+smooths each run with a moving average over its last `window` episodes; source="eval" reads
+eval.csv (deterministic residual at the eval scale; success rate and mean episode length).
+`from_step` starts the curves there (the paper plots the main phase only: pass
+learning_starts + exploration_steps).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from scvla.io import atomic_path
+
+SOURCES = {"train": "episodes.csv", "eval": "eval.csv"}
+
+
+def read_curve(path: str | Path, source: str = "train", window: int = 20) -> dict[str, np.ndarray]:
+    """(env_step, success_rate, length) arrays of one run; train curves are moving averages."""
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {sorted(SOURCES)}, got {source!r}")
+    path = Path(path)
+    if path.is_dir():
+        path = path / SOURCES[source]
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    step = np.array([float(r["env_step"]) for r in rows])
+    if source == "eval":
+        success = np.array([float(r["success_rate"]) for r in rows])
+        length = np.array([float(r["mean_length"]) for r in rows])
+    else:
+        raw_s = np.array([float(r["success"]) for r in rows])
+        raw_l = np.array([float(r["length"]) for r in rows])
+        cs, cl = np.cumsum(np.r_[0.0, raw_s]), np.cumsum(np.r_[0.0, raw_l])
+        hi = np.arange(1, len(rows) + 1)
+        lo = np.maximum(hi - window, 0)
+        success, length = (cs[hi] - cs[lo]) / (hi - lo), (cl[hi] - cl[lo]) / (hi - lo)  # trailing means
+    order = np.argsort(step, kind="stable")
+    return dict(env_step=step[order], success_rate=success[order], length=length[order])
+
+
+def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, source: str = "train", window: int = 20,
+                         from_step: int = 0, title: str | None = None) -> Path:
+    """Success rate and episode length vs env steps, one line per run, saved as a PNG at `out`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not runs:
+        raise ValueError("plot_learning_curves: no runs given")
+    fig, (ax_s, ax_l) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for label, path in runs.items():
+        c = read_curve(path, source, window)
+        keep = c["env_step"] >= from_step
+        ax_s.plot(c["env_step"][keep], c["success_rate"][keep], label=label)
+        ax_l.plot(c["env_step"][keep], c["length"][keep], label=label)
+    what = "eval" if source == "eval" else f"train, last {window} episodes"
+    ax_s.set(xlabel="env steps", ylabel=f"success rate ({what})", ylim=(-0.02, 1.02))
+    ax_l.set(xlabel="env steps", ylabel=f"episode length ({what})")
+    for ax in (ax_s, ax_l):
+        ax.grid(alpha=0.3)
+    ax_s.legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return out

@@ -1,0 +1,193 @@
+"""Stage II (OAR) on real ManiSkill: base + residual policy, residual SAC training, resume, eval, plots.
+
+A tiny base policy is trained on the real PlaceSphere demos first; the residual run uses the
+`tiny` SAC budget (reaches gradient updates after 64 warm-up transitions) and 50-step episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from scvla.checkpoint import WEIGHTS, load_train_state
+from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.errors import ScvlaError
+from scvla.eval.plots import plot_learning_curves, read_curve
+from scvla.eval.rollout import EVAL_SEED_START, PolicySpec, build_policy, evaluate, run_episode
+from scvla.policies.base import ChunkedPolicy
+from scvla.policies.loading import load_policy
+from scvla.policies.residual import ResidualPolicy
+from scvla.policies.spi import PolicyConfig
+from scvla.rl import ResidualActor
+from scvla.train.base import TrainBaseConfig, train_base
+from scvla.train.residual import TrainResidualConfig, train_residual
+
+TASK = "PlaceSphere-v1"
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("oar") / "base"
+    return train_base(TrainBaseConfig(task=TASK, data_root=place_sphere_demos.parent, out=out, budget="tiny",
+                                      progress=False, policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))
+
+
+def _nonzero_actor(seed: int = 0) -> ResidualActor:
+    """An actor whose deterministic residual is far from 0 (a fresh one outputs exactly 0)."""
+    actor = ResidualActor(hidden=(32, 32))
+    with torch.no_grad():
+        actor.mean.weight.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(seed))
+    return actor.eval()
+
+
+def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
+    env = ScvlaEnv(EnvConfig(task=TASK, max_episode_steps=40))
+    try:
+        actor = _nonzero_actor()
+        res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0)
+        res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5)
+        ref = ChunkedPolicy(load_policy(tiny_base, TASK), execute=5)
+        for p in (res0, res_on, ref):
+            p.reset()
+        for p in (res0, res_on, ref.policy):
+            p.reseed(7)
+        obs, _ = env.reset(seed=7)
+        planned_steps = []
+        for t in range(30):  # the three see the same observations and the same flow noise
+            a0, planned = res0.act(obs)
+            a_on, _ = res_on.act(obs)
+            a_ref, planned_ref = ref.act(obs)
+            np.testing.assert_array_equal(a0, a_ref)  # bit for bit, although a_res != 0
+            assert a0.dtype == a_ref.dtype and planned == planned_ref
+            assert np.abs(res0.last_residual).max() > 0.1
+            assert np.abs(a_on - a_ref).max() > 1e-3  # lambda > 0 does change the action
+            if planned:
+                planned_steps.append(t)
+            obs, *_ = env.step(a0)
+        assert planned_steps == [0, 5, 10, 15, 20, 25]  # same re-planning rule as the base
+
+        # Through the shared harness: the same episode record as the plain SPI policy.
+        rec_res = run_episode(env, ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0), 11, execute=5)
+        rec_base = run_episode(env, load_policy(tiny_base, TASK), 11, execute=5)
+        assert rec_res == rec_base
+        with pytest.raises(ScvlaError, match="re-plans every 5"):
+            run_episode(env, res0, 11, execute=4)
+    finally:
+        env.close()
+
+
+def _cfg(base: Path, out: Path, **kw) -> TrainResidualConfig:
+    return TrainResidualConfig(base=base, task=TASK, budget="tiny", out=out, max_episode_steps=50, progress=False, **kw)
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def residual_run(tiny_base, tmp_path_factory) -> dict:
+    """192 transitions, then a resume of the same run to 320 (the tiny budget's total)."""
+    out = tmp_path_factory.mktemp("oar") / "run"
+    ckpt = train_residual(_cfg(tiny_base, out, total_steps=192))
+    first = dict(meta=json.loads((ckpt / "config.json").read_text()), state=load_train_state(ckpt),
+                 weights=load_file(str(ckpt / WEIGHTS)), episodes=_rows(out / "episodes.csv"),
+                 eval=_rows(out / "eval.csv"))
+    ckpt2 = train_residual(_cfg(tiny_base, out, total_steps=320))
+    assert ckpt2 == ckpt
+    return dict(out=out, ckpt=ckpt, base=tiny_base, first=first)
+
+
+def test_short_run_logs_checkpoints_and_resumes(residual_run):
+    out, ckpt, first = residual_run["out"], residual_run["ckpt"], residual_run["first"]
+    # First part: 64 warm-up transitions, updates every 16 from step 80 to 192: 8 rounds of 8.
+    assert first["meta"]["step"] == 192 and first["meta"]["updates"] == 64 and first["meta"]["kind"] == "sac_residual"
+    assert first["state"]["buffer"]["size"] == 192  # every transition, the last ones included
+    assert first["weights"]["mean.weight"].abs().max() > 0  # the zero-initialised mean head has learned
+    assert [int(r["env_step"]) for r in first["eval"]] == [0, 160, 192]
+
+    # Resumed to 320: 8 more rounds, the buffer continued, the earlier log rows kept as they were.
+    meta = json.loads((ckpt / "config.json").read_text())
+    state = load_train_state(ckpt)
+    assert meta["step"] == 320 and meta["updates"] == 128 and meta["done"]
+    assert state["buffer"]["size"] == 320
+    assert not torch.equal(load_file(str(ckpt / WEIGHTS))["mean.weight"], first["weights"]["mean.weight"])
+    episodes, evals = _rows(out / "episodes.csv"), _rows(out / "eval.csv")
+    assert [int(r["env_step"]) for r in evals] == [0, 160, 192, 320]
+    assert episodes[: len(first["episodes"])] == first["episodes"] and len(episodes) > len(first["episodes"])
+    assert len({r["seed"] for r in episodes}) == len(episodes)  # no training seed reused after the resume
+    for r in episodes:  # return = sum of (guidance term + r_env - c), c = 1
+        assert int(r["length"]) <= 50
+        assert float(r["return"]) == pytest.approx(float(r["env_return"]) + float(r["guide_return"]) - int(r["length"]))
+    assert any(abs(float(r["guide_return"])) > 0 for r in episodes)
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for f in (out / "tb").glob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(f))
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+    for tag in ("losses/qf_loss", "losses/actor_loss", "losses/alpha", "charts/reward_guide", "charts/reward_env",
+                "charts/reward_penalty", "charts/reward_total", "charts/reward_eta", "charts/lambda", "charts/sps",
+                "charts/episode_return", "eval/success_rate", "eval/mean_length"):
+        assert tag in tags, (tag, sorted(tags))
+
+    # A finished run is not re-run; another config in the same folder is refused.
+    mtime = (ckpt / WEIGHTS).stat().st_mtime_ns
+    assert train_residual(_cfg(residual_run["base"], out, total_steps=320)) == ckpt
+    assert (ckpt / WEIGHTS).stat().st_mtime_ns == mtime
+    with pytest.raises(ScvlaError, match="another config"):
+        train_residual(_cfg(residual_run["base"], out, total_steps=400, use_guidance=False))
+
+
+def test_config_ablations_and_errors(tiny_base, tmp_path):
+    cfg = _cfg(tiny_base, tmp_path / "x")
+    assert cfg.sac_config().use_guidance and cfg.sac_config().eta_schedule == "reference"
+    no_guide = dataclasses.replace(cfg, out=None, use_guidance=False, r_env="sparse")
+    assert not no_guide.sac_config().use_guidance
+    assert no_guide.run_dir() == Path("runs/residual") / f"{TASK}__no_guide+sparse__s0"
+    assert dataclasses.replace(cfg, eta="constant").sac_config().eta_schedule == "constant"
+    with pytest.raises(ScvlaError, match="Did you mean 'constant'"):
+        dataclasses.replace(cfg, eta="constnat")
+    with pytest.raises(ScvlaError, match="learning_starts"):
+        dataclasses.replace(cfg, learning_starts=8).sac_config()  # below the batch size
+    with pytest.raises(ScvlaError, match="trained on"):
+        train_residual(dataclasses.replace(cfg, task="StackCube-v1"))
+
+
+def test_checkpoint_evaluates_through_the_harness(residual_run):
+    ckpt = residual_run["ckpt"]
+    policy = build_policy(PolicySpec("residual", str(ckpt)), TASK, "state")
+    assert policy.lam == 0.005 and policy.execute == 5  # the eval residual scale of Table 8
+    torch.testing.assert_close(policy.actor.mean.weight, load_file(str(ckpt / WEIGHTS))["mean.weight"], rtol=0, atol=0)
+    assert build_policy(PolicySpec("residual", str(ckpt), lam=0.0), TASK, "state").lam == 0.0
+    summary, records = evaluate(PolicySpec("residual", str(ckpt)), EnvConfig(task=TASK, max_episode_steps=40),
+                                episodes=2, seed=EVAL_SEED_START, workers=1, progress=False)
+    assert summary["episodes"] == 2 and [r["seed"] for r in records] == [EVAL_SEED_START, EVAL_SEED_START + 1]
+    assert all(1 <= r["length"] <= 40 for r in records) and "imagination_ds_pos_err_m" in summary
+    with pytest.raises(ScvlaError, match="not a residual policy"):
+        build_policy(PolicySpec("residual", str(residual_run["base"])), TASK, "state")
+
+
+def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):
+    out = residual_run["out"]
+    train = read_curve(out, "train", window=2)
+    rows = _rows(out / "episodes.csv")
+    assert len(train["env_step"]) == len(rows) and np.all(np.diff(train["env_step"]) >= 0)
+    lengths = [float(r["length"]) for r in rows]
+    assert train["length"][1] == pytest.approx((lengths[0] + lengths[1]) / 2)  # trailing mean over 2 episodes
+    for source in ("train", "eval"):
+        png = plot_learning_curves({"OAR": out, "OAR (csv)": out / ("episodes.csv" if source == "train" else
+                                                                   "eval.csv")}, tmp_path / f"{source}.png",
+                                   source=source, window=2, title="PlaceSphere")
+        data = png.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
