@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import io
 import multiprocessing as mp
-import os
 import platform
 import sys
 import time

@@ -8,8 +8,7 @@ TCP pose (7) + gripper (1). Normalisation statistics travel inside the checkpoin
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
