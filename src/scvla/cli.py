@@ -13,6 +13,7 @@ from scvla.bench.env_bench import EnvBenchConfig
 from scvla.bench.model_bench import ModelBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
+from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.train.base import TrainBaseConfig
 from scvla.train.residual import TrainResidualConfig
@@ -92,12 +93,23 @@ class Eval(EvalConfig):
         run_eval(self)
 
 
+@dataclass(frozen=True)
+class Report(ReportConfig):
+    """Rebuild results/README.md (tables next to the paper's numbers) from the result JSON alone."""
+
+    def run(self) -> None:
+        from scvla.eval.report import write_report
+
+        write_report(self)
+
+
 Commands = Union[
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Report, tyro.conf.subcommand("report")],
 ]
 
 
