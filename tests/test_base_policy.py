@@ -160,3 +160,21 @@ def test_ddp_two_processes_gloo(place_sphere_demos, tmp_path):
     meta = json.loads((out / "checkpoint" / "config.json").read_text())
     assert meta["step"] == 6 and meta["done"]
     assert "2 process(es)" in r.stdout
+
+
+def test_multitask_language_policy(demo_root, tmp_path):
+    """One policy on two tasks, conditioned on each episode's instruction (frozen MiniLM)."""
+    cfg = TrainBaseConfig(task="PlaceSphere-v1,StackCube-v1", data_root=demo_root, out=tmp_path / "mt",
+                          budget="tiny", steps=4, progress=False, policy=PolicyConfig(dit_preset="tiny"))
+    ckpt = train_base(cfg)
+    model, meta = load_model(ckpt)
+    assert meta["tasks"] == ["PlaceSphere-v1", "StackCube-v1"]
+    assert "language" in meta["policy"]["obs_encoders"]
+    ds = DemoDataset([demo_root / "PlaceSphere-v1", demo_root / "StackCube-v1"])
+    batch = _collate(ds, [0, len(ds) - 1])  # one frame of each task
+    tokens = model.obs_tokens(batch)
+    assert not torch.allclose(tokens[0, -1], tokens[1, -1]), "the instruction token differs between tasks"
+    for task in meta["tasks"]:
+        ep = ds.episodes[ds.tasks.index(task) * len(ds.episodes) // 2]
+        out = load_policy(ckpt, task).infer(dict(state=ep.state[0], tcp_pose=ep.tcp_pose[0], gripper=ep.gripper[:1]))
+        assert out["actions"].shape == (16, 7) and np.isfinite(out["actions"]).all()
