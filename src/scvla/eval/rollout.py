@@ -206,16 +206,27 @@ def run_eval(cfg: EvalConfig) -> dict:
         raise ScvlaError(f"{cfg.checkpoint} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
-    spec = PolicySpec("spi", str(cfg.checkpoint))
+    train_cfg = meta.get("train_config", {}).get("cfg", {})
+    if meta.get("kind") == "sac_residual":
+        spec = PolicySpec("residual", str(cfg.checkpoint))
+        variant = ("no_guidance" if not train_cfg.get("use_guidance", True)
+                   else "constant_eta" if train_cfg.get("eta") == "constant" else "full")
+        policy_record = dict(kind="residual", variant=variant, checkpoint=str(cfg.checkpoint), steps=meta.get("step"),
+                             budget=train_cfg.get("budget"), base_checkpoint=meta.get("base_checkpoint"),
+                             residual_scale_eval=meta.get("sac", {}).get("residual_scale_eval"),
+                             train_code=meta.get("code"), tasks=meta.get("tasks"))
+        ds_horizon = 5
+    else:
+        spec = PolicySpec("spi", str(cfg.checkpoint))
+        policy_record = dict(kind="spi", checkpoint=str(cfg.checkpoint), ablation=meta["policy"]["ablation"],
+                             steps=meta.get("step"), budget=train_cfg.get("budget"), train_code=meta.get("code"),
+                             tasks=meta.get("tasks"))
+        ds_horizon = train_cfg.get("data", {}).get("ds_horizon", 5)
     t0 = time.time()
     summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, cfg.execute, cfg.workers,
-                                ds_horizon=meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5),
-                                progress=cfg.progress)
+                                ds_horizon=ds_horizon, progress=cfg.progress)
     result = dict(
-        kind="eval", task=cfg.task, policy=dict(kind="spi", checkpoint=str(cfg.checkpoint),
-                                                ablation=meta["policy"]["ablation"], steps=meta.get("step"),
-                                                budget=meta.get("train_config", {}).get("cfg", {}).get("budget"),
-                                                train_code=meta.get("code"), tasks=meta.get("tasks")),
+        kind="eval", task=cfg.task, policy=policy_record,
         summary=summary, config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
         episodes=records,
