@@ -10,6 +10,7 @@ if ! "$py" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 1)
   exit 1
 fi
 [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
-"$venv/bin/pip" install -q "torch==2.13.0"
-"$venv/bin/pip" install -q -e ".[test]"
+quiet() { { "$@" 2>&1; } | { grep -v "is neither a file nor a directory" || true; }; }  # this machine's pip.conf lists absent local indexes
+quiet "$venv/bin/pip" install -q "torch==2.13.0"
+quiet "$venv/bin/pip" install -q -e ".[test]"
 "$venv/bin/python" -c "import torch, mani_skill, numpy; assert numpy.__version__ < '2', numpy.__version__; print('[setup] ok: torch', torch.__version__, '| mani_skill', mani_skill.__version__, '| numpy', numpy.__version__)"
