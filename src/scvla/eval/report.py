@@ -125,10 +125,11 @@ def build_tables(results: list[dict]) -> str:
               "|---|---|---|---|---|---|---|"]
     for r in results:
         pol, cfg = r["policy"], r.get("config", {})
-        commit = (pol.get("train_code") or {}).get("commit") or (r.get("code") or {}).get("commit")
+        code = pol.get("train_code") or r.get("code") or {}
+        commit = (code.get("commit") or "?")[:10] + (" (uncommitted changes)" if code.get("dirty") else "")
         lines.append(f"| `{r['_path']}` | {r['task']} | {_name(*_row_key(r)[:2])} | {pol.get('budget')} | "
                      f"{pol.get('steps')} | {cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | "
-                     f"`{(commit or '?')[:10]}` |")
+                     f"`{commit}` |")
     return "\n".join(lines) + "\n"
 
 
