@@ -81,7 +81,6 @@ class _Recorder:
         self.frames: list[dict] = []
         self.actions: list[np.ndarray] = []
         self.success: list[bool] = []
-        self.last_info: dict = {}
 
     def start(self, obs: dict) -> None:
         self.frames, self.actions, self.success = [obs], [], []
@@ -92,7 +91,6 @@ class _Recorder:
         self.frames.append(obs)
         self.actions.append(a.reshape(-1).astype(np.float32))
         self.success.append(info["success"])
-        self.last_info = info
         return obs, reward, term, trunc, info
 
 
