@@ -34,5 +34,31 @@ def test_report_from_stored_json(tmp_path):
     gr = next(l for l in text.splitlines() if l.startswith("| ours: flow-matching DiT"))
     assert "0.50 [0.10, 0.90] (n=2)" in gr and gr.endswith("| — |")  # three tasks missing: no average
     assert "| paper: SC-VLA (SPI) | 0.96 | 1.00 | 0.82 | 0.50 | 0.82 |" in text
-    assert "| full | 0.82 | 0.75 |" in text
+    assert "| full | 0.82 | 0.75 | 0.75 | 0.75 | 0.75 | 0.75 |" in text
+    assert "| w/o both | 0.72 | 0.50 | — | — | — | — |" in text
     assert "`abc1234def`" in text
+
+
+def _residual(task, variant, steps, successes, curve):
+    r = _result(task, "full", successes, [100] * len(successes))
+    r["policy"] = dict(kind="residual", variant=variant, budget="cpu", steps=steps, tasks=[task],
+                       curves=dict(train=dict(columns=["env_step", "success", "length"], rows=curve)))
+    return r
+
+
+def test_report_fig6_from_embedded_curves(tmp_path):
+    root = tmp_path / "results"
+    (root / "oar").mkdir(parents=True)
+    curve = [[100.0 * i, float(i % 2), 100.0 + i] for i in range(30)]
+    for name, variant, steps, succ in (("a", "full", 40000, [1, 1]), ("b", "no_guidance+sparse", 24000, [0, 1]),
+                                       ("c", "constant_eta", 24000, [0, 0])):
+        (root / "oar" / f"{name}.json").write_text(json.dumps(_residual("PlaceSphere-v1", variant, steps, succ, curve)))
+    text = write_report(ReportConfig(results=root)).read_text()
+    png = root / "figures" / "fig6_PlaceSphere-v1.png"
+    assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fig6 = [l for l in text.splitlines() if l.startswith("| PlaceSphere |")]
+    assert len(fig6) == 3 and "SC-VLA (OAR)" in fig6[0] and "figures/fig6_PlaceSphere-v1.png" in fig6[0]
+    assert any("w/o guidance reward (sparse r_env) | 24000 | 0.50" in l for l in fig6)
+    # the 40k run is the cpu budget's default: no steps suffix; 24k runs get their own rows in Table 1
+    assert any(l.startswith("| ours: SC-VLA (SPI, OAR) (per-task, cpu budget) |") for l in text.splitlines())
+    assert any("(per-task, cpu budget, 24k RL steps)" in l for l in text.splitlines())

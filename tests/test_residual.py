@@ -20,7 +20,8 @@ from scvla.checkpoint import WEIGHTS, load_train_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.plots import plot_learning_curves, read_curve
-from scvla.eval.rollout import EVAL_SEED_START, PolicySpec, build_policy, evaluate, run_episode
+from scvla.eval.rollout import (EVAL_SEED_START, PolicySpec, build_policy, evaluate, residual_variant, run_episode,
+                                training_curves)
 from scvla.policies.base import ChunkedPolicy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
@@ -191,3 +192,14 @@ def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):
                                    source=source, window=2, title="PlaceSphere")
         data = png.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
+
+
+def test_result_json_embeds_the_runs_learning_curves(residual_run):
+    curves = training_curves(residual_run["out"])
+    rows = _rows(residual_run["out"] / "episodes.csv")
+    assert curves["train"]["columns"] == ["env_step", "success", "length"]
+    assert [r[2] for r in curves["train"]["rows"]] == [float(r["length"]) for r in rows]
+    assert len(curves["eval"]["rows"]) == len(_rows(residual_run["out"] / "eval.csv")) >= 2
+    assert training_curves(residual_run["out"] / "no-such-run") is None
+    assert residual_variant({"use_guidance": False, "r_env": "sparse"}) == "no_guidance+sparse"
+    assert residual_variant({"eta": "constant"}) == "constant_eta" and residual_variant({}) == "full"

@@ -33,24 +33,27 @@ def read_curve(path: str | Path, source: str = "train", window: int = 20) -> dic
         path = path / SOURCES[source]
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    step = np.array([float(r["env_step"]) for r in rows])
-    if source == "eval":
-        success = np.array([float(r["success_rate"]) for r in rows])
-        length = np.array([float(r["mean_length"]) for r in rows])
-    else:
-        raw_s = np.array([float(r["success"]) for r in rows])
-        raw_l = np.array([float(r["length"]) for r in rows])
-        cs, cl = np.cumsum(np.r_[0.0, raw_s]), np.cumsum(np.r_[0.0, raw_l])
-        hi = np.arange(1, len(rows) + 1)
+    cols = ("env_step", "success_rate", "mean_length") if source == "eval" else ("env_step", "success", "length")
+    return curve_from_rows([[float(r[c]) for c in cols] for r in rows], source, window)
+
+
+def curve_from_rows(rows: list[list[float]], source: str = "train", window: int = 20) -> dict[str, np.ndarray]:
+    """Rows of (env_step, success, length): per episode ("train", smoothed here) or per evaluation ("eval")."""
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    step, success, length = a[:, 0], a[:, 1], a[:, 2]
+    if source == "train" and len(a):
+        cs, cl = np.cumsum(np.r_[0.0, success]), np.cumsum(np.r_[0.0, length])
+        hi = np.arange(1, len(a) + 1)
         lo = np.maximum(hi - window, 0)
         success, length = (cs[hi] - cs[lo]) / (hi - lo), (cl[hi] - cl[lo]) / (hi - lo)  # trailing means
-    order = np.argsort(step, kind="stable")
-    return dict(env_step=step[order], success_rate=success[order], length=length[order])
+    return dict(env_step=step, success_rate=success, length=length)
 
 
-def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, source: str = "train", window: int = 20,
+def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, source: str = "train", window: int = 20,
                          from_step: int = 0, title: str | None = None) -> Path:
-    """Success rate and episode length vs env steps, one line per run, saved as a PNG at `out`."""
+    """Success rate and episode length vs env steps, one line per run, saved as a PNG at `out`.
+    A run is a run folder / CSV file, or a curve dict from `curve_from_rows`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -60,7 +63,7 @@ def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, source: s
         raise ValueError("plot_learning_curves: no runs given")
     fig, (ax_s, ax_l) = plt.subplots(1, 2, figsize=(10, 3.8))
     for label, path in runs.items():
-        c = read_curve(path, source, window)
+        c = path if isinstance(path, dict) else read_curve(path, source, window)
         keep = c["env_step"] >= from_step
         ax_s.plot(c["env_step"][keep], c["success_rate"][keep], label=label)
         ax_l.plot(c["env_step"][keep], c["length"][keep], label=label)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scvla.io import atomic_path
+from scvla.rl.config import CPU_TOTAL_STEPS as CPU_RL_STEPS
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
 SHORT = {"StackCube-v1": "StackCube", "PlaceSphere-v1": "PlaceSphere", "LiftPegUpright-v1": "LiftPegUpright",
@@ -65,7 +66,12 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     kind = pol.get("kind", "spi")
     variant = pol.get("ablation", "") if kind == "spi" else pol.get("variant", kind)
     scope = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
-    return kind, variant, f"{scope}, {pol.get('budget') or '?'} budget"
+    scope = f"{scope}, {pol.get('budget') or '?'} budget"
+    if kind == "residual":
+        default = CPU_RL_STEPS.get(r["task"]) if pol.get("budget") == "cpu" else None
+        if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
+            scope += f", {pol.get('steps') // 1000}k RL steps"
+    return kind, variant, scope
 
 
 def _name(kind: str, variant: str) -> str:
@@ -112,15 +118,17 @@ def build_tables(results: list[dict]) -> str:
         lines.append(f"| ours: {_name(kind, variant)} ({scope}) | " + " | ".join(cells) + f" | {avg} |")
     ablations = {v: by for (k, v, sc), by in rows.items() if k == "spi" and sc.startswith("per-task")}
     if ablations:
-        lines += ["", "## Table 3: SPI ablations, average success over the four tasks", "",
-                  "| variant | paper | ours |", "|---|---|---|"]
+        lines += ["", "## Table 3: SPI ablations, success rate per task and average (paper: average only)", "",
+                  "| variant | paper avg | " + " | ".join(SHORT[t] for t in TASKS) + " | ours avg |",
+                  "|---" * (len(TASKS) + 3) + "|"]
         for label, key in (("w/o ds", "no_ds"), ("w/o progress", "no_progress"), ("w/o both", "no_both"),
                            ("full", "full")):
             by = ablations.get(key, {})
-            ours = (f"{sum(by[t]['summary']['success_rate'] for t in TASKS) / 4:.2f}"
-                    if all(t in by for t in TASKS) else "— (" + ", ".join(SHORT[t] for t in TASKS if t in by) + " done)"
-                    if by else "—")
-            lines.append(f"| {label} | {PAPER_ABLATION_AVG[label]:.2f} | {ours} |")
+            cells = [f"{by[t]['summary']['success_rate']:.2f}" if t in by else "—" for t in TASKS]
+            avg = (f"{sum(by[t]['summary']['success_rate'] for t in TASKS) / 4:.2f}"
+                   if all(t in by for t in TASKS) else "—")
+            lines.append(f"| {label} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
+    lines += fig6_section(results)
     lines += ["", "## Sources", "", "| file | task | policy | budget | train steps | eval seeds | commit |",
               "|---|---|---|---|---|---|---|"]
     for r in results:
@@ -133,14 +141,64 @@ def build_tables(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+FIG6_LABELS = {"full": "SC-VLA (OAR)", "no_guidance+sparse": "w/o guidance reward (sparse r_env)",
+               "no_guidance": "w/o guidance reward", "constant_eta": "constant guidance weight"}
+
+
+def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
+    """Per task, the residual runs whose learning curves are embedded, when there are at least two."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for r in results:
+        if r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("train"):
+            groups[r["task"]].append(r)
+    return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],
+                                        r["policy"]["steps"]))
+            for t, g in sorted(groups.items()) if len(g) >= 2}
+
+
+def _fig6_label(r: dict) -> str:
+    pol = r["policy"]
+    return f"{FIG6_LABELS.get(pol['variant'], pol['variant'])}, {pol['steps'] // 1000}k"
+
+
+def fig6_section(results: list[dict]) -> list[str]:
+    groups = _fig6_groups(results)
+    if not groups:
+        return []
+    lines = ["", "## Fig. 6: OAR ablations (learning curves: trailing mean of 20 training episodes)", "",
+             "| task | variant | RL steps | eval success (50 ep.) | completion length | figure |", "|---|---|---|---|---|---|"]
+    for task, group in groups.items():
+        for r in group:
+            s = r["summary"]
+            ml = "—" if s["mean_length_success"] is None else f"{s['mean_length_success']:.0f}"
+            fig = f"![](figures/fig6_{task}.png)" if r is group[0] else ""
+            lines.append(f"| {SHORT.get(task, task)} | {FIG6_LABELS.get(r['policy']['variant'], r['policy']['variant'])} "
+                         f"| {r['policy']['steps']} | {s['success_rate']:.2f} [{s['success_ci95'][0]:.2f}, "
+                         f"{s['success_ci95'][1]:.2f}] | {ml} | {fig} |")
+    return lines
+
+
+def write_figures(results: list[dict], root: Path) -> list[Path]:
+    """results/figures/fig6_<task>.png from the curves embedded in the residual result JSON."""
+    from scvla.eval.plots import curve_from_rows, plot_learning_curves
+
+    out = []
+    for task, group in _fig6_groups(results).items():
+        runs = {_fig6_label(r): curve_from_rows(r["policy"]["curves"]["train"]["rows"], "train") for r in group}
+        out.append(plot_learning_curves(runs, root / "figures" / f"fig6_{task}.png",
+                                        title=f"{task}: OAR ablations (cpu budget)"))
+    return out
+
+
 def write_report(cfg: ReportConfig) -> Path:
     results = load_results(cfg.results)
     out = cfg.out or cfg.results / "README.md"
+    figures = write_figures(results, out.parent)
     head = ("# Results\n\nGenerated by `scvla report` from the JSON files below (do not edit by hand). "
             "`cpu` budget: 12k Stage I steps of the 1.6M-parameter 128 x 4 DiT on 100 demos (the paper: 50k steps "
             "of GR00T N1.5's 16 x 1536 head on a VLM backbone), state observations, 5 of 16 actions executed, "
             "evaluation seeds 1000000 onwards.\n\n")
     with atomic_path(out) as tmp:
         tmp.write_text(head + build_tables(results))
-    print(f"[report] {len(results)} result files -> {out}")
+    print(f"[report] {len(results)} result files, {len(figures)} figures -> {out}")
     return out

@@ -194,6 +194,32 @@ class EvalConfig:
         return Path(self.checkpoint).parent / "eval" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
 
 
+def residual_variant(train_cfg: dict) -> str:
+    """Short name of a residual run's reward variant: full, no_guidance(+sparse), constant_eta(+sparse)."""
+    name = ("no_guidance" if not train_cfg.get("use_guidance", True)
+            else "constant_eta" if train_cfg.get("eta") == "constant" else "full")
+    if train_cfg.get("r_env", "normalized_dense") != "normalized_dense":
+        name += f"+{train_cfg['r_env']}"
+    return name
+
+
+def training_curves(run_dir: Path) -> dict | None:
+    """The run's learning curves (episodes.csv and eval.csv rows), embedded in the result JSON so that
+    `scvla report` can redraw the Fig. 6 plots from results/ alone."""
+    import csv
+
+    out = {}
+    for name, cols in (("train", ("env_step", "success", "length")),
+                       ("eval", ("env_step", "success_rate", "mean_length"))):
+        path = run_dir / f"{'episodes' if name == 'train' else 'eval'}.csv"
+        if not path.exists():
+            continue
+        with open(path, newline="") as f:
+            out[name] = dict(columns=list(cols),
+                             rows=[[float(r[c]) for c in cols] for r in csv.DictReader(f) if all(r.get(c) for c in cols)])
+    return out or None
+
+
 def run_eval(cfg: EvalConfig) -> dict:
     from scvla.checkpoint import read_meta
 
@@ -209,12 +235,12 @@ def run_eval(cfg: EvalConfig) -> dict:
     train_cfg = meta.get("train_config", {}).get("cfg", {})
     if meta.get("kind") == "sac_residual":
         spec = PolicySpec("residual", str(cfg.checkpoint))
-        variant = ("no_guidance" if not train_cfg.get("use_guidance", True)
-                   else "constant_eta" if train_cfg.get("eta") == "constant" else "full")
-        policy_record = dict(kind="residual", variant=variant, checkpoint=str(cfg.checkpoint), steps=meta.get("step"),
-                             budget=train_cfg.get("budget"), base_checkpoint=meta.get("base_checkpoint"),
+        policy_record = dict(kind="residual", variant=residual_variant(train_cfg), checkpoint=str(cfg.checkpoint),
+                             steps=meta.get("step"), budget=train_cfg.get("budget"),
+                             base_checkpoint=meta.get("base_checkpoint"),
                              residual_scale_eval=meta.get("sac", {}).get("residual_scale_eval"),
-                             train_code=meta.get("code"), tasks=meta.get("tasks"))
+                             train_code=meta.get("code"), tasks=meta.get("tasks"),
+                             curves=training_curves(Path(cfg.checkpoint).parent))
         ds_horizon = 5
     else:
         spec = PolicySpec("spi", str(cfg.checkpoint))

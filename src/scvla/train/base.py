@@ -26,6 +26,7 @@ from scvla.data import keys
 from scvla.data.dataset import DatasetConfig, DemoDataset
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
+from scvla.io import write_json_atomic
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
 
 Budget = Literal["paper", "cpu", "tiny"]
@@ -282,8 +283,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     bar.close()
     if rank == 0:
         final = validate(model, ds, val_idx, cfg.val_frames, cfg.seed)
-        (run / "train_summary.json").write_text(json.dumps(dict(steps=steps, seconds=round(time.time() - t0, 1),
-                                                                 **final), indent=2))
+        write_json_atomic(run / "train_summary.json", dict(steps=steps, seconds=round(time.time() - t0, 1), **final))
         writer.close()
         print(f"[train-base] done: {ckpt}  " + "  ".join(f"{k}={v:.4f}" for k, v in final.items()))
     if world > 1:
