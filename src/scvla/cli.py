@@ -11,6 +11,7 @@ import tyro
 
 from scvla.bench.env_bench import EnvBenchConfig
 from scvla.bench.model_bench import ModelBenchConfig
+from scvla.bench.rl_bench import RLBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
 from scvla.eval.report import ReportConfig
@@ -42,11 +43,13 @@ class Bench:
     """Benchmarks, printed as ratios against a baseline measured in the same run.
     env: env steps/s per task and the scvla wrapper's overhead against bare ManiSkill.
     latency: one action chunk (p50/p95, one thread) against its FLOP / matmul lower bound.
-    train: base-policy training steps/s and samples/s."""
+    train: base-policy training steps/s and samples/s.
+    rl: Stage II collection / training steps/s against the bare simulator (1 -> 2 workers), SAC update cost."""
 
-    what: tyro.conf.Positional[Literal["env", "latency", "train"]] = "env"
+    what: tyro.conf.Positional[Literal["env", "latency", "train", "rl"]] = "env"
     env: EnvBenchConfig = EnvBenchConfig()
     model: ModelBenchConfig = ModelBenchConfig()
+    rl: RLBenchConfig = RLBenchConfig()
 
     def run(self) -> None:
         if self.what == "env":
@@ -57,6 +60,10 @@ class Bench:
             from scvla.bench.model_bench import bench_latency
 
             bench_latency(self.model)
+        elif self.what == "rl":
+            from scvla.bench.rl_bench import run_rl_bench
+
+            run_rl_bench(self.rl)
         else:
             from scvla.bench.model_bench import bench_train
 

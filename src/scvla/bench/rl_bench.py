@@ -1,0 +1,146 @@
+"""`scvla bench rl`: Stage II collection speed against the bare simulator, and the SAC update cost.
+
+Everything is measured in the same run, on the real code path (`scvla.train.residual.train_residual`
+on a throwaway run folder), so the ratios can be compared across machines:
+
+    bare        ManiSkill env (`make_maniskill_env`, state obs, dense reward), random actions, this process
+    collect xN  train_residual with N env worker processes, updates switched off (learning_starts = total):
+                simulator + one batched base-policy query per step + residual actor + reward + replay
+    train x2    the same with the budget's SAC updates switched on (batch size, UTD, training frequency)
+    update      one `SACAgent.update` at the budget's batch size (and at Table 8's 1024), this process;
+                per env step = update time x UTD
+
+The steps/s of train_residual exclude its evaluation rollouts. A throwaway base checkpoint is the
+given one (default: the Stage I `cpu` run of the task); its weights do not change the cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from scvla.envs.factory import EnvConfig, make_maniskill_env
+from scvla.errors import ScvlaError
+from scvla.io import write_json_atomic
+from scvla.provenance import code_version
+
+
+@dataclass(frozen=True)
+class RLBenchConfig:
+    """Benchmark the Stage II loop (one torch thread per process)."""
+
+    task: str = "PlaceSphere-v1"
+    base: Path | None = None
+    """SPI base checkpoint (default: runs/base/<task>__full__s42/checkpoint, from `scvla train-base --budget cpu`)."""
+    budget: str = "cpu"
+    """SAC settings whose batch size / UTD / training frequency are timed."""
+    steps: int = 2048
+    """Env transitions per timed train_residual run (summed over workers)."""
+    workers: tuple[int, ...] = (1, 2)
+    """Worker-process counts of the collection runs."""
+    bare_steps: int = 1000
+    update_iters: int = 30
+    max_episode_steps: int = 200
+    """Episode limit during the timed runs (resets are part of the cost)."""
+    out: Path | None = None
+    """Also write the numbers as JSON here."""
+
+
+def _bare_rate(task: str, n: int, max_episode_steps: int, seed: int = 0) -> float:
+    env = make_maniskill_env(EnvConfig(task=task, reward_mode="normalized_dense", max_episode_steps=max_episode_steps))
+    rng = np.random.default_rng(seed)
+    acts = torch.from_numpy(rng.uniform(-0.3, 0.3, size=(n, 1, 7)).astype(np.float32))
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for i in range(n):
+        _, _, term, trunc, _ = env.step(acts[i])
+        if bool(term.any()) or bool(trunc.any()):
+            env.reset(seed=seed + i + 1)
+    rate = n / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def _loop_rate(cfg: RLBenchConfig, base: Path, workers: int, updates: bool, root: Path) -> float:
+    from scvla.train.residual import TrainResidualConfig, train_residual
+
+    from scvla.rl import sac_config_for
+
+    sac = sac_config_for(cfg.task, cfg.budget)
+    # with updates: from the first full batch on, at the budget's batch size / UTD / frequency; without: none
+    starts = max(sac.batch_size, sac.training_freq) if updates else cfg.steps
+    tr = TrainResidualConfig(base=base, task=cfg.task, budget=cfg.budget, out=root / f"w{workers}_u{int(updates)}",
+                             num_envs=workers, total_steps=cfg.steps, learning_starts=starts, exploration_steps=0,
+                             eval_episodes=1, eval_every=10 * cfg.steps, max_episode_steps=cfg.max_episode_steps,
+                             save_buffer=False, progress=False)
+    train_residual(tr)
+    return json.loads((tr.run_dir() / "train_summary.json").read_text())["env_steps_per_s"]
+
+
+def _update_ms(batch_size: int, iters: int, budget: str, task: str) -> float:
+    """Median time of one SAC update on a buffer of random transitions."""
+    from scvla.rl import ReplayBuffer, SACAgent, sac_config_for
+    from scvla.rl.config import ACT_DIM, OBS_DIM
+
+    base = sac_config_for(task, budget)
+    sac = dataclasses.replace(base, batch_size=batch_size, learning_starts=max(batch_size, base.learning_starts))
+    agent, rb = SACAgent(sac), ReplayBuffer(4 * batch_size, seed=0)
+    rng = np.random.default_rng(0)
+    n = 4 * batch_size
+    rb.add(rng.standard_normal((n, OBS_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)),
+           rng.standard_normal(n), rng.standard_normal((n, OBS_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)),
+           np.zeros(n, dtype=np.float32), lam=np.full(n, sac.residual_scale_train))
+    lam = sac.residual_scale_train
+    for _ in range(3):
+        agent.update(rb.sample(batch_size), lam=lam)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        agent.update(rb.sample(batch_size), lam=lam)  # sampling is part of the cost
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def run_rl_bench(cfg: RLBenchConfig) -> dict:
+    from scvla.rl import sac_config_for
+
+    torch.set_num_threads(1)
+    base = Path(cfg.base or f"runs/base/{cfg.task}__full__s42/checkpoint")
+    if not (base / "config.json").exists():
+        raise ScvlaError(f"no base checkpoint at {base}: train one with `scvla train-base --task {cfg.task} "
+                         "--budget cpu` or pass --base")
+    sac = sac_config_for(cfg.task, cfg.budget)
+    res: dict = dict(task=cfg.task, budget=cfg.budget, steps=cfg.steps, code=code_version())
+    res["bare_steps_per_s"] = _bare_rate(cfg.task, cfg.bare_steps, cfg.max_episode_steps)
+    print(f"bare ManiSkill ({cfg.task}, state, 1 process): {res['bare_steps_per_s']:.1f} steps/s", flush=True)
+    with tempfile.TemporaryDirectory(prefix="scvla-rl-bench-") as tmp:
+        for w in cfg.workers:
+            rate = _loop_rate(cfg, base, w, updates=False, root=Path(tmp))
+            res[f"collect_x{w}_steps_per_s"] = rate
+            print(f"collection, {w} worker(s): {rate:.1f} steps/s   ratio to bare {rate / res['bare_steps_per_s']:.2f}",
+                  flush=True)
+        w = max(cfg.workers)
+        rate = _loop_rate(cfg, base, w, updates=True, root=Path(tmp))
+        res[f"train_x{w}_steps_per_s"] = rate
+        print(f"training (collection + SAC updates, batch {sac.batch_size}, UTD {sac.utd}), {w} worker(s): "
+              f"{rate:.1f} steps/s   ratio to bare {rate / res['bare_steps_per_s']:.2f}", flush=True)
+    if len(cfg.workers) >= 2:
+        lo, hi = min(cfg.workers), max(cfg.workers)
+        res["collect_scaling"] = res[f"collect_x{hi}_steps_per_s"] / res[f"collect_x{lo}_steps_per_s"]
+        print(f"collection scaling {lo} -> {hi} workers: x{res['collect_scaling']:.2f} (ideal x{hi / lo:.0f})")
+    for bs in sorted({sac.batch_size, 1024}):
+        ms = _update_ms(bs, cfg.update_iters, cfg.budget, cfg.task)
+        res[f"update_ms_batch{bs}"] = ms
+        per_step = ms * sac.utd
+        print(f"SAC update, batch {bs}: {ms:.1f} ms  = {per_step:.1f} ms per env step at UTD {sac.utd}  "
+              f"(bare simulator step: {1e3 / res['bare_steps_per_s']:.1f} ms, ratio {per_step * res['bare_steps_per_s'] / 1e3:.1f}x)")
+    if cfg.out:
+        write_json_atomic(cfg.out, res)
+    return res
