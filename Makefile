@@ -14,15 +14,12 @@ $(STAMP): pyproject.toml scripts/setup_system.sh scripts/setup_venv.sh
 	PYTHON=$(PYTHON) bash scripts/setup_venv.sh $(VENV)
 	touch $(STAMP)
 
-# The main job on an embedded default (about 10 minutes on 2 cores): demonstrations ->
-# Stage I SPI training (a short budget) -> 20-episode evaluation. Re-running resumes/skips.
+# The main job on its embedded default (about 15 minutes on 2 cores): `scvla pipeline` runs
+# demonstrations -> Stage I SPI -> evaluation -> Stage II OAR -> evaluation -> report, on PlaceSphere-v1.
+# Every stage is cached: re-running resumes an interrupted run and skips what is done.
 DEMO_OUT := outputs/demo
 demo: setup
-	$(BIN)/scvla demos --task PlaceSphere-v1 --num 30 --out $(DEMO_OUT)/demos/PlaceSphere-v1
-	$(BIN)/scvla train-base --task PlaceSphere-v1 --data-root $(DEMO_OUT)/demos --out $(DEMO_OUT)/base \
-	  --budget cpu --steps 3000
-	$(BIN)/scvla eval --checkpoint $(DEMO_OUT)/base/checkpoint --task PlaceSphere-v1 --episodes 20 \
-	  --out $(DEMO_OUT)/eval.json
+	$(BIN)/scvla pipeline --out $(DEMO_OUT)
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -16,6 +16,7 @@ from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
 from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
+from scvla.pipeline.main_job import PipelineConfig
 from scvla.train.base import TrainBaseConfig
 from scvla.train.residual import TrainResidualConfig
 
@@ -110,7 +111,18 @@ class Report(ReportConfig):
         write_report(self)
 
 
+@dataclass(frozen=True)
+class Pipeline(PipelineConfig):
+    """The main job on one task: demos -> SPI -> eval -> OAR -> eval -> report; every stage cached and resumable."""
+
+    def run(self) -> None:
+        from scvla.pipeline.main_job import run_pipeline
+
+        run_pipeline(self)
+
+
 Commands = Union[
+    Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],

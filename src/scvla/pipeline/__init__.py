@@ -1,0 +1,1 @@
+"""The main job (`scvla pipeline`) and the paper's protocol (`scvla reproduce`), built from cached stages."""

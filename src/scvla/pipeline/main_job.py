@@ -1,0 +1,185 @@
+"""`scvla pipeline`: the whole method on one task, end to end (what `make demo` runs).
+
+    demonstrations -> Stage I SPI training -> evaluation -> Stage II OAR training -> evaluation
+    -> a rollout video -> report folder (report.md, result JSON, learning-curve PNGs)
+
+The embedded default (PlaceSphere-v1, 40 demos, 4k SPI steps, 12k RL steps, 20 evaluation
+episodes each) takes about 15 minutes on a 2-core CPU. Every stage is cached in <out>/stages.json:
+re-running after an interrupt continues where it stopped, and changing one stage's settings
+re-runs that stage and the ones after it only. `--dry-run` prints the plan and what is cached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+from scvla.envs.tasks import resolve_tasks
+from scvla.errors import ScvlaError
+from scvla.io import atomic_path, write_json_atomic
+from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+from scvla.provenance import code_version
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """`scvla pipeline`: demos -> SPI -> eval -> OAR -> eval -> report, on one task, every stage cached."""
+
+    task: str = "PlaceSphere-v1"
+    out: Path = Path("outputs/pipeline")
+    """Everything goes here: demos/, base/, residual/, eval/, report/, stages.json."""
+    demos: int = 40
+    """Successful motion-planner demonstrations to make (the paper: 100)."""
+    demo_workers: int = 2
+    base_steps: int = 4000
+    """Stage I optimiser steps (batch 32; the `cpu` budget is 12k, the paper 50k)."""
+    base_threads: int = 2
+    """Torch threads of the Stage I training (this stage runs alone)."""
+    rl_steps: int = 12000
+    """Stage II env transitions (the `cpu` budget is 40k, the paper 500k)."""
+    rl_learning_starts: int = 1000
+    """Stage II warm-up: base policy only, lambda = 0."""
+    rl_exploration_steps: int = 3000
+    """Stage II ramp of lambda from 0 to the task's residual scale."""
+    eval_episodes: int = 20
+    """Episodes per evaluation (seeds 1000000 onwards; the paper: 50)."""
+    seed: int = 0
+    """Seeds Stage I (seed + 42, the `train-base` default) and Stage II (seed)."""
+    max_episode_steps: int | None = None
+    """Episode limit of Stage II and the evaluations (default: the paper's limit for the task, 500 for PlaceSphere)."""
+    video: bool = True
+    """Render one rollout of the final policy (mp4; a PNG strip without an mp4 writer)."""
+    dry_run: bool = False
+    """Print the stages and whether each is cached, then stop."""
+
+
+def plan(cfg: PipelineConfig) -> list[Stage]:
+    t, o = cfg.task, cfg.out
+    demos, base, res = o / "demos" / t, o / "base", o / "residual"
+    ev = o / "eval"
+    limit = [] if cfg.max_episode_steps is None else ["--max-episode-steps", str(cfg.max_episode_steps)]
+    eval_args = ["--task", t, "--episodes", str(cfg.eval_episodes), "--workers", "2", *limit]
+    stages = [
+        Stage("demos", ["demos", "--task", t, "--num", str(cfg.demos), "--workers", str(cfg.demo_workers),
+                        "--out", str(demos)], [demos / "manifest.json"]),
+        Stage("train-base", ["train-base", "--task", t, "--data-root", str(o / "demos"), "--out", str(base),
+                             "--budget", "cpu", "--steps", str(cfg.base_steps), "--seed", str(cfg.seed + 42),
+                             "--num-threads", str(cfg.base_threads)],
+              [base / "checkpoint" / "config.json", base / "train_summary.json"], needs=["demos"]),
+        Stage("eval-base", ["eval", "--checkpoint", str(base / "checkpoint"), *eval_args, "--out",
+                            str(ev / "base.json")], [ev / "base.json"], needs=["train-base"]),
+        Stage("train-residual", ["train-residual", "--base", str(base / "checkpoint"), "--task", t, "--budget", "cpu",
+                                 "--out", str(res), "--seed", str(cfg.seed), "--total-steps", str(cfg.rl_steps),
+                                 "--learning-starts", str(cfg.rl_learning_starts),
+                                 "--exploration-steps", str(cfg.rl_exploration_steps),
+                                 "--eval-every", str(max(cfg.rl_steps // 4, 1)), "--eval-episodes", "5", *limit],
+              [res / "checkpoint" / "config.json", res / "train_summary.json"], needs=["train-base"]),
+        Stage("eval-residual", ["eval", "--checkpoint", str(res / "checkpoint"), *eval_args, "--out",
+                                str(ev / "residual.json")], [ev / "residual.json"], needs=["train-residual"]),
+    ]
+    if cfg.video:
+        stages.append(Stage("video", ["eval", "--checkpoint", str(res / "checkpoint"), "--task", t, "--episodes", "1",
+                                      "--workers", "1", "--video", "--no-progress", *limit, "--out", str(ev / "video.json")],
+                            [ev / "video.json"], needs=["train-residual"]))
+    return stages
+
+
+def command_of(cfg: PipelineConfig) -> str:
+    """The `scvla pipeline` command line that gives `cfg` (non-default settings only)."""
+    default = PipelineConfig()
+    args = ["scvla", "pipeline"]
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if v != getattr(default, f.name) and f.name != "dry_run":
+            flag = "--" + f.name.replace("_", "-")
+            args += [flag if v is True else "--no-" + flag[2:]] if isinstance(v, bool) else [flag, str(v)]
+    return shlex.join(args)
+
+
+def _row(name: str, r: dict) -> str:
+    s = r["summary"]
+    ml = "—" if s["mean_length_success"] is None else f"{s['mean_length_success']:.1f}"
+    lo, hi = s["success_ci95"]
+    return f"| {name} | {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {ml} |"
+
+
+def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
+    """<out>/report/: report.md, results.json, learning curves, the rollout video (copied from the stages)."""
+    from scvla.eval.plots import plot_learning_curves
+
+    o = cfg.out
+    rep = o / "report"
+    rep.mkdir(parents=True, exist_ok=True)
+    base_r = json.loads((o / "eval" / "base.json").read_text())
+    res_r = json.loads((o / "eval" / "residual.json").read_text())
+    manifest = json.loads((o / "demos" / cfg.task / "manifest.json").read_text())
+    base_sum = json.loads((o / "base" / "train_summary.json").read_text())
+    res_sum = json.loads((o / "residual" / "train_summary.json").read_text())
+    figs = [plot_learning_curves({"SPI + OAR (training episodes)": o / "residual"}, rep / "oar_train_curve.png",
+                                 source="train", window=20, title=f"{cfg.task}: Stage II training episodes"),
+            plot_learning_curves({"SPI + OAR (deterministic, eval scale)": o / "residual"}, rep / "oar_eval_curve.png",
+                                 source="eval", title=f"{cfg.task}: Stage II periodic evaluation (5 episodes)")]
+    media = []
+    for ext in (".mp4", ".png"):
+        src = o / "eval" / f"video{ext}"
+        if src.exists():
+            with atomic_path(rep / f"rollout{ext}") as tmp:
+                tmp.write_bytes(src.read_bytes())
+            media.append(f"rollout{ext}")
+    d_sr, d_len = res_r["summary"]["success_rate"] - base_r["summary"]["success_rate"], None
+    if base_r["summary"]["mean_length_success"] and res_r["summary"]["mean_length_success"]:
+        d_len = res_r["summary"]["mean_length_success"] - base_r["summary"]["mean_length_success"]
+    write_json_atomic(rep / "results.json", dict(task=cfg.task, config={k: str(v) for k, v in vars(cfg).items()},
+                                                 code=code_version(), base=base_r, residual=res_r,
+                                                 delta_success_rate=d_sr, delta_mean_length_success=d_len))
+    table = ["| policy | success (95% interval) | mean completion length of successes |", "|---|---|---|",
+             _row("SC-VLA (SPI), Stage I", base_r), _row("SC-VLA (SPI, OAR), Stage I + II", res_r)]
+    seeds = f"{base_r['config']['seed']}..{base_r['config']['seed'] + cfg.eval_episodes - 1}"
+    lines = [f"# SC-VLA pipeline report: {cfg.task}", "",
+             f"Made by `{command_of(cfg)}` at commit `{(code_version().get('commit') or '?')[:10]}`. Evaluation seeds {seeds} (never used for demos "
+             "or training).", "", *table, "",
+             f"OAR effect: success rate {d_sr:+.2f}" + (f", completion length {d_len:+.1f} steps" if d_len is not None
+                                                       else "") + " (same seeds for both rows).", "",
+             "## Stages", "", "| stage | command | seconds |", "|---|---|---|"]
+    state = json.loads((o / "stages.json").read_text())
+    for s in stages:
+        lines.append(f"| {s.name} | `{s.command}` | {state.get(s.name, {}).get('seconds', '—')} |")
+    lines += ["", "## Details", "",
+              f"* Demonstrations: {manifest['num_episodes']} successful ({manifest['stats']['attempts']} seeds tried), "
+              f"mean length {manifest['mean_length']:.1f}, control mode {manifest.get('control_mode')}.",
+              f"* Stage I: {base_sum['steps']} steps in {base_sum['seconds']:.0f} s; validation "
+              + ", ".join(f"{k.split('/')[-1]} {v:.4f}" for k, v in base_sum.items() if k.startswith("val/")) + ".",
+              f"* Stage II: {res_sum['steps']} env steps, {res_sum['updates']} SAC updates, {res_sum['episodes']} "
+              f"episodes in {res_sum['seconds']:.0f} s ({res_sum['env_steps_per_s']} env steps/s without evaluation).",
+              "", "## Figures", "", "![Stage II training](oar_train_curve.png)", "",
+              "![Stage II evaluation](oar_eval_curve.png)", ""]
+    lines += [f"Rollout of the final policy (seed {base_r['config']['seed']}): [{m}]({m})" for m in media]
+    with atomic_path(rep / "report.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    print("\n" + "\n".join(table))
+    print(f"\nOAR effect: success rate {d_sr:+.2f}" + (f", completion length {d_len:+.1f}" if d_len is not None else ""))
+    print(f"report: {rep / 'report.md'}  (+ results.json, {', '.join(p.name for p in figs)}"
+          + (f", {', '.join(media)}" if media else "") + ")")
+    return rep / "report.md"
+
+
+def run_pipeline(cfg: PipelineConfig) -> Path | None:
+    resolve_tasks(cfg.task)  # a wrong task name fails here, in one line
+    if "," in cfg.task or cfg.task == "all":
+        raise ScvlaError("scvla pipeline runs one task; use `scvla reproduce` for several")
+    stages = plan(cfg)
+    runner = StageRunner(cfg.out / "stages.json", jobs=1)
+    if cfg.dry_run:
+        assign_keys(stages)
+        for i, s in enumerate(stages, 1):
+            print(f"[{i}/{len(stages)}] {s.name:15s} {runner.status(s):8s} $ {s.command}")
+        return None
+    print(f"[pipeline] {cfg.task}: {len(stages)} stages -> {cfg.out} (re-run to resume; finished stages are cached)")
+    runner.run(stages, header=lambda i, n, s, what: print(f"\n=== [{i}/{n}] {s.name}: {what}", flush=True))
+    return write_report(cfg, stages)
+
+
+__all__ = ["PipelineConfig", "command_of", "plan", "run_pipeline", "write_report"]

@@ -1,0 +1,199 @@
+"""Cached, resumable stages: the machinery behind `scvla pipeline` and `scvla reproduce`.
+
+A stage is one `scvla` sub-command (its argv), the paths it writes, and the stages it needs.
+Its key hashes its argv and the keys of the stages it needs, so changing one stage's config
+changes its key and the keys of everything downstream, and nothing upstream.
+
+    runner = StageRunner(state_file=Path("outputs/demo/stages.json"))
+    runner.run([Stage("demos", ["demos", "--task", "PlaceSphere-v1", ...], outputs=[...]), ...])
+
+Per stage, in order:
+  * recorded as done with the same key and its outputs present -> cached, skipped;
+  * recorded with another key -> its outputs are deleted (only if `owned`) and it runs afresh;
+  * otherwise it runs. Every sub-command resumes its own partial work (demos keep finished
+    episodes, trainings continue from their last checkpoint), so an interrupted stage continues;
+  * `adopt(stage)` may accept outputs made before the runner existed (e.g. an evaluation JSON
+    whose recorded command is this stage's command).
+
+Stages run as `python -m scvla.cli ARGV` child processes: one at a time with their output on the
+terminal, or `jobs` at a time (dependencies respected) with one log file each.
+The state file is rewritten atomically after every stage.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from scvla.errors import ScvlaError
+from scvla.io import write_json_atomic
+
+
+@dataclass
+class Stage:
+    name: str
+    """Unique within a plan, e.g. 'train-base/PlaceSphere-v1/full'."""
+    argv: list[str]
+    """Arguments of the `scvla` command that does the work."""
+    outputs: list[Path]
+    """Files or folders the stage writes; all must exist for it to count as done."""
+    needs: list[str] = field(default_factory=list)
+    """Names of the stages whose outputs it reads."""
+    owned: bool = True
+    """Its outputs belong to this plan alone and may be deleted when its config changes."""
+    key: str = ""
+
+    @property
+    def command(self) -> str:
+        return shlex.join(["scvla", *self.argv])
+
+
+def assign_keys(stages: list[Stage]) -> None:
+    by_name = {s.name: s for s in stages}
+    if len(by_name) != len(stages):
+        raise ValueError("stage names must be unique")
+    for s in stages:  # stages come in dependency order
+        missing = [n for n in s.needs if n not in by_name or not by_name[n].key]
+        if missing:
+            raise ValueError(f"stage {s.name!r} needs {missing}, which must come before it")
+        blob = json.dumps([s.argv, [by_name[n].key for n in s.needs]])
+        s.key = hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+class StageRunner:
+    def __init__(self, state_file: Path, jobs: int = 1, log_dir: Path | None = None,
+                 adopt: Callable[[Stage], bool] | None = None, env: dict | None = None,
+                 program: list[str] | None = None):
+        self.state_file = Path(state_file)
+        self.jobs = max(1, jobs)
+        self.log_dir = Path(log_dir) if log_dir else self.state_file.parent / "logs"
+        self.adopt = adopt
+        self.env = env
+        self.program = program or [sys.executable, "-m", "scvla.cli"]  # tests pass a stand-in
+        self.state = self._load()
+
+    def _load(self) -> dict:
+        if not self.state_file.exists():
+            return {}
+        try:
+            state = json.loads(self.state_file.read_text())
+            assert isinstance(state, dict)
+            return state
+        except (json.JSONDecodeError, AssertionError, UnicodeDecodeError):
+            raise ScvlaError(f"{self.state_file} is not a valid stage record (corrupt?): delete it to re-check "
+                             "every stage (finished work is kept by the stages themselves)") from None
+
+    def _record(self, s: Stage, seconds: float) -> None:
+        self.state[s.name] = dict(key=s.key, command=s.command, seconds=round(seconds, 1),
+                                  finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        write_json_atomic(self.state_file, self.state)
+
+    def status(self, s: Stage) -> str:
+        """'done', 'changed' (done with another config) or 'todo'."""
+        rec = self.state.get(s.name)
+        present = all(Path(p).exists() for p in s.outputs)
+        if rec and rec.get("key") == s.key and present:
+            return "done"
+        if rec and rec.get("key") != s.key:
+            return "changed"
+        return "todo"
+
+    def _prepare(self, s: Stage) -> bool:
+        """True when the stage has to run; clears outputs of a changed stage."""
+        st = self.status(s)
+        if st == "done":
+            return False
+        if st == "changed":
+            if s.owned:
+                for p in s.outputs:
+                    p = Path(p)
+                    if p.is_dir():
+                        shutil.rmtree(p)
+                    elif p.exists():
+                        p.unlink()
+            self.state.pop(s.name, None)
+        elif self.adopt is not None and self.adopt(s):
+            self._record(s, 0.0)
+            return False
+        return True
+
+    def _spawn(self, s: Stage, log: Path | None) -> subprocess.Popen:
+        cmd = [*self.program, *s.argv]
+        env = {**os.environ, **(self.env or {})}
+        if log is None:
+            return subprocess.Popen(cmd, env=env)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        f = open(log, "ab")
+        f.write(f"\n$ {s.command}\n".encode())
+        f.flush()
+        return subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
+
+    def run(self, stages: list[Stage], header: Callable[[int, int, Stage, str], None] | None = None) -> dict[str, str]:
+        """Run what is not done; returns {name: 'cached' | 'ran'}. Stops at the first failure."""
+        assign_keys(stages)
+        by_name = {s.name: s for s in stages}
+        outcome: dict[str, str] = {}
+        pending = list(stages)
+        running: dict[str, tuple[subprocess.Popen, float, Path | None]] = {}
+        n = len(stages)
+        say = header or (lambda i, n, s, what: print(f"[{i}/{n}] {s.name}: {what}", flush=True))
+        index = {s.name: i + 1 for i, s in enumerate(stages)}
+        try:
+            while pending or running:
+                # start every stage whose needs are met, up to `jobs` at once
+                for s in list(pending):
+                    if len(running) >= self.jobs:
+                        break
+                    if any(d not in outcome for d in s.needs):
+                        continue
+                    pending.remove(s)
+                    if not self._prepare(s):
+                        outcome[s.name] = "cached"
+                        say(index[s.name], n, s, "cached")
+                        continue
+                    log = None if self.jobs == 1 else self.log_dir / (s.name.replace("/", "__") + ".log")
+                    say(index[s.name], n, s, f"running  $ {s.command}" + (f"  (log: {log})" if log else ""))
+                    running[s.name] = (self._spawn(s, log), time.time(), log)
+                if not running:
+                    if pending:  # needs that can never be met
+                        raise ScvlaError(f"stages {[s.name for s in pending]} wait on stages that did not run")
+                    break
+                time.sleep(0.2)
+                for name, (proc, t0, log) in list(running.items()):
+                    rc = proc.poll()
+                    if rc is None:
+                        continue
+                    del running[name]
+                    s = by_name[name]
+                    if rc != 0:
+                        where = f"; see {log}" if log else ""
+                        raise ScvlaError(f"stage {name!r} failed (exit code {rc}){where}. Fix the cause and re-run "
+                                         "the same command: finished stages are kept, this one resumes")
+                    missing = [str(p) for p in s.outputs if not Path(p).exists()]
+                    if missing:
+                        raise ScvlaError(f"stage {name!r} finished without writing {missing}")
+                    self._record(s, time.time() - t0)
+                    outcome[name] = "ran"
+                    say(index[name], n, s, f"done in {time.time() - t0:.0f} s")
+        finally:
+            for proc, _, _ in running.values():  # interrupted or failed: stop the others; they resume next time
+                if proc.poll() is None:
+                    proc.terminate()
+            for proc, _, _ in running.values():
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        return outcome
+
+
+__all__ = ["Stage", "StageRunner", "assign_keys"]

@@ -1,0 +1,66 @@
+"""`scvla pipeline` end to end on real ManiSkill at a tiny size: report folder, caching, partial re-runs."""
+
+import dataclasses
+import json
+import shutil
+
+import pytest
+
+from scvla.cli import main
+from scvla.pipeline.main_job import PipelineConfig, run_pipeline
+
+TASK = "PlaceSphere-v1"
+
+
+@pytest.fixture(scope="module")
+def tiny(place_sphere_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline")
+    shutil.copytree(place_sphere_demos, out / "demos" / TASK)  # the demos stage finds them done and resumes
+    cfg = PipelineConfig(task=TASK, out=out, demos=2, base_steps=30, base_threads=1, rl_steps=576,
+                         rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2, max_episode_steps=40)
+    report = run_pipeline(cfg)
+    return cfg, report
+
+
+def test_pipeline_writes_the_report_folder(tiny):
+    cfg, report = tiny
+    rep = cfg.out / "report"
+    text = report.read_text()
+    assert report == rep / "report.md"
+    assert f"Made by `scvla pipeline --out {cfg.out} --demos 2 --base-steps 30" in text
+    assert "| SC-VLA (SPI), Stage I |" in text and "| SC-VLA (SPI, OAR), Stage I + II |" in text
+    res = json.loads((rep / "results.json").read_text())
+    assert res["base"]["summary"]["episodes"] == 2 and res["residual"]["summary"]["episodes"] == 2
+    assert res["residual"]["policy"]["kind"] == "residual" and res["base"]["policy"]["kind"] == "spi"
+    assert res["residual"]["policy"]["curves"]["train"]["rows"]  # learning curves travel with the result
+    for png in ("oar_train_curve.png", "oar_eval_curve.png"):
+        assert (rep / png).read_bytes()[:4] == b"\x89PNG"
+    media = [p for p in ("rollout.mp4", "rollout.png") if (rep / p).exists()]
+    assert media and (rep / media[0]).stat().st_size > 1000
+    state = json.loads((cfg.out / "stages.json").read_text())
+    assert list(state) == ["demos", "train-base", "eval-base", "train-residual", "eval-residual", "video"]
+
+
+def test_rerun_is_cached_and_a_changed_stage_reruns_only_downstream(tiny, capsys):
+    cfg, _ = tiny
+    before = json.loads((cfg.out / "stages.json").read_text())
+    base_mtime = (cfg.out / "base" / "checkpoint" / "model.safetensors").stat().st_mtime
+    run_pipeline(cfg)
+    assert json.loads((cfg.out / "stages.json").read_text()) == before  # nothing ran again
+    run_pipeline(dataclasses.replace(cfg, rl_steps=640))
+    after = json.loads((cfg.out / "stages.json").read_text())
+    for name in ("demos", "train-base", "eval-base"):
+        assert after[name] == before[name]
+    for name in ("train-residual", "eval-residual", "video"):
+        assert after[name]["key"] != before[name]["key"]
+    assert (cfg.out / "base" / "checkpoint" / "model.safetensors").stat().st_mtime == base_mtime
+    assert json.loads((cfg.out / "residual" / "train_summary.json").read_text())["steps"] == 640
+
+
+def test_pipeline_bad_input_is_one_line(tmp_path, capsys):
+    assert main(["pipeline", "--task", "StackCub-v1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("scvla: error: unknown task 'StackCub-v1'") and "\n" not in err
+    (tmp_path / "stages.json").write_text("{oops")
+    assert main(["pipeline", "--out", str(tmp_path)]) == 2
+    assert "not a valid stage record" in capsys.readouterr().err

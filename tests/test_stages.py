@@ -1,0 +1,82 @@
+"""The stage runner: caching, downstream-only re-runs on a config change, failures, corrupt state.
+
+The stand-in program is a few lines of Python that write the stage's output file and log each
+run, so these tests check the runner's decisions, not a simulator."""
+
+import json
+import sys
+
+import pytest
+
+from scvla.errors import ScvlaError
+from scvla.pipeline.stages import Stage, StageRunner
+
+PROGRAM = """
+import sys, pathlib
+out, tag, log = sys.argv[1], sys.argv[2], sys.argv[3]
+with open(log, "a") as f:
+    f.write(tag + "\\n")
+if tag.startswith("fail"):
+    sys.exit(3)
+pathlib.Path(out).write_text(tag)
+"""
+
+
+@pytest.fixture
+def setup(tmp_path):
+    prog = tmp_path / "prog.py"
+    prog.write_text(PROGRAM)
+    log = tmp_path / "runs.log"
+
+    def plan(b_tag="b1", c_tag="c1"):
+        return [Stage("a", [str(tmp_path / "a.txt"), "a1", str(log)], [tmp_path / "a.txt"]),
+                Stage("b", [str(tmp_path / "b.txt"), b_tag, str(log)], [tmp_path / "b.txt"], needs=["a"]),
+                Stage("c", [str(tmp_path / "c.txt"), c_tag, str(log)], [tmp_path / "c.txt"], needs=["b"])]
+
+    def runner(jobs=1):
+        return StageRunner(tmp_path / "stages.json", jobs=jobs, program=[sys.executable, str(prog)])
+
+    def ran():
+        return log.read_text().split() if log.exists() else []
+
+    return tmp_path, plan, runner, ran
+
+
+def test_cached_then_only_downstream_of_a_change_reruns(setup):
+    tmp, plan, runner, ran = setup
+    assert runner().run(plan()) == {"a": "ran", "b": "ran", "c": "ran"}
+    assert runner().run(plan()) == {"a": "cached", "b": "cached", "c": "cached"}
+    assert ran() == ["a1", "b1", "c1"]
+    out = runner().run(plan(b_tag="b2"))  # b's config changed: b and c re-run, a is kept
+    assert out == {"a": "cached", "b": "ran", "c": "ran"} and ran() == ["a1", "b1", "c1", "b2", "c1"]
+    assert (tmp / "b.txt").read_text() == "b2"
+    assert runner().run(plan(b_tag="b2", c_tag="c2")) == {"a": "cached", "b": "cached", "c": "ran"}
+    (tmp / "a.txt").unlink()  # an output that went missing is made again (and its dependants are still valid)
+    assert runner(jobs=2).run(plan(b_tag="b2", c_tag="c2"))["a"] == "ran"
+
+
+def test_failure_stops_keeps_finished_stages_and_resumes(setup):
+    tmp, plan, runner, ran = setup
+    with pytest.raises(ScvlaError, match="stage 'b' failed .exit code 3.*re-run"):
+        runner().run(plan(b_tag="fail"))
+    assert ran() == ["a1", "fail"] and not (tmp / "c.txt").exists()
+    assert set(json.loads((tmp / "stages.json").read_text())) == {"a"}
+    assert runner().run(plan()) == {"a": "cached", "b": "ran", "c": "ran"}
+
+
+def test_adopted_outputs_and_corrupt_state(setup):
+    tmp, plan, _, ran = setup
+    (tmp / "a.txt").write_text("made earlier")
+    r = StageRunner(tmp / "stages.json", adopt=lambda s: s.name == "a" and (tmp / "a.txt").exists(),
+                    program=[sys.executable, str(tmp / "prog.py")])
+    assert r.run(plan())["a"] == "cached" and ran() == ["b1", "c1"]
+    (tmp / "stages.json").write_text('{"a": {"key": ')  # torn write of an old, non-atomic tool
+    with pytest.raises(ScvlaError, match="not a valid stage record"):
+        StageRunner(tmp / "stages.json")
+
+
+def test_stage_that_writes_nothing_is_an_error(setup):
+    tmp, _, runner, _ = setup
+    bad = [Stage("a", [str(tmp / "elsewhere.txt"), "a1", str(tmp / "log")], [tmp / "a.txt"])]
+    with pytest.raises(ScvlaError, match="without writing"):
+        runner().run(bad)
