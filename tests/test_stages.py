@@ -51,8 +51,12 @@ def test_cached_then_only_downstream_of_a_change_reruns(setup):
     assert out == {"a": "cached", "b": "ran", "c": "ran"} and ran() == ["a1", "b1", "c1", "b2", "c1"]
     assert (tmp / "b.txt").read_text() == "b2"
     assert runner().run(plan(b_tag="b2", c_tag="c2")) == {"a": "cached", "b": "cached", "c": "ran"}
-    (tmp / "a.txt").unlink()  # an output that went missing is made again (and its dependants are still valid)
-    assert runner(jobs=2).run(plan(b_tag="b2", c_tag="c2"))["a"] == "ran"
+    # an upstream output that went missing is not remade while everything after it is done ...
+    (tmp / "a.txt").unlink()
+    assert runner().run(plan(b_tag="b2", c_tag="c2")) == {"a": "skipped", "b": "cached", "c": "cached"}
+    # ... but it is as soon as a stage that reads it has to run
+    assert runner(jobs=2).run(plan(b_tag="b3", c_tag="c2")) == {"a": "ran", "b": "ran", "c": "ran"}
+    assert ran()[-3:] == ["a1", "b3", "c2"]
 
 
 def test_failure_stops_keeps_finished_stages_and_resumes(setup):
@@ -70,6 +74,10 @@ def test_adopted_outputs_and_corrupt_state(setup):
     r = StageRunner(tmp / "stages.json", adopt=lambda s: s.name == "a" and (tmp / "a.txt").exists(),
                     program=[sys.executable, str(tmp / "prog.py")])
     assert r.run(plan())["a"] == "cached" and ran() == ["b1", "c1"]
+    # a training stage whose evaluation was adopted is not run again (its run folder may be long gone)
+    (tmp / "c.txt").write_text("made earlier")
+    r2 = StageRunner(tmp / "stages2.json", adopt=lambda s: s.name == "c", program=[sys.executable, str(tmp / "prog.py")])
+    assert r2.run(plan(b_tag="bX")) == {"a": "skipped", "b": "skipped", "c": "cached"} and ran() == ["b1", "c1"]
     (tmp / "stages.json").write_text('{"a": {"key": ')  # torn write of an old, non-atomic tool
     with pytest.raises(ScvlaError, match="not a valid stage record"):
         StageRunner(tmp / "stages.json")

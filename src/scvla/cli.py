@@ -17,6 +17,7 @@ from scvla.errors import ScvlaError
 from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.pipeline.main_job import PipelineConfig
+from scvla.pipeline.reproduce import ReproduceConfig
 from scvla.train.base import TrainBaseConfig
 from scvla.train.residual import TrainResidualConfig
 
@@ -121,8 +122,19 @@ class Pipeline(PipelineConfig):
         run_pipeline(self)
 
 
+@dataclass(frozen=True)
+class Reproduce(ReproduceConfig):
+    """The paper's Tables 1-3 and Fig. 6 at a named budget profile, as cached stages (resumable in pieces)."""
+
+    def run(self) -> None:
+        from scvla.pipeline.reproduce import run_reproduce
+
+        run_reproduce(self)
+
+
 Commands = Union[
     Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
+    Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
     Annotated[Demos, tyro.conf.subcommand("demos")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],

@@ -107,12 +107,36 @@ class StageRunner:
             return "changed"
         return "todo"
 
-    def _prepare(self, s: Stage) -> bool:
-        """True when the stage has to run; clears outputs of a changed stage."""
+    def _done(self, s: Stage) -> bool:
+        """Done with this key, or adopted (outputs made earlier by the same command)."""
         st = self.status(s)
-        if st == "done":
-            return False
-        if st == "changed":
+        if st == "todo" and self.adopt is not None and self.adopt(s):
+            self._record(s, 0.0)
+            return True
+        return st == "done"
+
+    def _needed(self, stages: list[Stage]) -> set[str]:
+        """Stages to run: not done, and some stage downstream (or the stage itself, at the end) is not done.
+        A training stage whose every evaluation is done is not run again even if its run folder is gone."""
+        done = {s.name: self._done(s) for s in stages}
+        users: dict[str, list[str]] = {s.name: [] for s in stages}
+        for s in stages:
+            for d in s.needs:
+                users[d].append(s.name)
+        needed: set[str] = set()
+        for s in reversed(stages):
+            if not done[s.name] and (not users[s.name] or any(u in needed for u in users[s.name])):
+                needed.add(s.name)
+        for s in reversed(stages):  # what a needed stage reads must exist
+            if s.name in needed:
+                for d in s.needs:
+                    dep = next(x for x in stages if x.name == d)
+                    if not all(Path(p).exists() for p in dep.outputs) or not done[d]:
+                        needed.add(d)
+        return needed
+
+    def _clear_if_changed(self, s: Stage) -> None:
+        if self.status(s) == "changed":
             if s.owned:
                 for p in s.outputs:
                     p = Path(p)
@@ -121,10 +145,6 @@ class StageRunner:
                     elif p.exists():
                         p.unlink()
             self.state.pop(s.name, None)
-        elif self.adopt is not None and self.adopt(s):
-            self._record(s, 0.0)
-            return False
-        return True
 
     def _spawn(self, s: Stage, log: Path | None) -> subprocess.Popen:
         cmd = [*self.program, *s.argv]
@@ -138,7 +158,7 @@ class StageRunner:
         return subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
 
     def run(self, stages: list[Stage], header: Callable[[int, int, Stage, str], None] | None = None) -> dict[str, str]:
-        """Run what is not done; returns {name: 'cached' | 'ran'}. Stops at the first failure."""
+        """Run what is needed; returns {name: 'cached' | 'skipped' | 'ran'}. Stops at the first failure."""
         assign_keys(stages)
         by_name = {s.name: s for s in stages}
         outcome: dict[str, str] = {}
@@ -147,6 +167,7 @@ class StageRunner:
         n = len(stages)
         say = header or (lambda i, n, s, what: print(f"[{i}/{n}] {s.name}: {what}", flush=True))
         index = {s.name: i + 1 for i, s in enumerate(stages)}
+        needed = self._needed(stages)
         try:
             while pending or running:
                 # start every stage whose needs are met, up to `jobs` at once
@@ -156,10 +177,12 @@ class StageRunner:
                     if any(d not in outcome for d in s.needs):
                         continue
                     pending.remove(s)
-                    if not self._prepare(s):
-                        outcome[s.name] = "cached"
-                        say(index[s.name], n, s, "cached")
+                    if s.name not in needed:
+                        outcome[s.name] = "cached" if self.status(s) == "done" else "skipped"
+                        say(index[s.name], n, s, "cached" if outcome[s.name] == "cached"
+                            else "skipped (everything after it is done)")
                         continue
+                    self._clear_if_changed(s)
                     log = None if self.jobs == 1 else self.log_dir / (s.name.replace("/", "__") + ".log")
                     say(index[s.name], n, s, f"running  $ {s.command}" + (f"  (log: {log})" if log else ""))
                     running[s.name] = (self._spawn(s, log), time.time(), log)

@@ -1,0 +1,192 @@
+"""`scvla reproduce`: the paper's tables as one resumable plan of stages.
+
+    scvla reproduce --profile cpu --dry-run           # the plan and what is already done
+    scvla reproduce --profile cpu --jobs 2            # run what is missing, two stages at a time
+    scvla reproduce --profile cpu --only fig6 --tasks PlaceSphere-v1
+
+Groups (`--only`):
+    table1     per task: flow-matching DiT without imagination (`no_both`, our GR00T-N1.5-style row),
+               SC-VLA (SPI) (`full`), SC-VLA (SPI, OAR); 50 evaluation episodes each (Tables 1 and 2)
+    table3     per task: SPI without ds, without progress (with table1's rows: Table 3)
+    multitask  one language-conditioned policy on all four tasks, `full` and `no_both`, evaluated per task
+    fig6       PlaceSphere and PegInsertionSide: OAR without the guidance reward (sparse r_env) and
+               with a constant guidance weight, next to the full OAR run (Fig. 6)
+
+Profiles: `paper` uses the paper's budgets (Stage I 50k steps; Stage II Table 8's 0.5M-3M env steps;
+sized for a GPU); `cpu` what fits a 2-core machine (Stage I 12k steps of the 1.6M-parameter DiT,
+Stage II 40k-48k env steps at batch 256, Fig. 6 ablations 24k env steps). Both: 100 demos per task,
+50 evaluation episodes from seed 1000000 (demos use seeds from 0, Stage II training from 2000000).
+
+Outputs use the standard folders (data/demos, runs/base, runs/residual) and results/<group>_<profile>/,
+so runs made by hand with the same commands count as done; `scvla report` rebuilds results/README.md.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from scvla.envs.tasks import PAPER_TASKS, resolve_tasks
+from scvla.errors import ScvlaError
+from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+
+GROUPS = ("table1", "table3", "multitask", "fig6")
+FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
+FIG6_VARIANTS = {"no_guide_sparse": ["--no-use-guidance", "--r-env", "sparse"], "eta_constant": ["--eta", "constant"]}
+
+
+@dataclass(frozen=True)
+class Profile:
+    base_budget: str
+    rl_budget: str
+    fig6_steps: int | None
+    """Env steps of the Fig. 6 ablation runs (None: the budget's own)."""
+    demos: int = 100
+    episodes: int = 50
+
+
+PROFILES = {"paper": Profile("paper", "paper", None), "cpu": Profile("cpu", "cpu", 24_000)}
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """`scvla reproduce`: the paper's Tables 1-3 and Fig. 6 as cached, resumable stages."""
+
+    profile: Literal["paper", "cpu"] = "cpu"
+    """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
+    only: tuple[Literal["table1", "table3", "multitask", "fig6"], ...] = GROUPS
+    """Groups of runs to include."""
+    tasks: str = "all"
+    """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
+    jobs: int = 1
+    """Stages run at once (one torch thread each); with > 1 each stage logs to runs/reproduce_<profile>/logs/."""
+    dry_run: bool = False
+    """Print every stage with its state (done / todo / changed) and stop."""
+    report: bool = True
+    """Rebuild results/README.md at the end."""
+
+
+def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: Profile) -> Stage:
+    return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
+                        "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False)
+
+
+def build_plan(cfg: ReproduceConfig) -> list[Stage]:
+    prof = PROFILES[cfg.profile]
+    tasks = resolve_tasks(cfg.tasks)
+    unknown = [t for t in tasks if t not in PAPER_TASKS]
+    if unknown:
+        raise ScvlaError(f"scvla reproduce covers the paper's tasks {list(PAPER_TASKS)}, not {unknown}")
+    res_base, res_oar = Path(f"results/base_{cfg.profile}"), Path(f"results/oar_{cfg.profile}")
+    stages: dict[str, Stage] = {}
+
+    def add(s: Stage) -> None:
+        stages.setdefault(s.name, s)
+
+    def demos(t: str) -> str:
+        add(Stage(f"demos/{t}", ["demos", "--task", t, "--num", str(prof.demos)], [Path("data/demos") / t /
+                                                                                  "manifest.json"], owned=False))
+        return f"demos/{t}"
+
+    def base(t: str, ablation: str) -> str:
+        needs = [demos(x) for x in (PAPER_TASKS if t == "all" else [t])]
+        run = Path("runs/base") / f"{t}__{ablation}__s42"
+        name = f"train-base/{t}/{ablation}"
+        add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", prof.base_budget,
+                         "--no-progress"], [run / "checkpoint" / "config.json", run / "train_summary.json"],
+                  needs=needs, owned=False))
+        return name
+
+    def eval_base(t: str, ablation: str, on: str | None = None) -> None:
+        trained = base(t, ablation)
+        on = on or t
+        out = res_base / (f"{t}__{ablation}.json" if t != "all" else f"all__{ablation}__{on}.json")
+        add(_eval(f"eval-base/{t}/{ablation}" + (f"/{on}" if t == "all" else ""), trained,
+                  Path("runs/base") / f"{t}__{ablation}__s42" / "checkpoint", on, out, prof))
+
+    def oar(t: str, variant: str, flags: list[str], steps: int | None) -> None:
+        trained = base(t, "full")
+        run = Path("runs/residual") / f"{t}__{variant}__s0"
+        extra = ["--total-steps", str(steps)] if steps else []
+        add(Stage(f"train-residual/{t}/{variant}",
+                  ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s42" / "checkpoint"), "--task", t,
+                   "--budget", prof.rl_budget, "--out", str(run), "--no-progress", *extra, *flags],
+                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False))
+        add(_eval(f"eval-residual/{t}/{variant}", f"train-residual/{t}/{variant}", run / "checkpoint", t,
+                  res_oar / f"{t}__{variant}.json", prof))
+
+    for t in tasks:
+        if "table1" in cfg.only:
+            eval_base(t, "no_both")
+            eval_base(t, "full")
+            oar(t, "full", [], None)
+        if "table3" in cfg.only:
+            eval_base(t, "no_ds")
+            eval_base(t, "no_progress")
+        if "fig6" in cfg.only and t in FIG6_TASKS:
+            oar(t, "full", [], None)
+            for variant, flags in FIG6_VARIANTS.items():
+                oar(t, variant, flags, prof.fig6_steps)
+    if "multitask" in cfg.only:
+        for ablation in ("full", "no_both"):
+            for t in PAPER_TASKS:
+                eval_base("all", ablation, on=t)
+    return list(stages.values())
+
+
+def _strip(argv: list[str]) -> list[str]:
+    """An eval command without the switches that do not change its result (workers, progress bar)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a == "--workers":
+            skip = True
+            continue
+        if a not in ("--no-progress", "--progress"):
+            out.append(a)
+    return out
+
+
+def adopt_existing(s: Stage) -> bool:
+    """An evaluation JSON made earlier by the same command (up to workers / progress) counts as done."""
+    if s.argv[0] != "eval" or not s.outputs[0].exists():
+        return False
+    try:
+        recorded = shlex.split(json.loads(s.outputs[0].read_text()).get("command", ""))
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        return False
+    return _strip(recorded[1:]) == _strip(s.argv)
+
+
+def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
+    if cfg.jobs < 1:
+        raise ScvlaError(f"--jobs must be >= 1, got {cfg.jobs}")
+    stages = build_plan(cfg)
+    root = Path(f"runs/reproduce_{cfg.profile}")
+    runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt_existing)
+    if cfg.dry_run:
+        assign_keys(stages)
+        counts: dict[str, int] = {}
+        for i, s in enumerate(stages, 1):
+            st = runner.status(s)
+            if st == "todo" and adopt_existing(s):
+                st = "done (adopted)"
+            counts[st] = counts.get(st, 0) + 1
+            print(f"[{i:3d}/{len(stages)}] {st:14s} {s.name:42s} $ {s.command}")
+        print("  ".join(f"{k}: {v}" for k, v in counts.items()))
+        return stages
+    print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
+    runner.run(stages)
+    if cfg.report:
+        from scvla.eval.report import ReportConfig, write_report
+
+        write_report(ReportConfig())
+    return stages
+
+
+__all__ = ["GROUPS", "PROFILES", "ReproduceConfig", "adopt_existing", "build_plan", "run_reproduce"]

@@ -1,0 +1,55 @@
+"""`scvla reproduce`: the plan covers the paper's tables, and earlier results made by the same command count."""
+
+import json
+import shlex
+
+import pytest
+
+from scvla.errors import ScvlaError
+from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
+
+
+def test_plan_covers_tables_and_fig6():
+    stages = build_plan(ReproduceConfig(profile="cpu"))
+    names = [s.name for s in stages]
+    assert len(names) == len(set(names))
+    evals = [s for s in stages if s.argv[0] == "eval"]
+    per_task = {s.name for s in evals if s.name.startswith("eval-base/") and "/all/" not in s.name}
+    assert len(per_task) == 4 * 4  # four tasks x (full, no_both, no_ds, no_progress)
+    assert {n.split("/")[-1] for n in names if n.startswith("eval-residual/")} == {"full", "no_guide_sparse",
+                                                                                    "eta_constant"}
+    fig6 = {n.split("/")[1] for n in names if n.endswith(("no_guide_sparse", "eta_constant"))}
+    assert fig6 == {"PlaceSphere-v1", "PegInsertionSide-v1"}
+    assert sum(1 for n in names if n.startswith("eval-base/all/")) == 8  # multi-task, evaluated per task
+    for s in evals:  # 50 episodes from the default evaluation seed, never a demo / training seed
+        assert s.argv[s.argv.index("--episodes") + 1] == "50" and "--seed" not in s.argv
+    order = {n: i for i, n in enumerate(names)}
+    assert all(order[d] < order[s.name] for s in stages for d in s.needs)
+    ablation = next(s for s in stages if s.name == "train-residual/PlaceSphere-v1/no_guide_sparse")
+    assert ablation.argv[-5:] == ["--total-steps", "24000", "--no-use-guidance", "--r-env", "sparse"]
+    paper = build_plan(ReproduceConfig(profile="paper", only=("fig6",)))
+    assert all("--total-steps" not in s.argv for s in paper) and all(
+        s.argv[s.argv.index("--budget") + 1] == "paper" for s in paper if "--budget" in s.argv)
+    sub = build_plan(ReproduceConfig(only=("table3",), tasks="PlaceSphere-v1"))
+    assert [s.name for s in sub if s.argv[0] == "eval"] == ["eval-base/PlaceSphere-v1/no_ds",
+                                                           "eval-base/PlaceSphere-v1/no_progress"]
+    with pytest.raises(ScvlaError, match="paper's tasks"):
+        build_plan(ReproduceConfig(tasks="PickCube-v1"))
+
+
+def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    stage = next(s for s in build_plan(ReproduceConfig(only=("table1",), tasks="StackCube-v1"))
+                 if s.name == "eval-base/StackCube-v1/full")
+    out = stage.outputs[0]
+    out.parent.mkdir(parents=True)
+    assert not adopt_existing(stage)  # nothing there yet
+    cmd = ["scvla", *stage.argv]
+    cmd[cmd.index("--workers") + 1] = "2"  # workers do not change a result
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd)}))
+    assert adopt_existing(stage)
+    cmd[cmd.index("--episodes") + 1] = "20"  # other episodes do
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd)}))
+    assert not adopt_existing(stage)
+    out.write_text("{torn")
+    assert not adopt_existing(stage)
