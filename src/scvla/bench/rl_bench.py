@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shlex
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -117,7 +120,8 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
         raise ScvlaError(f"no base checkpoint at {base}: train one with `scvla train-base --task {cfg.task} "
                          "--budget cpu` or pass --base")
     sac = sac_config_for(cfg.task, cfg.budget)
-    res: dict = dict(task=cfg.task, budget=cfg.budget, steps=cfg.steps, code=code_version())
+    res: dict = dict(task=cfg.task, budget=cfg.budget, steps=cfg.steps, command=shlex.join(["scvla", *sys.argv[1:]]),
+                     code=code_version(), cpus=os.cpu_count())
     res["bare_steps_per_s"] = _bare_rate(cfg.task, cfg.bare_steps, cfg.max_episode_steps)
     print(f"bare ManiSkill ({cfg.task}, state, 1 process): {res['bare_steps_per_s']:.1f} steps/s", flush=True)
     with tempfile.TemporaryDirectory(prefix="scvla-rl-bench-") as tmp:
