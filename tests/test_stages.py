@@ -88,3 +88,33 @@ def test_stage_that_writes_nothing_is_an_error(setup):
     bad = [Stage("a", [str(tmp / "elsewhere.txt"), "a1", str(tmp / "log")], [tmp / "a.txt"])]
     with pytest.raises(ScvlaError, match="without writing"):
         runner().run(bad)
+
+
+def test_sigterm_stops_the_running_stage(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    slow = tmp_path / "slow.py"
+    slow.write_text("import sys, time, pathlib\npathlib.Path(sys.argv[1]).write_text('started')\ntime.sleep(60)\n")
+    driver = tmp_path / "driver.py"
+    driver.write_text(f"""
+import sys
+from pathlib import Path
+from scvla.pipeline.stages import Stage, StageRunner
+r = StageRunner(Path({str(tmp_path / 'stages.json')!r}), program=[sys.executable, {str(slow)!r}])
+try:
+    r.run([Stage("slow", [{str(tmp_path / 'pid.txt')!r}], [Path({str(tmp_path / 'never.txt')!r})])])
+except KeyboardInterrupt:
+    print("stopped")
+""")
+    proc = subprocess.Popen([sys.executable, str(driver)], stdout=subprocess.PIPE, text=True)
+    deadline = time.time() + 30
+    while not (tmp_path / "pid.txt").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGTERM)
+    out, _ = proc.communicate(timeout=40)
+    assert "stopped" in out
+    left = subprocess.run(["pgrep", "-f", str(slow)], capture_output=True, text=True).stdout.split()
+    assert left == [], "the stage's child process outlived the runner"

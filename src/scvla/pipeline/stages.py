@@ -27,8 +27,10 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +69,17 @@ def assign_keys(stages: list[Stage]) -> None:
             raise ValueError(f"stage {s.name!r} needs {missing}, which must come before it")
         blob = json.dumps([s.argv, [by_name[n].key for n in s.needs]])
         s.key = hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _stop_on_sigterm():
+    """SIGTERM (a job scheduler, `kill`) stops the stages like Ctrl-C does, so no child is left running."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 class StageRunner:
@@ -168,6 +181,7 @@ class StageRunner:
         say = header or (lambda i, n, s, what: print(f"[{i}/{n}] {s.name}: {what}", flush=True))
         index = {s.name: i + 1 for i, s in enumerate(stages)}
         needed = self._needed(stages)
+        previous = _stop_on_sigterm()
         try:
             while pending or running:
                 # start every stage whose needs are met, up to `jobs` at once
@@ -216,6 +230,8 @@ class StageRunner:
                     proc.wait(timeout=30)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
         return outcome
 
 
