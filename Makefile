@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.setup-stamp
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean lerobot-env test-baselines
 
 setup: $(STAMP)
 
@@ -23,6 +23,13 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# LeRobot baselines live in their own venv (LeRobot 0.4.4 pins torch < 2.11; scvla pins 2.13.0).
+lerobot-env:
+	bash scripts/setup_lerobot_env.sh .venv-lerobot
+
+test-baselines: setup lerobot-env
+	$(BIN)/python -m pytest -q tests/test_lerobot_export.py
 
 bench: setup
 	$(BIN)/scvla bench env

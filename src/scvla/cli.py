@@ -11,6 +11,7 @@ import tyro
 
 from scvla.bench.env_bench import EnvBenchConfig
 from scvla.bench.model_bench import ModelBenchConfig
+from scvla.baselines.export import ExportLeRobotConfig
 from scvla.bench.rl_bench import RLBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
@@ -132,6 +133,16 @@ class Reproduce(ReproduceConfig):
         run_reproduce(self)
 
 
+@dataclass(frozen=True)
+class ExportLeRobot(ExportLeRobotConfig):
+    """Write a demo folder as a LeRobotDataset with LeRobot's own writer (in the isolated LeRobot venv)."""
+
+    def run(self) -> None:
+        from scvla.baselines.export import export_lerobot
+
+        export_lerobot(self)
+
+
 Commands = Union[
     Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
@@ -141,6 +152,7 @@ Commands = Union[
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Report, tyro.conf.subcommand("report")],
+    Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],
 ]
 
 
