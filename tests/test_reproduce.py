@@ -26,7 +26,7 @@ def test_plan_covers_tables_and_fig6():
     order = {n: i for i, n in enumerate(names)}
     assert all(order[d] < order[s.name] for s in stages for d in s.needs)
     ablation = next(s for s in stages if s.name == "train-residual/PlaceSphere-v1/no_guide_sparse")
-    assert ablation.argv[-5:] == ["--total-steps", "24000", "--no-use-guidance", "--r-env", "sparse"]
+    assert ablation.argv[-5:] == ["--total-steps", "16000", "--no-use-guidance", "--r-env", "sparse"]
     paper = build_plan(ReproduceConfig(profile="paper", only=("fig6",)))
     assert all("--total-steps" not in s.argv for s in paper) and all(
         s.argv[s.argv.index("--budget") + 1] == "paper" for s in paper if "--budget" in s.argv)

@@ -14,7 +14,7 @@ Groups (`--only`):
 
 Profiles: `paper` uses the paper's budgets (Stage I 50k steps; Stage II Table 8's 0.5M-3M env steps;
 sized for a GPU); `cpu` what fits a 2-core machine (Stage I 12k steps of the 1.6M-parameter DiT,
-Stage II 40k-48k env steps at batch 256, Fig. 6 ablations 24k env steps). Both: 100 demos per task,
+Stage II 40k-48k env steps at batch 256, Fig. 6 ablations 16k env steps). Both: 100 demos per task,
 50 evaluation episodes from seed 1000000 (demos use seeds from 0, Stage II training from 2000000).
 
 Outputs use the standard folders (data/demos, runs/base, runs/residual) and results/<group>_<profile>/,
@@ -33,7 +33,7 @@ from scvla.envs.tasks import PAPER_TASKS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 
-GROUPS = ("table1", "table3", "multitask", "fig6")
+GROUPS = ("table1", "fig6", "table3", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 FIG6_VARIANTS = {"no_guide_sparse": ["--no-use-guidance", "--r-env", "sparse"], "eta_constant": ["--eta", "constant"]}
 
@@ -48,7 +48,7 @@ class Profile:
     episodes: int = 50
 
 
-PROFILES = {"paper": Profile("paper", "paper", None), "cpu": Profile("cpu", "cpu", 24_000)}
+PROFILES = {"paper": Profile("paper", "paper", None), "cpu": Profile("cpu", "cpu", 16_000)}
 
 
 @dataclass(frozen=True)
@@ -118,22 +118,24 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         add(_eval(f"eval-residual/{t}/{variant}", f"train-residual/{t}/{variant}", run / "checkpoint", t,
                   res_oar / f"{t}__{variant}.json", prof))
 
-    for t in tasks:
-        if "table1" in cfg.only:
-            eval_base(t, "no_both")
-            eval_base(t, "full")
-            oar(t, "full", [], None)
-        if "table3" in cfg.only:
-            eval_base(t, "no_ds")
-            eval_base(t, "no_progress")
-        if "fig6" in cfg.only and t in FIG6_TASKS:
-            oar(t, "full", [], None)
-            for variant, flags in FIG6_VARIANTS.items():
-                oar(t, variant, flags, prof.fig6_steps)
-    if "multitask" in cfg.only:
-        for ablation in ("full", "no_both"):
-            for t in PAPER_TASKS:
-                eval_base("all", ablation, on=t)
+    # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
+    for group in [g for g in GROUPS if g in cfg.only]:
+        for t in tasks:
+            if group == "table1":
+                eval_base(t, "no_both")
+                eval_base(t, "full")
+                oar(t, "full", [], None)
+            elif group == "fig6" and t in FIG6_TASKS:
+                oar(t, "full", [], None)
+                for variant, flags in FIG6_VARIANTS.items():
+                    oar(t, variant, flags, prof.fig6_steps)
+            elif group == "table3":
+                eval_base(t, "no_ds")
+                eval_base(t, "no_progress")
+        if group == "multitask":
+            for ablation in ("full", "no_both"):
+                for t in PAPER_TASKS:
+                    eval_base("all", ablation, on=t)
     return list(stages.values())
 
 
