@@ -173,14 +173,14 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt_existing)
     if cfg.dry_run:
         assign_keys(stages)
+        needed = runner.needed(stages)  # records adoptions of earlier results, runs nothing
         counts: dict[str, int] = {}
         for i, s in enumerate(stages, 1):
             st = runner.status(s)
-            if st == "todo" and adopt_existing(s):
-                st = "done (adopted)"
+            st = "done" if st == "done" else "to run" if s.name in needed else "not needed"
             counts[st] = counts.get(st, 0) + 1
-            print(f"[{i:3d}/{len(stages)}] {st:14s} {s.name:42s} $ {s.command}")
-        print("  ".join(f"{k}: {v}" for k, v in counts.items()))
+            print(f"[{i:3d}/{len(stages)}] {st:10s} {s.name:42s} $ {s.command}")
+        print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists)")
         return stages
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)

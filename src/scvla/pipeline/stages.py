@@ -128,7 +128,7 @@ class StageRunner:
             return True
         return st == "done"
 
-    def _needed(self, stages: list[Stage]) -> set[str]:
+    def needed(self, stages: list[Stage]) -> set[str]:
         """Stages to run: not done, and some stage downstream (or the stage itself, at the end) is not done.
         A training stage whose every evaluation is done is not run again even if its run folder is gone."""
         done = {s.name: self._done(s) for s in stages}
@@ -180,7 +180,7 @@ class StageRunner:
         n = len(stages)
         say = header or (lambda i, n, s, what: print(f"[{i}/{n}] {s.name}: {what}", flush=True))
         index = {s.name: i + 1 for i, s in enumerate(stages)}
-        needed = self._needed(stages)
+        needed = self.needed(stages)
         previous = _stop_on_sigterm()
         try:
             while pending or running:
