@@ -206,8 +206,10 @@ def write_report(cfg: ReportConfig) -> Path:
             "`cpu` budget: 12k Stage I steps of the 1.6M-parameter 128 x 4 DiT on 100 demos (the paper: 50k steps "
             "of GR00T N1.5's 16 x 1536 head on a VLM backbone), state observations, 5 of 16 actions executed; "
             "Stage II `cpu` budget: 40k env steps (LiftPegUpright 48k; the paper 0.5M-3M) at batch 256 (paper 1024), "
-            "Table 8's other settings; evaluation seeds 1000000 onwards, 50 episodes. `scvla reproduce --profile cpu` "
-            "re-runs all of it.\n\n")
+            "Table 8's other settings; Fig. 6 ablation runs 16k env steps; evaluation seeds 1000000 onwards, 50 episodes. "
+            "`scvla reproduce --profile cpu` re-runs all of it. Demonstrations are re-drawn whenever they are re-made "
+            "(ManiSkill's motion planner is not seedable), so rows trained at different commits may come from "
+            "different draws of 100 demos; `demos/` holds the manifests of the latest draw.\n\n")
     with atomic_path(out) as tmp:
         tmp.write_text(head + build_tables(results))
     print(f"[report] {len(results)} result files, {len(figures)} figures -> {out}")
