@@ -203,3 +203,20 @@ def test_result_json_embeds_the_runs_learning_curves(residual_run):
     assert training_curves(residual_run["out"] / "no-such-run") is None
     assert residual_variant({"use_guidance": False, "r_env": "sparse"}) == "no_guidance+sparse"
     assert residual_variant({"eta": "constant"}) == "constant_eta" and residual_variant({}) == "full"
+
+
+def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path, capsys):
+    """`scvla bench rl` at a tiny size: every number comes from a real run (no timing is asserted)."""
+    from scvla.bench.rl_bench import RLBenchConfig, run_rl_bench
+
+    out = tmp_path / "bench.json"
+    res = run_rl_bench(RLBenchConfig(task=TASK, base=tiny_base, budget="tiny", steps=96,
+                                     bare_steps=30, update_iters=2, max_episode_steps=40, out=out))
+    assert json.loads(out.read_text())["collect_x2_steps_per_s"] == res["collect_x2_steps_per_s"] > 0
+    for k in ("bare_steps_per_s", "collect_x1_steps_per_s", "train_x2_steps_per_s", "update_ms_batch32",
+              "update_ms_batch1024", "collect_scaling"):
+        assert res[k] > 0, k
+    text = capsys.readouterr().out
+    assert "ratio to bare" in text and "collection scaling 1 -> 2 workers" in text
+    with pytest.raises(ScvlaError, match="no base checkpoint"):
+        run_rl_bench(RLBenchConfig(task=TASK, base=tmp_path / "missing"))

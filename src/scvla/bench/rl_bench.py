@@ -93,7 +93,8 @@ def _update_ms(batch_size: int, iters: int, budget: str, task: str) -> float:
     from scvla.rl.config import ACT_DIM, OBS_DIM
 
     base = sac_config_for(task, budget)
-    sac = dataclasses.replace(base, batch_size=batch_size, learning_starts=max(batch_size, base.learning_starts))
+    sac = dataclasses.replace(base, batch_size=batch_size, learning_starts=batch_size, exploration_steps=0,
+                              total_steps=max(base.total_steps, batch_size))  # only the update is timed
     agent, rb = SACAgent(sac), ReplayBuffer(4 * batch_size, seed=0)
     rng = np.random.default_rng(0)
     n = 4 * batch_size
