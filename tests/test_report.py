@@ -42,7 +42,9 @@ def test_report_from_stored_json(tmp_path):
 def _residual(task, variant, steps, successes, curve):
     r = _result(task, "full", successes, [100] * len(successes))
     r["policy"] = dict(kind="residual", variant=variant, budget="cpu", steps=steps, tasks=[task],
-                       curves=dict(train=dict(columns=["env_step", "success", "length"], rows=curve)))
+                       curves=dict(train=dict(columns=["env_step", "success", "length"], rows=curve),
+                                   eval=dict(columns=["env_step", "success_rate", "mean_length"],
+                                             rows=[[0.0, 0.5, 300.0], [20000.0, 0.7, 200.0], [30000.0, 0.9, 150.0]])))
     return r
 
 
@@ -58,7 +60,7 @@ def test_report_fig6_from_embedded_curves(tmp_path):
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     fig6 = [l for l in text.splitlines() if l.startswith("| PlaceSphere |")]
     assert len(fig6) == 3 and "SC-VLA (OAR)" in fig6[0] and "figures/fig6_PlaceSphere-v1.png" in fig6[0]
-    assert any("w/o guidance reward (sparse r_env) | 24000 | 0.50" in l for l in fig6)
+    assert any("w/o guidance reward (sparse r_env) | 24000 | 0.50" in l and "| 0.70 at 20000 steps |" in l for l in fig6)
     # the 40k run is the cpu budget's default: no steps suffix; 24k runs get their own rows in Table 1
     assert any(l.startswith("| ours: SC-VLA (SPI, OAR) (per-task, cpu budget) |") for l in text.splitlines())
     assert any("(per-task, cpu budget, 24k RL steps)" in l for l in text.splitlines())

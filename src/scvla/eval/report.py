@@ -174,15 +174,22 @@ def fig6_section(results: list[dict]) -> list[str]:
     if not groups:
         return []
     lines = ["", "## Fig. 6: OAR ablations (learning curves: trailing mean of 20 training episodes)", "",
-             "| task | variant | RL steps | eval success (50 ep.) | completion length | figure |", "|---|---|---|---|---|---|"]
+             "| task | variant | RL steps | eval success (50 ep.) | completion length | full OAR run at the same "
+             "step (its periodic eval) | figure |", "|---|---|---|---|---|---|---|"]
     for task, group in groups.items():
+        full = next((r for r in group if r["policy"]["variant"] == "full"), None)
         for r in group:
             s = r["summary"]
             ml = "—" if s["mean_length_success"] is None else f"{s['mean_length_success']:.0f}"
             fig = f"![](figures/fig6_{task}.png)" if r is group[0] else ""
+            same = "—"
+            if full is not None and r is not full and (full["policy"].get("curves") or {}).get("eval"):
+                before = [row for row in full["policy"]["curves"]["eval"]["rows"] if row[0] <= r["policy"]["steps"]]
+                if before:
+                    same = f"{before[-1][1]:.2f} at {before[-1][0]:.0f} steps"
             lines.append(f"| {SHORT.get(task, task)} | {FIG6_LABELS.get(r['policy']['variant'], r['policy']['variant'])} "
                          f"| {r['policy']['steps']} | {s['success_rate']:.2f} [{s['success_ci95'][0]:.2f}, "
-                         f"{s['success_ci95'][1]:.2f}] | {ml} | {fig} |")
+                         f"{s['success_ci95'][1]:.2f}] | {ml} | {same} | {fig} |")
     return lines
 
 
