@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml scripts/setup_system.sh scripts/setup_venv.sh
 	PYTHON=$(PYTHON) bash scripts/setup_venv.sh $(VENV)
 	touch $(STAMP)
 
-# The main job on its embedded default (sized for about 15 minutes on 2 cores): `scvla pipeline` runs
+# The main job on its embedded default (about 10 minutes on 2 cores, set-up included): `scvla pipeline` runs
 # demonstrations -> Stage I SPI -> evaluation -> Stage II OAR -> evaluation -> report, on PlaceSphere-v1.
 # Every stage is cached: re-running resumes an interrupted run and skips what is done.
 DEMO_OUT := outputs/demo

@@ -4,7 +4,7 @@
     -> a rollout video -> report folder (report.md, result JSON, learning-curve PNGs)
 
 The embedded default (PlaceSphere-v1, 40 demos, 4k SPI steps, 12k RL steps, 20 evaluation
-episodes each) is sized for about 15 minutes on a 2-core CPU (estimate). Every stage is cached in <out>/stages.json:
+episodes each) takes about 10 minutes on a 2-core CPU (measured from a fresh clone). Every stage is cached in <out>/stages.json:
 re-running after an interrupt continues where it stopped, and changing one stage's settings
 re-runs that stage and the ones after it only. `--dry-run` prints the plan and what is cached.
 """
