@@ -140,12 +140,9 @@ class StageRunner:
         for s in reversed(stages):
             if not done[s.name] and (not users[s.name] or any(u in needed for u in users[s.name])):
                 needed.add(s.name)
-        for s in reversed(stages):  # what a needed stage reads must exist
+        for s in reversed(stages):  # what a needed stage reads must exist ('done' implies its outputs do)
             if s.name in needed:
-                for d in s.needs:
-                    dep = next(x for x in stages if x.name == d)
-                    if not all(Path(p).exists() for p in dep.outputs) or not done[d]:
-                        needed.add(d)
+                needed.update(d for d in s.needs if not done[d])
         return needed
 
     def _clear_if_changed(self, s: Stage) -> None:
