@@ -12,6 +12,7 @@ import tyro
 from scvla.bench.env_bench import EnvBenchConfig
 from scvla.bench.model_bench import ModelBenchConfig
 from scvla.baselines.export import ExportLeRobotConfig
+from scvla.baselines.train_lerobot import TrainLeRobotConfig
 from scvla.bench.rl_bench import RLBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
@@ -143,6 +144,16 @@ class ExportLeRobot(ExportLeRobotConfig):
         export_lerobot(self)
 
 
+@dataclass(frozen=True)
+class TrainLeRobot(TrainLeRobotConfig):
+    """Train LeRobot's Diffusion Policy or ACT (`lerobot-train`, isolated venv) on a task's demos; resumable."""
+
+    def run(self) -> None:
+        from scvla.baselines.train_lerobot import train_lerobot
+
+        train_lerobot(self)
+
+
 Commands = Union[
     Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
@@ -153,6 +164,7 @@ Commands = Union[
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],
+    Annotated[TrainLeRobot, tyro.conf.subcommand("train-lerobot")],
 ]
 
 

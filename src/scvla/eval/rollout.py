@@ -34,7 +34,7 @@ EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overl
 class PolicySpec:
     """How a worker builds the policy: picklable, so it crosses process boundaries."""
 
-    kind: str  # "spi" or "residual"
+    kind: str  # "spi", "residual" or "lerobot"
     checkpoint: str
     lam: float | None = None
     """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
@@ -49,6 +49,10 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
         from scvla.policies.residual import load_residual_policy
 
         return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam)
+    if spec.kind == "lerobot":
+        from scvla.baselines.lerobot_policy import LeRobotPolicy
+
+        return LeRobotPolicy(spec.checkpoint, task)
     raise ScvlaError(f"unknown policy kind {spec.kind!r}")
 
 
@@ -175,8 +179,9 @@ class EvalConfig:
     episodes: int = 50
     seed: int = EVAL_SEED_START
     """First evaluation seed; seeds seed .. seed + episodes - 1 (disjoint from demo seeds)."""
-    execute: int = 5
-    """Actions executed from each 16-step chunk before re-planning (reference code: 5)."""
+    execute: int | None = None
+    """Actions executed from each chunk before re-planning (default: SPI 5 of 16, the reference code's; LeRobot
+    policies their own n_action_steps, DP 8, ACT 20)."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -233,7 +238,15 @@ def run_eval(cfg: EvalConfig) -> dict:
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     train_cfg = meta.get("train_config", {}).get("cfg", {})
-    if meta.get("kind") == "sac_residual":
+    execute = cfg.execute or meta.get("n_action_steps") or meta.get("execute") or 5
+    if meta.get("kind") == "lerobot":
+        spec = PolicySpec("lerobot", str(cfg.checkpoint))
+        policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=str(cfg.checkpoint),
+                             steps=meta.get("step"), budget=meta.get("budget"), n_action_steps=meta["n_action_steps"],
+                             budget_changes=meta.get("budget_changes"), train_code=meta.get("code"),
+                             tasks=meta.get("tasks"))
+        ds_horizon = 5
+    elif meta.get("kind") == "sac_residual":
         spec = PolicySpec("residual", str(cfg.checkpoint))
         policy_record = dict(kind="residual", variant=residual_variant(train_cfg), checkpoint=str(cfg.checkpoint),
                              steps=meta.get("step"), budget=train_cfg.get("budget"),
@@ -249,18 +262,19 @@ def run_eval(cfg: EvalConfig) -> dict:
                              tasks=meta.get("tasks"))
         ds_horizon = train_cfg.get("data", {}).get("ds_horizon", 5)
     t0 = time.time()
-    summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, cfg.execute, cfg.workers,
+    summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, execute, cfg.workers,
                                 ds_horizon=ds_horizon, progress=cfg.progress)
     result = dict(
         kind="eval", task=cfg.task, policy=policy_record,
-        summary=summary, config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+        summary=summary,
+        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | {"execute": execute},
         command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
         episodes=records,
     )
     out = cfg.out_path()
     write_json_atomic(out, result)
     if cfg.video:
-        save_video(spec, env_cfg, cfg.seed, cfg.execute, out.with_suffix(".mp4"))
+        save_video(spec, env_cfg, cfg.seed, execute, out.with_suffix(".mp4"))
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
     print(f"{cfg.task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "

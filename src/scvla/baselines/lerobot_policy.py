@@ -1,0 +1,82 @@
+"""A LeRobot policy (Diffusion Policy, ACT) driven by our evaluation harness through a process boundary.
+
+The policy runs in the isolated LeRobot venv (`lerobot_side/policy_server.py`); this side sends one
+observation per env step and gets one action back. LeRobot keeps its own observation history and action
+queue, so the policy executes exactly as LeRobot's evaluation would (DP 8 of 16, ACT 20 of 50). To the
+harness it is a per-step policy (`act(obs) -> (action, planned)`), like base + residual.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from scvla.baselines.lerobot_env import SIDE, lerobot_python
+from scvla.envs.tasks import get_task
+from scvla.errors import ScvlaError
+
+PRETRAINED = "pretrained_model"  # LeRobot's own saved policy inside our checkpoint folder
+
+
+def _send(stream, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    stream.write(struct.pack("<Q", len(data)) + data)
+    stream.flush()
+
+
+def _recv(stream) -> dict:
+    head = stream.read(8)
+    if len(head) < 8:
+        raise ScvlaError("the LeRobot policy server exited: see the error above (LeRobot's own message)")
+    (n,) = struct.unpack("<Q", head)
+    with np.load(io.BytesIO(stream.read(n)), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+class LeRobotPolicy:
+    """One LeRobot policy server per instance (per eval worker); closed with the instance."""
+
+    def __init__(self, checkpoint: str | Path, task: str):
+        pretrained = Path(checkpoint) / PRETRAINED
+        if not (pretrained / "config.json").exists():
+            raise ScvlaError(f"{checkpoint} has no LeRobot policy ({PRETRAINED}/config.json missing): "
+                             "pass a folder written by `scvla train-lerobot`")
+        self.instruction = get_task(task).instruction
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+        self.proc = subprocess.Popen([str(lerobot_python()), str(SIDE / "policy_server.py"), str(pretrained)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        hello = _recv(self.proc.stdout)
+        self.execute = int(hello["n_action_steps"])
+        self.policy_type = str(hello["type"])
+        self.last: dict = {}
+
+    def reset(self) -> None:
+        _send(self.proc.stdin, cmd=np.array("reset"))
+        _recv(self.proc.stdout)
+
+    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, bool]:
+        _send(self.proc.stdin, cmd=np.array("act"), state=obs["state"], tcp_pose=obs["tcp_pose"],
+              gripper=obs["gripper"], task=np.array(self.instruction))
+        rep = _recv(self.proc.stdout)
+        return rep["action"].astype(np.float32), bool(rep["planned"])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

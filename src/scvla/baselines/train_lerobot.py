@@ -1,0 +1,209 @@
+"""`scvla train-lerobot`: LeRobot's own Diffusion Policy / ACT training (`lerobot-train`) on our demonstrations.
+
+    scvla train-lerobot --task PlaceSphere-v1 --policy diffusion --budget cpu   # -> runs/lerobot/PlaceSphere-v1__dp__s42
+    scvla eval --checkpoint runs/lerobot/PlaceSphere-v1__dp__s42/checkpoint --task PlaceSphere-v1
+
+The demos are exported with LeRobot's writer (`scvla export-lerobot`, re-exported when the demo folder
+changes), then `lerobot-train` runs in the isolated LeRobot venv, offline, on the CPU (or `--device cuda`),
+state mode. An interrupted run resumes from LeRobot's last checkpoint (`--resume=true`). When it ends, the
+run's `checkpoint/` folder holds LeRobot's saved policy (`pretrained_model/`, with its normalisation
+processors) and our `config.json`, so `scvla eval` drives it through the same harness as every other row.
+
+Budgets (the paper's Appendix B: LeRobot defaults, 200k iterations, batch 64; DP 2 obs frames, horizon 16,
+8 executed; ACT 1 frame, horizon 50, 20 executed): `paper` is exactly that. `cpu` keeps those horizons and
+shrinks what a 2-core CPU cannot afford, each change listed in CPU_CHANGES; `tiny` is for tests.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+from scvla.baselines.export import ExportLeRobotConfig, export_lerobot
+from scvla.baselines.lerobot_env import lerobot_python
+from scvla.baselines.lerobot_policy import PRETRAINED
+from scvla.checkpoint import CHECKPOINT_FORMAT, META
+from scvla.data.format import MANIFEST_FILE, load_manifest
+from scvla.errors import ScvlaError
+from scvla.io import write_json_atomic
+from scvla.provenance import code_version
+
+PolicyType = Literal["diffusion", "act"]
+SHORT = {"diffusion": "dp", "act": "act"}
+
+# The paper's settings (Appendix B) on top of LeRobot's defaults.
+PAPER_ARGS = {
+    "diffusion": ["--policy.n_obs_steps=2", "--policy.horizon=16", "--policy.n_action_steps=8"],
+    "act": ["--policy.n_obs_steps=1", "--policy.chunk_size=50", "--policy.n_action_steps=20"],
+}
+# What the `cpu` budget changes, and why (a 2-core CPU; the paper trains 200k steps on an RTX 5090).
+CPU_CHANGES = {
+    "diffusion": {
+        "--policy.down_dims=[64,128,256]": "U-Net widths (default [512,1024,2048]: 263M parameters -> 4.6M)",
+        "--policy.noise_scheduler_type=DDIM": "DDIM sampling (default DDPM)",
+        "--policy.num_inference_steps=10": "10 denoising steps per chunk at inference (default 100)",
+    },
+    "act": {
+        "--policy.dim_model=256": "transformer width (default 512)",
+        "--policy.dim_feedforward=1024": "feed-forward width (default 3200)",
+        "--policy.n_encoder_layers=2": "encoder layers (default 4)",
+        "--policy.n_vae_encoder_layers=2": "VAE encoder layers (default 4)",
+        "--policy.optimizer_lr=1e-4": "learning rate (default 1e-5, set for 100k+ steps)",
+    },
+}
+TINY_CHANGES = {
+    "diffusion": ["--policy.down_dims=[32,64]", "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=4",
+                  "--policy.diffusion_step_embed_dim=32"],
+    "act": ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+            "--policy.n_vae_encoder_layers=1", "--policy.n_heads=4", "--policy.optimizer_lr=1e-4"],
+}
+BUDGETS = {  # steps, batch size, save every
+    "paper": (200_000, 64, 20_000),
+    "cpu": (2_000, 64, 500),
+    "tiny": (120, 16, 60),
+}
+
+
+def policy_args(policy: str, budget: str) -> list[str]:
+    extra = {"paper": [], "cpu": list(CPU_CHANGES[policy]), "tiny": TINY_CHANGES[policy]}[budget]
+    return PAPER_ARGS[policy] + extra
+
+
+@dataclass(frozen=True)
+class TrainLeRobotConfig:
+    """`scvla train-lerobot`: train LeRobot's Diffusion Policy or ACT (state mode) on a task's demos."""
+
+    task: str = "PlaceSphere-v1"
+    policy: PolicyType = "diffusion"
+    """LeRobot policy type: 'diffusion' (Diffusion Policy) or 'act'."""
+    budget: Literal["paper", "cpu", "tiny"] = "cpu"
+    """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, 2k steps), 'tiny' (tests)."""
+    steps: int | None = None
+    """Override the budget's number of training steps."""
+    batch_size: int | None = None
+    data_root: Path = Path("data/demos")
+    """Folder holding one demo folder per task (made by `scvla demos`)."""
+    export_root: Path = Path("exports/lerobot")
+    """Where the LeRobotDataset exports live (one per task)."""
+    out: Path | None = None
+    """Run folder (default: runs/lerobot/<task>__<dp|act>__s<seed>)."""
+    seed: int = 42
+    device: str = "cpu"
+    """Torch device for LeRobot ('cpu', 'cuda')."""
+    num_threads: int = 1
+    """Torch threads of the training process (run trainings side by side, one thread each)."""
+    progress: bool = True
+    """Show LeRobot's progress bar (off: its log lines only, in <run>/lerobot_train.log)."""
+
+    def run_dir(self) -> Path:
+        return Path(self.out or Path("runs/lerobot") / f"{self.task}__{SHORT[self.policy]}__s{self.seed}")
+
+
+def _source_digest(folder: Path) -> str:
+    return hashlib.sha256((folder / MANIFEST_FILE).read_bytes()).hexdigest()[:16]
+
+
+def ensure_export(data: Path, out: Path) -> Path:
+    """The task's LeRobotDataset, (re-)exported when missing or made from other demos than `data`'s."""
+    load_manifest(data)  # one clear error for a missing or broken demo folder
+    digest, stamp = _source_digest(data), out / "scvla_source.json"
+    if stamp.exists() and json.loads(stamp.read_text()).get("manifest_sha256") == digest:
+        return out
+    export_lerobot(ExportLeRobotConfig(data=data, out=out, overwrite=True))
+    write_json_atomic(stamp, dict(data=str(data), manifest_sha256=digest))
+    return out
+
+
+def _run_logged(cmd: list[str], log: Path, env: dict, progress: bool) -> int:
+    """Run `cmd`, appending its output to `log` (and echoing it unless progress is off)."""
+    with open(log, "ab") as f:
+        f.write(("\n$ " + " ".join(cmd) + "\n").encode())
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+        try:
+            for chunk in iter(lambda: proc.stdout.read1(4096), b""):
+                f.write(chunk)
+                f.flush()
+                if progress:
+                    sys.stdout.buffer.write(chunk)
+                    sys.stdout.flush()
+            return proc.wait()
+        except BaseException:
+            proc.terminate()
+            proc.wait()
+            raise
+
+
+def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str]:
+    steps, batch, save = BUDGETS[cfg.budget]
+    steps = cfg.steps or steps
+    return [f"--dataset.repo_id=scvla/{cfg.task}", f"--dataset.root={dataset}", f"--policy.type={cfg.policy}",
+            f"--policy.device={cfg.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
+            f"--output_dir={out}", f"--steps={steps}", f"--batch_size={cfg.batch_size or batch}", "--num_workers=0",
+            f"--save_freq={min(save, steps)}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
+            f"--seed={cfg.seed}", *policy_args(cfg.policy, cfg.budget)]
+
+
+def _write_checkpoint(run: Path, pretrained: Path, meta: dict) -> Path:
+    """<run>/checkpoint = LeRobot's saved policy + our config.json, made in a temp folder and renamed."""
+    final = run / "checkpoint"
+    tmp = Path(tempfile.mkdtemp(prefix=".checkpoint.", dir=run))
+    try:
+        shutil.copytree(pretrained, tmp / PRETRAINED)
+        (tmp / META).write_text(json.dumps(dict(meta, checkpoint_format=CHECKPOINT_FORMAT), indent=2))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
+    run = cfg.run_dir()
+    lr_out = run / "lerobot"  # LeRobot's own output folder (its checkpoints, for --resume)
+    ckpt = run / "checkpoint"
+    steps = cfg.steps or BUDGETS[cfg.budget][0]
+    if (ckpt / META).exists() and json.loads((ckpt / META).read_text()).get("step") == steps:
+        print(f"[train-lerobot] {run} is complete ({steps} steps); delete it to train again")
+        return ckpt
+    dataset = ensure_export(cfg.data_root / cfg.task, cfg.export_root / cfg.task)
+    run.mkdir(parents=True, exist_ok=True)
+    py = lerobot_python()
+    train = str(py.parent / "lerobot-train")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(cfg.num_threads),
+           "MKL_NUM_THREADS": str(cfg.num_threads)}
+    last = lr_out / "checkpoints" / "last" / "pretrained_model"
+    if (last / "train_config.json").exists():
+        cmd = [train, f"--config_path={last / 'train_config.json'}", "--resume=true"]
+        print(f"[train-lerobot] resuming {run} from LeRobot's last checkpoint")
+    else:
+        shutil.rmtree(lr_out, ignore_errors=True)  # LeRobot refuses an existing folder without a checkpoint
+        cmd = [train, *_lerobot_args(cfg, dataset.resolve(), lr_out.resolve())]
+    t0 = time.time()
+    rc = _run_logged(cmd, run / "lerobot_train.log", env, cfg.progress)
+    if rc != 0:
+        raise ScvlaError(f"lerobot-train failed (exit {rc}): see {run / 'lerobot_train.log'}; "
+                         "re-run the same command to resume from its last checkpoint")
+    done = json.loads((last / "train_config.json").read_text())
+    meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=[cfg.task], obs_mode="state", step=done["steps"],
+                n_action_steps=done["policy"]["n_action_steps"], budget=cfg.budget,
+                lerobot_args=_lerobot_args(cfg, dataset, lr_out), budget_changes=CPU_CHANGES[cfg.policy]
+                if cfg.budget == "cpu" else {}, train_config=dict(cfg=asdict(cfg) | {"budget": cfg.budget}),
+                command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(),
+                seconds_last_session=round(time.time() - t0, 1))
+    meta["train_config"]["cfg"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in meta["train_config"]["cfg"].items()}
+    _write_checkpoint(run, last, meta)
+    print(f"[train-lerobot] {cfg.policy} on {cfg.task}: {done['steps']} steps in {time.time() - t0:.0f} s -> {ckpt}")
+    return ckpt
+
+
+__all__ = ["BUDGETS", "CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "policy_args", "train_lerobot"]
