@@ -68,7 +68,7 @@ TINY_CHANGES = {
 }
 BUDGETS = {  # steps, batch size, save every
     "paper": (200_000, 64, 20_000),
-    "cpu": (2_000, 64, 500),
+    "cpu": (1_500, 32, 500),
     "tiny": (120, 16, 60),
 }
 
@@ -86,7 +86,7 @@ class TrainLeRobotConfig:
     policy: PolicyType = "diffusion"
     """LeRobot policy type: 'diffusion' (Diffusion Policy) or 'act'."""
     budget: Literal["paper", "cpu", "tiny"] = "cpu"
-    """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, 2k steps), 'tiny' (tests)."""
+    """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, 1.5k steps of batch 32), 'tiny' (tests)."""
     steps: int | None = None
     """Override the budget's number of training steps."""
     batch_size: int | None = None
