@@ -29,7 +29,7 @@ lerobot-env:
 	bash scripts/setup_lerobot_env.sh .venv-lerobot
 
 test-baselines: setup lerobot-env
-	$(BIN)/python -m pytest -q tests/test_lerobot_export.py
+	$(BIN)/python -m pytest -q tests/test_lerobot_export.py tests/test_lerobot_baselines.py
 
 bench: setup
 	$(BIN)/scvla bench env

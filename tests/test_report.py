@@ -39,6 +39,23 @@ def test_report_from_stored_json(tmp_path):
     assert "`abc1234def`" in text
 
 
+def test_report_lerobot_rows_come_first(tmp_path):
+    root = tmp_path / "results"
+    (root / "baselines_cpu").mkdir(parents=True)
+    (root / "base_cpu").mkdir(parents=True)
+    (root / "base_cpu" / "PlaceSphere-v1__full.json").write_text(json.dumps(_result("PlaceSphere-v1", "full", [1], [100])))
+    for ptype, succ in (("diffusion", [1, 0]), ("act", [0, 0])):
+        r = _result("PlaceSphere-v1", "", succ, [130, 500])
+        r["policy"] = dict(kind="lerobot", policy_type=ptype, budget="cpu", steps=1500, tasks=["PlaceSphere-v1"])
+        (root / "baselines_cpu" / f"PlaceSphere-v1__{ptype}.json").write_text(json.dumps(r))
+    lines = write_report(ReportConfig(results=root)).read_text().splitlines()
+    ours = [l for l in lines if l.startswith("| ours:")]
+    assert ours[0].startswith("| ours: Diffusion Policy (LeRobot) (per-task, cpu budget) | — | 0.50")
+    assert ours[1].startswith("| ours: ACT (LeRobot) (per-task, cpu budget) | — | 0.00")
+    assert ours[2].startswith("| ours: SC-VLA (SPI) (per-task")
+    assert "| paper: ACT (per-task) | 198 | 126 | 203 | 230 | 189 |" in lines
+
+
 def _residual(task, variant, steps, successes, curve):
     r = _result(task, "full", successes, [100] * len(successes))
     r["policy"] = dict(kind="residual", variant=variant, budget="cpu", steps=steps, tasks=[task],

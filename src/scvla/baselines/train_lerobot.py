@@ -69,7 +69,7 @@ TINY_CHANGES = {
 BUDGETS = {  # steps, batch size, save every
     "paper": (200_000, 64, 20_000),
     "cpu": (1_500, 32, 500),
-    "tiny": (120, 16, 60),
+    "tiny": (200, 16, 100),
 }
 
 

@@ -21,7 +21,9 @@ SHORT = {"StackCube-v1": "StackCube", "PlaceSphere-v1": "PlaceSphere", "LiftPegU
          "PegInsertionSide-v1": "PegInsertion"}
 # The paper's numbers (reference.md section 3), for comparison only.
 PAPER_SUCCESS = {
+    "DP (multi-task)": [0.46, 0.90, 0.10, 0.00],
     "DP (per-task)": [0.88, 1.00, 0.80, 0.40],
+    "ACT (multi-task)": [0.50, 0.88, 0.60, 0.12],
     "ACT (per-task)": [0.64, 0.90, 0.46, 0.04],
     "pi0": [0.66, 0.86, 0.48, 0.22],
     "GR00T N1.5": [0.78, 1.00, 0.72, 0.40],
@@ -29,7 +31,10 @@ PAPER_SUCCESS = {
     "SC-VLA (SPI, OAR)": [1.00, 1.00, 0.88, 0.56],
 }
 PAPER_LENGTH = {
+    "DP (multi-task)": [162, 146, 202, 800],
     "DP (per-task)": [132, 125, 197, 233],
+    "ACT (multi-task)": [148, 131, 207, 250],
+    "ACT (per-task)": [198, 126, 203, 230],
     "GR00T N1.5": [192, 122, 209, 257],
     "SC-VLA (SPI)": [169, 128, 190, 262],
     "SC-VLA (SPI, OAR)": [158, 110, 189, 173],
@@ -64,7 +69,8 @@ def load_results(root: Path) -> list[dict]:
 def _row_key(r: dict) -> tuple[str, str, str]:
     pol = r["policy"]
     kind = pol.get("kind", "spi")
-    variant = pol.get("ablation", "") if kind == "spi" else pol.get("variant", kind)
+    variant = (pol.get("ablation", "") if kind == "spi" else pol.get("policy_type", "") if kind == "lerobot"
+               else pol.get("variant", kind))
     scope = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
     scope = f"{scope}, {pol.get('budget') or '?'} budget"
     if kind == "residual":
@@ -77,12 +83,14 @@ def _row_key(r: dict) -> tuple[str, str, str]:
 def _name(kind: str, variant: str) -> str:
     if kind == "spi":
         return ROW_NAMES.get(variant, f"SPI ({variant})")
+    if kind == "lerobot":
+        return {"diffusion": "Diffusion Policy (LeRobot)", "act": "ACT (LeRobot)"}.get(variant, f"LeRobot {variant}")
     if kind == "residual":
         return "SC-VLA (SPI, OAR)" if variant in ("", "full", "residual") else f"SPI + OAR ({variant})"
     return f"{kind} ({variant})" if variant else kind
 
 
-ROW_ORDER = {("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2, ("spi", "no_ds"): 3,
+ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2, ("spi", "no_ds"): 3,
              ("spi", "no_progress"): 4}
 
 
@@ -213,7 +221,11 @@ def write_report(cfg: ReportConfig) -> Path:
             "`cpu` budget: 12k Stage I steps of the 1.6M-parameter 128 x 4 DiT on 100 demos (the paper: 50k steps "
             "of GR00T N1.5's 16 x 1536 head on a VLM backbone), state observations, 5 of 16 actions executed; "
             "Stage II `cpu` budget: 40k env steps (LiftPegUpright 48k; the paper 0.5M-3M) at batch 256 (paper 1024), "
-            "Table 8's other settings; Fig. 6 ablation runs 16k env steps; evaluation seeds 1000000 onwards, 50 episodes. "
+            "Table 8's other settings; Fig. 6 ablation runs 16k env steps; LeRobot baselines (`scvla train-lerobot`, "
+            "LeRobot 0.4.4's own training and policies, state mode, the paper's horizons: DP 2 frames in, 16 out, 8 "
+            "executed; ACT 1 in, 50 out, 20 executed) `cpu` budget: 1.5k steps of batch 32 (the paper 200k of 64), "
+            "DP U-Net widths [64,128,256] with 10 DDIM steps, ACT width 256 / 1024 with 2 encoder layers and lr 1e-4 "
+            "(each change is also in the result JSON); evaluation seeds 1000000 onwards, 50 episodes. "
             "`scvla reproduce --profile cpu` re-runs all of it. Demonstrations are re-drawn whenever they are re-made "
             "(ManiSkill's motion planner is not seedable), so rows trained at different commits may come from "
             "different draws of 100 demos; `demos/` holds the manifests of the latest draw.\n\n")

@@ -11,6 +11,8 @@ Groups (`--only`):
     multitask  one language-conditioned policy on all four tasks, `full` and `no_both`, evaluated per task
     fig6       PlaceSphere and PegInsertionSide: OAR without the guidance reward (sparse r_env) and
                with a constant guidance weight, next to the full OAR run (Fig. 6)
+    baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
+               isolated LeRobot venv: `make lerobot-env`), evaluated by the same harness (Tables 1 and 2)
 
 Profiles: `paper` uses the paper's budgets (Stage I 50k steps; Stage II Table 8's 0.5M-3M env steps;
 sized for a GPU); `cpu` what fits a 2-core machine (Stage I 12k steps of the 1.6M-parameter DiT,
@@ -33,7 +35,7 @@ from scvla.envs.tasks import PAPER_TASKS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 
-GROUPS = ("table1", "fig6", "table3", "multitask")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 FIG6_VARIANTS = {"no_guide_sparse": ["--no-use-guidance", "--r-env", "sparse"], "eta_constant": ["--eta", "constant"]}
 
@@ -44,11 +46,12 @@ class Profile:
     rl_budget: str
     fig6_steps: int | None
     """Env steps of the Fig. 6 ablation runs (None: the budget's own)."""
+    lerobot_budget: str = "cpu"
     demos: int = 100
     episodes: int = 50
 
 
-PROFILES = {"paper": Profile("paper", "paper", None), "cpu": Profile("cpu", "cpu", 16_000)}
+PROFILES = {"paper": Profile("paper", "paper", None, "paper"), "cpu": Profile("cpu", "cpu", 16_000, "cpu")}
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,7 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6"], ...] = GROUPS
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines"], ...] = GROUPS
     """Groups of runs to include."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
@@ -118,6 +121,15 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         add(_eval(f"eval-residual/{t}/{variant}", f"train-residual/{t}/{variant}", run / "checkpoint", t,
                   res_oar / f"{t}__{variant}.json", prof))
 
+    def baseline(t: str, policy: str) -> None:
+        short = {"diffusion": "dp", "act": "act"}[policy]
+        run = Path("runs/lerobot") / f"{t}__{short}__s42"
+        name = f"train-lerobot/{t}/{short}"
+        add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", prof.lerobot_budget,
+                         "--no-progress"], [run / "checkpoint" / "config.json"], needs=[demos(t)], owned=False))
+        add(_eval(f"eval-lerobot/{t}/{short}", name, run / "checkpoint", t,
+                  Path(f"results/baselines_{cfg.profile}") / f"{t}__{short}.json", prof))
+
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
         for t in tasks:
@@ -132,6 +144,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             elif group == "table3":
                 eval_base(t, "no_ds")
                 eval_base(t, "no_progress")
+            elif group == "baselines":
+                baseline(t, "diffusion")
+                baseline(t, "act")
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASKS:

@@ -1,0 +1,83 @@
+"""LeRobot's Diffusion Policy and ACT, trained by `lerobot-train` on our demos and run by our harness.
+
+Needs the isolated LeRobot venv (`make test-baselines` sets it up); plain `make test` skips these when it is
+absent. Real runs: a 200-step training of each policy on two PlaceSphere demos, then closed-loop ManiSkill
+episodes through the policy server (one LeRobot `select_action` per env step)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from scvla.baselines.lerobot_env import lerobot_python
+from scvla.baselines.lerobot_policy import LeRobotPolicy
+from scvla.baselines.train_lerobot import TrainLeRobotConfig, train_lerobot
+from scvla.checkpoint import read_meta
+from scvla.cli import main
+from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.errors import ScvlaError
+from scvla.eval.rollout import EvalConfig, run_eval
+
+try:
+    lerobot_python()
+    HAVE_LEROBOT = True
+except ScvlaError:
+    HAVE_LEROBOT = False
+needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="no LeRobot venv: run `make test-baselines`")
+
+
+@needs_lerobot
+@pytest.mark.parametrize("policy,execute", [("diffusion", 8), ("act", 20)])
+def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, tmp_path):
+    cfg = TrainLeRobotConfig(task="PlaceSphere-v1", policy=policy, budget="tiny", data_root=demo_root,
+                             export_root=tmp_path / "exports", out=tmp_path / "run", progress=False)
+    ckpt = train_lerobot(cfg)
+    meta = read_meta(ckpt)
+    assert meta["kind"] == "lerobot" and meta["policy_type"] == policy and meta["step"] == 200
+    assert meta["n_action_steps"] == execute and meta["tasks"] == ["PlaceSphere-v1"]
+    assert (tmp_path / "exports" / "PlaceSphere-v1" / "scvla_source.json").exists()
+
+    # LeRobot's own action queue is what runs: a new chunk exactly every n_action_steps env steps
+    env = ScvlaEnv(EnvConfig(task="PlaceSphere-v1"))
+    pol = LeRobotPolicy(ckpt, "PlaceSphere-v1")
+    pol.reset()
+    obs, _ = env.reset(seed=1_000_000)
+    planned, actions = [], []
+    for _ in range(2 * execute):
+        a, p = pol.act(obs)
+        planned.append(p)
+        actions.append(a)
+        obs, *_ = env.step(a)
+    pol.close()
+    env.close()
+    assert [i for i, p in enumerate(planned) if p] == [0, execute]
+    assert np.isfinite(actions).all() and np.array(actions).shape == (2 * execute, 7)
+
+    out = tmp_path / "eval.json"
+    res = run_eval(EvalConfig(checkpoint=ckpt, task="PlaceSphere-v1", episodes=2, workers=1, max_episode_steps=60,
+                              progress=False, out=out))
+    stored = json.loads(out.read_text())
+    assert stored["policy"]["kind"] == "lerobot" and stored["config"]["execute"] == execute
+    assert [e["seed"] for e in stored["episodes"]] == [1_000_000, 1_000_001]
+    assert stored["summary"]["episodes"] == 2 and stored["summary"] == res["summary"]
+    assert all(e["success"] or e["length"] == 60 for e in stored["episodes"])
+
+    # finished: a re-run is a no-op; a lost checkpoint folder is rebuilt from LeRobot's last checkpoint (resume)
+    log = (tmp_path / "run" / "lerobot_train.log").stat().st_size
+    train_lerobot(cfg)
+    assert (tmp_path / "run" / "lerobot_train.log").stat().st_size == log
+    import shutil
+
+    shutil.rmtree(ckpt)
+    assert read_meta(train_lerobot(cfg))["step"] == 200
+    assert "--resume=true" in (tmp_path / "run" / "lerobot_train.log").read_text()
+
+
+def test_lerobot_bad_input_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SCVLA_LEROBOT_VENV", str(tmp_path / "no-venv"))
+    assert main(["train-lerobot", "--task", "PlaceSphere-v1", "--data-root", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err  # no demos: says how to make them
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps({"kind": "lerobot", "checkpoint_format": 1}))
+    with pytest.raises(ScvlaError, match="no LeRobot policy"):
+        LeRobotPolicy(tmp_path / "ckpt", "PlaceSphere-v1")
