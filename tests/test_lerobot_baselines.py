@@ -81,3 +81,19 @@ def test_lerobot_bad_input_is_one_line(tmp_path, capsys, monkeypatch):
     (tmp_path / "ckpt" / "config.json").write_text(json.dumps({"kind": "lerobot", "checkpoint_format": 1}))
     with pytest.raises(ScvlaError, match="no LeRobot policy"):
         LeRobotPolicy(tmp_path / "ckpt", "PlaceSphere-v1")
+
+
+@needs_lerobot
+def test_multitask_lerobot_policy_pads_each_tasks_state(demo_root, tmp_path):
+    cfg = TrainLeRobotConfig(task="all", policy="act", budget="tiny", steps=20, data_root=demo_root,
+                             export_root=tmp_path / "exports", out=tmp_path / "run", progress=False)
+    meta = read_meta(train_lerobot(cfg))
+    assert meta["tasks"] == ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
+    info = json.loads((tmp_path / "exports" / "all" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 8  # two demos of each task in one dataset
+    widths = {t: ScvlaEnv(EnvConfig(task=t)).reset(seed=0)[0]["state"].shape[0] for t in meta["tasks"]}
+    assert info["features"]["observation.state"]["shape"] == [max(widths.values())]
+    narrow = min(widths, key=widths.get)  # the task whose state needs the most padding
+    res = run_eval(EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", task=narrow, episodes=1, workers=1,
+                              max_episode_steps=30, progress=False, out=tmp_path / "eval.json"))
+    assert res["policy"]["tasks"] == meta["tasks"] and res["summary"]["episodes"] == 1

@@ -22,7 +22,7 @@ needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="no LeRobot venv: ru
 
 @needs_lerobot
 def test_export_round_trips_through_lerobot(place_sphere_demos, tmp_path):
-    out = export_lerobot(ExportLeRobotConfig(data=place_sphere_demos, out=tmp_path / "ps"))
+    out = export_lerobot(ExportLeRobotConfig(data=(place_sphere_demos,), out=tmp_path / "ps"))
     res = run_side("dataset_io.py", "read", out, "scvla/PlaceSphere-v1", tmp_path / "back.npz")
     _, episodes = load_dataset_episodes(place_sphere_demos, load_rgb=False)
     assert res == {"episodes": len(episodes), "frames": sum(ep.length for ep in episodes), "fps": 20}
@@ -33,7 +33,7 @@ def test_export_round_trips_through_lerobot(place_sphere_demos, tmp_path):
         np.testing.assert_array_equal(back[f"frame_index_{i}"], np.arange(ep.length))
         assert str(back["tasks"][i]) == ep.instruction
     with pytest.raises(ScvlaError, match="already exists"):
-        export_lerobot(ExportLeRobotConfig(data=place_sphere_demos, out=out))
+        export_lerobot(ExportLeRobotConfig(data=(place_sphere_demos,), out=out))
     assert not (tmp_path / ".ps.partial").exists()
 
 

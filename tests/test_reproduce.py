@@ -21,9 +21,12 @@ def test_plan_covers_tables_and_fig6():
     fig6 = {n.split("/")[1] for n in names if n.endswith(("no_guide_sparse", "eta_constant"))}
     assert fig6 == {"PlaceSphere-v1", "PegInsertionSide-v1"}
     assert sum(1 for n in names if n.startswith("eval-base/all/")) == 8  # multi-task, evaluated per task
-    baselines = [s for s in evals if s.name.startswith("eval-lerobot/")]  # DP and ACT per task, same harness
-    assert {s.name.split("/", 1)[1] for s in baselines} == {f"{t}/{p}" for t in ("StackCube-v1", "PlaceSphere-v1",
-                                                            "LiftPegUpright-v1", "PegInsertionSide-v1") for p in ("dp", "act")}
+    tasks = ("StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1")
+    baselines = [s for s in evals if s.name.startswith("eval-lerobot/")]  # DP and ACT, same harness
+    assert {s.name.split("/", 1)[1] for s in baselines} == (
+        {f"{t}/{p}" for t in tasks for p in ("dp", "act")} | {f"all/{p}/{t}" for t in tasks for p in ("dp", "act")})
+    multi = next(s for s in stages if s.name == "train-lerobot/all/act")
+    assert multi.needs == [f"demos/{t}" for t in tasks]
     train_dp = next(s for s in stages if s.name == "train-lerobot/PlaceSphere-v1/dp")
     assert train_dp.argv[:5] == ["train-lerobot", "--task", "PlaceSphere-v1", "--policy", "diffusion"]
     assert train_dp.needs == ["demos/PlaceSphere-v1"]

@@ -2,6 +2,9 @@
 
     scvla export-lerobot --data data/demos/StackCube-v1          # -> exports/lerobot/StackCube-v1
     # any LeRobot user:  LeRobotDataset("scvla/StackCube-v1", root="exports/lerobot/StackCube-v1")
+    scvla export-lerobot --data data/demos/StackCube-v1 data/demos/PlaceSphere-v1 --out exports/lerobot/two
+    # several tasks in one dataset (multi-task): state vectors zero-padded to the widest task's, as in our
+    # multi-task training; each episode keeps its task instruction
 
 One LeRobot frame per action: observation.state (the ManiSkill state vector our policies use, also as
 observation.environment_state, which ACT needs), observation.tcp_pose, observation.gripper, action
@@ -29,39 +32,50 @@ CONTROL_FPS = 20  # ManiSkill pd_ee_delta_pose: sim 100 Hz, control 20 Hz
 class ExportLeRobotConfig:
     """`scvla export-lerobot`: convert a `scvla demos` folder to a LeRobotDataset (LeRobot's own writer)."""
 
-    data: Path
-    """A demo folder made by `scvla demos` (e.g. data/demos/StackCube-v1)."""
+    data: tuple[Path, ...]
+    """Demo folders made by `scvla demos` (e.g. data/demos/StackCube-v1); several: one multi-task dataset."""
     out: Path | None = None
-    """Output root of the LeRobotDataset (default: exports/lerobot/<task>)."""
+    """Output root of the LeRobotDataset (default: exports/lerobot/<task>, or exports/lerobot/all for several)."""
     repo_id: str | None = None
-    """Dataset id recorded in its metadata (default: scvla/<task>); nothing is uploaded."""
+    """Dataset id recorded in its metadata (default: scvla/<task> or scvla/all); nothing is uploaded."""
     overwrite: bool = False
     """Replace an existing export."""
 
 
-def episodes_npz(folder: Path, path: Path) -> tuple[dict, int]:
-    manifest, episodes = load_dataset_episodes(folder, load_rgb=False)
-    arrays = {"tasks": np.array([ep.instruction for ep in episodes])}
-    for i, ep in enumerate(episodes):
-        t = ep.length
-        arrays[f"state_{i}"] = ep.state[:t].astype(np.float32)  # the observation each action was taken from
-        arrays[f"action_{i}"] = ep.actions.astype(np.float32)
-        arrays[f"tcp_pose_{i}"] = ep.tcp_pose[:t].astype(np.float32)
-        arrays[f"gripper_{i}"] = ep.gripper[:t].astype(np.float32).reshape(t)
-    np.savez(path, **arrays)
-    return manifest, len(episodes)
+def episodes_npz(folders: list[Path], path: Path) -> tuple[list[str], int]:
+    """Write the episodes of `folders` to one .npz for the LeRobot side; returns (tasks, episode count)."""
+    loaded = [load_dataset_episodes(f, load_rgb=False) for f in folders]
+    tasks = [m["task"] for m, _ in loaded]
+    if len(set(tasks)) != len(tasks):
+        raise ScvlaError(f"the demo folders {[str(f) for f in folders]} repeat a task: pass each task once")
+    width = max(ep.state.shape[1] for _, eps in loaded for ep in eps)
+    arrays, instructions, i = {}, [], 0
+    for _, episodes in loaded:
+        for ep in episodes:
+            t = ep.length
+            state = ep.state[:t].astype(np.float32)  # the observation each action was taken from
+            arrays[f"state_{i}"] = np.pad(state, ((0, 0), (0, width - state.shape[1])))
+            arrays[f"action_{i}"] = ep.actions.astype(np.float32)
+            arrays[f"tcp_pose_{i}"] = ep.tcp_pose[:t].astype(np.float32)
+            arrays[f"gripper_{i}"] = ep.gripper[:t].astype(np.float32).reshape(t)
+            instructions.append(ep.instruction)
+            i += 1
+    np.savez(path, tasks=np.array(instructions), **arrays)
+    return tasks, i
 
 
 def export_lerobot(cfg: ExportLeRobotConfig) -> Path:
-    manifest, n = None, 0
+    folders = [Path(f) for f in cfg.data]
+    if not folders:
+        raise ScvlaError("no demo folder given: pass --data data/demos/<task> (one or more)")
     with tempfile.TemporaryDirectory(prefix="scvla-export-") as tmp:
         npz = Path(tmp) / "episodes.npz"
-        manifest, n = episodes_npz(Path(cfg.data), npz)
-        task = manifest["task"]
-        out = Path(cfg.out or Path("exports/lerobot") / task)
+        tasks, n = episodes_npz(folders, npz)
+        name = tasks[0] if len(tasks) == 1 else "all"
+        out = Path(cfg.out or Path("exports/lerobot") / name)
         if out.exists() and not cfg.overwrite:
             raise ScvlaError(f"{out} already exists: pass --overwrite to replace it, or choose another --out")
-        repo_id = cfg.repo_id or f"scvla/{task}"
+        repo_id = cfg.repo_id or f"scvla/{name}"
         out.parent.mkdir(parents=True, exist_ok=True)
         staging = out.parent / f".{out.name}.partial"
         shutil.rmtree(staging, ignore_errors=True)
@@ -71,7 +85,7 @@ def export_lerobot(cfg: ExportLeRobotConfig) -> Path:
         if out.exists():
             shutil.rmtree(out)
         staging.rename(out)
-    print(f"[export-lerobot] {task}: {res['episodes']} episodes, {res['frames']} frames -> {out} "
+    print(f"[export-lerobot] {', '.join(tasks)}: {res['episodes']} episodes, {res['frames']} frames -> {out} "
           f"(LeRobotDataset({repo_id!r}, root={str(out)!r}))")
     return out
 

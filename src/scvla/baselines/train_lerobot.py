@@ -33,6 +33,7 @@ from scvla.baselines.lerobot_env import lerobot_python
 from scvla.baselines.lerobot_policy import PRETRAINED
 from scvla.checkpoint import CHECKPOINT_FORMAT, META
 from scvla.data.format import MANIFEST_FILE, load_manifest
+from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 from scvla.provenance import code_version
@@ -83,6 +84,8 @@ class TrainLeRobotConfig:
     """`scvla train-lerobot`: train LeRobot's Diffusion Policy or ACT (state mode) on a task's demos."""
 
     task: str = "PlaceSphere-v1"
+    """A task id, or 'all': one multi-task policy on the paper's four tasks (the paper's double-dagger rows;
+    DP and ACT take no instruction, so the zero-padded state vector is all that tells the tasks apart)."""
     policy: PolicyType = "diffusion"
     """LeRobot policy type: 'diffusion' (Diffusion Policy) or 'act'."""
     budget: Literal["paper", "cpu", "tiny"] = "cpu"
@@ -108,18 +111,22 @@ class TrainLeRobotConfig:
         return Path(self.out or Path("runs/lerobot") / f"{self.task}__{SHORT[self.policy]}__s{self.seed}")
 
 
-def _source_digest(folder: Path) -> str:
-    return hashlib.sha256((folder / MANIFEST_FILE).read_bytes()).hexdigest()[:16]
+def _source_digest(folders: list[Path]) -> str:
+    h = hashlib.sha256()
+    for f in folders:
+        h.update((f / MANIFEST_FILE).read_bytes())
+    return h.hexdigest()[:16]
 
 
-def ensure_export(data: Path, out: Path) -> Path:
-    """The task's LeRobotDataset, (re-)exported when missing or made from other demos than `data`'s."""
-    load_manifest(data)  # one clear error for a missing or broken demo folder
-    digest, stamp = _source_digest(data), out / "scvla_source.json"
+def ensure_export(folders: list[Path], out: Path) -> Path:
+    """The LeRobotDataset of `folders`, (re-)exported when missing or made from other demos than theirs."""
+    for f in folders:
+        load_manifest(f)  # one clear error for a missing or broken demo folder
+    digest, stamp = _source_digest(folders), out / "scvla_source.json"
     if stamp.exists() and json.loads(stamp.read_text()).get("manifest_sha256") == digest:
         return out
-    export_lerobot(ExportLeRobotConfig(data=data, out=out, overwrite=True))
-    write_json_atomic(stamp, dict(data=str(data), manifest_sha256=digest))
+    export_lerobot(ExportLeRobotConfig(data=tuple(folders), out=out, overwrite=True))
+    write_json_atomic(stamp, dict(data=[str(f) for f in folders], manifest_sha256=digest))
     return out
 
 
@@ -175,7 +182,10 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     if (ckpt / META).exists() and json.loads((ckpt / META).read_text()).get("step") == steps:
         print(f"[train-lerobot] {run} is complete ({steps} steps); delete it to train again")
         return ckpt
-    dataset = ensure_export(cfg.data_root / cfg.task, cfg.export_root / cfg.task)
+    tasks = resolve_tasks(cfg.task)
+    if len(tasks) > 1 and cfg.task != "all":
+        raise ScvlaError(f"--task {cfg.task!r}: pass one task or 'all' (the paper's four)")
+    dataset = ensure_export([cfg.data_root / t for t in tasks], cfg.export_root / cfg.task)
     run.mkdir(parents=True, exist_ok=True)
     py = lerobot_python()
     train = str(py.parent / "lerobot-train")
@@ -194,7 +204,7 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
         raise ScvlaError(f"lerobot-train failed (exit {rc}): see {run / 'lerobot_train.log'}; "
                          "re-run the same command to resume from its last checkpoint")
     done = json.loads((last / "train_config.json").read_text())
-    meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=[cfg.task], obs_mode="state", step=done["steps"],
+    meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=tasks, obs_mode="state", step=done["steps"],
                 n_action_steps=done["policy"]["n_action_steps"], budget=cfg.budget,
                 lerobot_args=_lerobot_args(cfg, dataset, lr_out), budget_changes=CPU_CHANGES[cfg.policy]
                 if cfg.budget == "cpu" else {}, train_config=dict(cfg=asdict(cfg) | {"budget": cfg.budget}),

@@ -9,6 +9,7 @@ Groups (`--only`):
                SC-VLA (SPI) (`full`), SC-VLA (SPI, OAR); 50 evaluation episodes each (Tables 1 and 2)
     table3     per task: SPI without ds, without progress (with table1's rows: Table 3)
     multitask  one language-conditioned policy on all four tasks, `full` and `no_both`, evaluated per task
+               (with `baselines` also one DP and one ACT on all four tasks, the paper's double-dagger rows)
     fig6       PlaceSphere and PegInsertionSide: OAR without the guidance reward (sparse r_env) and
                with a constant guidance weight, next to the full OAR run (Fig. 6)
     baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
@@ -125,10 +126,13 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         short = {"diffusion": "dp", "act": "act"}[policy]
         run = Path("runs/lerobot") / f"{t}__{short}__s42"
         name = f"train-lerobot/{t}/{short}"
+        needs = [demos(x) for x in (PAPER_TASKS if t == "all" else [t])]
         add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", prof.lerobot_budget,
-                         "--no-progress"], [run / "checkpoint" / "config.json"], needs=[demos(t)], owned=False))
-        add(_eval(f"eval-lerobot/{t}/{short}", name, run / "checkpoint", t,
-                  Path(f"results/baselines_{cfg.profile}") / f"{t}__{short}.json", prof))
+                         "--no-progress"], [run / "checkpoint" / "config.json"], needs=needs, owned=False))
+        for on in (PAPER_TASKS if t == "all" else [t]):
+            file = f"{t}__{short}.json" if t != "all" else f"all__{short}__{on}.json"
+            add(_eval(f"eval-lerobot/{t}/{short}" + (f"/{on}" if t == "all" else ""), name, run / "checkpoint", on,
+                      Path(f"results/baselines_{cfg.profile}") / file, prof))
 
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
@@ -151,6 +155,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASKS:
                     eval_base("all", ablation, on=t)
+            if "baselines" in cfg.only:  # the paper's double-dagger rows: one DP / ACT on all four tasks
+                baseline("all", "diffusion")
+                baseline("all", "act")
     return list(stages.values())
 
 

@@ -61,6 +61,7 @@ def main(pretrained: str) -> None:
     pre, post = make_pre_post_processors(cfg, pretrained_path=pretrained,
                                          preprocessor_overrides={"device_processor": {"device": "cpu"}})
     features = set(cfg.input_features)
+    width = cfg.input_features["observation.state"].shape[0]  # multi-task policies: zero-padded to the widest task
     write_msg(replies, ready=np.array(1), n_action_steps=np.array(cfg.n_action_steps), type=np.array(cfg.type))
     requests = sys.stdin.buffer
     while (msg := read_msg(requests)) is not None:
@@ -68,7 +69,10 @@ def main(pretrained: str) -> None:
             policy.reset()
             write_msg(replies, ok=np.array(1))
             continue
-        state = torch.from_numpy(msg["state"].astype(np.float32))[None]
+        raw = msg["state"].astype(np.float32)
+        if raw.shape[0] > width:
+            raise SystemExit(f"observation.state has {raw.shape[0]} values but the policy was trained on {width}")
+        state = torch.from_numpy(np.pad(raw, (0, width - raw.shape[0])))[None]
         obs = {"observation.state": state, "observation.environment_state": state,
                "observation.tcp_pose": torch.from_numpy(msg["tcp_pose"].astype(np.float32))[None],
                "observation.gripper": torch.from_numpy(msg["gripper"].astype(np.float32)).reshape(1, 1)}
