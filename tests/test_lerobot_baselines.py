@@ -71,6 +71,9 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
     shutil.rmtree(ckpt)
     assert read_meta(train_lerobot(cfg))["step"] == 200
     assert "--resume=true" in (tmp_path / "run" / "lerobot_train.log").read_text()
+    with pytest.raises(ScvlaError, match="holds a .* run of 200 steps"):  # a changed budget is not silently ignored
+        shutil.rmtree(ckpt)
+        train_lerobot(TrainLeRobotConfig(**{**cfg.__dict__, "steps": 300}))
 
 
 def test_lerobot_bad_input_is_one_line(tmp_path, capsys, monkeypatch):

@@ -193,6 +193,10 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
            "MKL_NUM_THREADS": str(cfg.num_threads)}
     last = lr_out / "checkpoints" / "last" / "pretrained_model"
     if (last / "train_config.json").exists():
+        started = json.loads((last / "train_config.json").read_text())
+        if started["steps"] != steps or started["policy"]["type"] != cfg.policy:
+            raise ScvlaError(f"{run} holds a {started['policy']['type']} run of {started['steps']} steps, not "
+                             f"{cfg.policy} x {steps}: pass another --out, or delete {run} to start over")
         cmd = [train, f"--config_path={last / 'train_config.json'}", "--resume=true"]
         print(f"[train-lerobot] resuming {run} from LeRobot's last checkpoint")
     else:
@@ -206,11 +210,11 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     done = json.loads((last / "train_config.json").read_text())
     meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=tasks, obs_mode="state", step=done["steps"],
                 n_action_steps=done["policy"]["n_action_steps"], budget=cfg.budget,
-                lerobot_args=_lerobot_args(cfg, dataset, lr_out), budget_changes=CPU_CHANGES[cfg.policy]
-                if cfg.budget == "cpu" else {}, train_config=dict(cfg=asdict(cfg) | {"budget": cfg.budget}),
+                lerobot_args=_lerobot_args(cfg, dataset, lr_out),
+                budget_changes=CPU_CHANGES[cfg.policy] if cfg.budget == "cpu" else {},
+                train_config=dict(cfg={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}),
                 command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(),
                 seconds_last_session=round(time.time() - t0, 1))
-    meta["train_config"]["cfg"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in meta["train_config"]["cfg"].items()}
     _write_checkpoint(run, last, meta)
     print(f"[train-lerobot] {cfg.policy} on {cfg.task}: {done['steps']} steps in {time.time() - t0:.0f} s -> {ckpt}")
     return ckpt
