@@ -13,10 +13,21 @@ PYTHON=${PYTHON:-python3}
 t0=$(date +%s)
 "$PYTHON" -m venv "$venv"
 pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
-"${pip[@]}" install --upgrade pip 2>&1 | grep -v "is ignored" || true
+log="$venv/pip.log"
+install() {  # a failed install stops here with pip's last lines (the full log stays in $log)
+  "${pip[@]}" install "$@" >>"$log" 2>&1 || { tail -5 "$log" >&2; echo "[lerobot-env] pip install $* failed: see $log" >&2; exit 1; }
+}
+install --upgrade pip
 # torch / torchvision first, pinned together (LeRobot accepts them; PyPI's torchvision needs this torch)
-"${pip[@]}" install "torch==2.9.1" "torchvision==0.24.1" 2>&1 | grep -v "is ignored" || true
-"${pip[@]}" install "lerobot==0.4.4" 2>&1 | grep -v "is ignored" || true
-"$venv/bin/python" -c "import torch, torchvision, lerobot; print('[lerobot-env] ok: torch', torch.__version__, '| torchvision', torchvision.__version__, '| lerobot', lerobot.__version__ if hasattr(lerobot, '__version__') else '0.4.4')"
+install "torch==2.9.1" "torchvision==0.24.1"
+install "lerobot==0.4.4"
+# the pins must hold (never silently replaced by a resolver)
+"$venv/bin/python" - <<'PY'
+import importlib.metadata as md
+want = {"torch": "2.9.1", "torchvision": "0.24.1", "lerobot": "0.4.4"}
+got = {k: md.version(k).split("+")[0] for k in want}
+assert got == want, f"[lerobot-env] installed {got}, expected {want}"
+print("[lerobot-env] ok:", ", ".join(f"{k} {md.version(k)}" for k in want))
+PY
 echo "[lerobot-env] $(du -sh "$venv" | cut -f1) in $(( $(date +%s) - t0 )) s"
 touch "$stamp"
