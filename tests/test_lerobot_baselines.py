@@ -68,7 +68,7 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
     assert (tmp_path / "run" / "lerobot_train.log").stat().st_size == log
     import shutil
 
-    shutil.rmtree(ckpt)
+    (ckpt / "config.json").write_text("{torn")  # a half-written checkpoint is rebuilt from LeRobot's last one
     assert read_meta(train_lerobot(cfg))["step"] == 200
     assert "--resume=true" in (tmp_path / "run" / "lerobot_train.log").read_text()
     with pytest.raises(ScvlaError, match="holds a .* run of 200 steps"):  # a changed budget is not silently ignored

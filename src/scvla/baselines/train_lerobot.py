@@ -149,6 +149,13 @@ def _run_logged(cmd: list[str], log: Path, env: dict, progress: bool) -> int:
             raise
 
 
+def _read_json(path: Path, default):
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return default
+
+
 def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str]:
     steps, batch, save = BUDGETS[cfg.budget]
     steps = cfg.steps or steps
@@ -179,7 +186,7 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     lr_out = run / "lerobot"  # LeRobot's own output folder (its checkpoints, for --resume)
     ckpt = run / "checkpoint"
     steps = cfg.steps or BUDGETS[cfg.budget][0]
-    if (ckpt / META).exists() and json.loads((ckpt / META).read_text()).get("step") == steps:
+    if _read_json(ckpt / META, {}).get("step") == steps:  # a torn / missing one is rebuilt below
         print(f"[train-lerobot] {run} is complete ({steps} steps); delete it to train again")
         return ckpt
     tasks = resolve_tasks(cfg.task)
@@ -193,7 +200,9 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
            "MKL_NUM_THREADS": str(cfg.num_threads)}
     last = lr_out / "checkpoints" / "last" / "pretrained_model"
     if (last / "train_config.json").exists():
-        started = json.loads((last / "train_config.json").read_text())
+        started = _read_json(last / "train_config.json", None)
+        if started is None:
+            raise ScvlaError(f"LeRobot's last checkpoint in {lr_out} is corrupt: delete {lr_out} to train from scratch")
         if started["steps"] != steps or started["policy"]["type"] != cfg.policy:
             raise ScvlaError(f"{run} holds a {started['policy']['type']} run of {started['steps']} steps, not "
                              f"{cfg.policy} x {steps}: pass another --out, or delete {run} to start over")
