@@ -43,8 +43,8 @@ def main(pretrained: str, root: str, episodes: int = 3) -> None:
                 a = post(policy.select_action(pre(batch))).reshape(-1).numpy()
             err.append(np.abs(a - frame["action"]))
             err_mean.append(np.abs(mean - frame["action"]))
-    out = dict(policy=cfg.type, frames=len(err), mae=np.mean(err, 0).round(4).tolist(),
-               mae_mean_action=np.mean(err_mean, 0).round(4).tolist(),
+    out = dict(policy=cfg.type, frames=len(err), mae=[round(float(x), 4) for x in np.mean(err, 0)],
+               mae_mean_action=[round(float(x), 4) for x in np.mean(err_mean, 0)],
                ratio=round(float(np.mean(err) / np.mean(err_mean)), 3))
     print(json.dumps(out))
 
