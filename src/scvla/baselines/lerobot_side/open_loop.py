@@ -22,6 +22,7 @@ def main(pretrained: str, root: str, episodes: int = 3) -> None:
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     torch.set_num_threads(1)
+    torch.manual_seed(0)  # DP samples its denoising noise: fix it so the numbers repeat
     cfg = PreTrainedConfig.from_pretrained(pretrained)
     cfg.device = "cpu"
     policy = get_policy_class(cfg.type).from_pretrained(pretrained, config=cfg).eval()
