@@ -15,6 +15,21 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 torch.set_num_threads(1)
 
 
+def _have_lerobot() -> bool:
+    from scvla.baselines.lerobot_env import lerobot_python
+    from scvla.errors import ScvlaError
+
+    try:
+        lerobot_python()
+        return True
+    except ScvlaError:
+        return False
+
+
+# tests that need the isolated LeRobot venv (`make test-baselines` sets it up; `make test` skips them without it)
+needs_lerobot = pytest.mark.skipif(not _have_lerobot(), reason="no LeRobot venv: run `make test-baselines`")
+
+
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory) -> Path:
     """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task."""

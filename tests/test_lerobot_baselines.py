@@ -9,21 +9,15 @@ import json
 import numpy as np
 import pytest
 
-from scvla.baselines.lerobot_env import lerobot_python
 from scvla.baselines.lerobot_policy import LeRobotPolicy
 from scvla.baselines.train_lerobot import TrainLeRobotConfig, train_lerobot
 from scvla.checkpoint import read_meta
 from scvla.cli import main
+from tests.conftest import needs_lerobot
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig, run_eval
 
-try:
-    lerobot_python()
-    HAVE_LEROBOT = True
-except ScvlaError:
-    HAVE_LEROBOT = False
-needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="no LeRobot venv: run `make test-baselines`")
 
 
 @needs_lerobot

@@ -9,15 +9,10 @@ import pytest
 from scvla.baselines.export import ExportLeRobotConfig, export_lerobot
 from scvla.baselines.lerobot_env import lerobot_python, run_side
 from scvla.cli import main
+from tests.conftest import needs_lerobot
 from scvla.data.format import load_dataset_episodes
 from scvla.errors import ScvlaError
 
-try:
-    lerobot_python()
-    HAVE_LEROBOT = True
-except ScvlaError:
-    HAVE_LEROBOT = False
-needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="no LeRobot venv: run `make test-baselines`")
 
 
 @needs_lerobot
