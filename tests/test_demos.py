@@ -85,6 +85,49 @@ def test_resume_after_kill(tmp_path):
     assert [e.seed for e in load_dataset_episodes(out)[1]] == seeds
 
 
+def _episodes_equal(a, b) -> None:
+    assert a.seed == b.seed
+    for name in ("actions", "state", "tcp_pose", "gripper", "qpos", "success"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"seed {a.seed}: {name}")
+
+
+def test_killed_and_resumed_demos_equal_an_uninterrupted_run(demo_root, tmp_path):
+    """kill -9 after the first episode, resume with another worker count: byte-identical episodes."""
+    out = tmp_path / "StackCube-v1"
+    cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", "2",
+           "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 180
+    while time.time() < deadline and not list((out / "episodes").glob("*.h5")):
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
+    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2), progress=False)
+    resumed, fresh = load_dataset_episodes(out), load_dataset_episodes(demo_root / "StackCube-v1")
+    assert [e.seed for e in resumed[1]] == [e.seed for e in fresh[1]]
+    for a, b in zip(resumed[1], fresh[1]):
+        _episodes_equal(a, b)
+    assert resumed[0]["demo_hash"] == fresh[0]["demo_hash"]
+
+
+def test_demos_do_not_depend_on_what_ran_before(tmp_path):
+    """`--num 2` then `--num 5` into one folder equals one `--num 5` run split over two workers.
+
+    PlaceSphere: its planner fails on some seeds, and a worker that ran other seeds first used to
+    plan differently in the last float bits (so the episodes after differed by up to 0.01).
+    """
+    steps = tmp_path / "steps"
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=2, out=steps, workers=1), progress=False)
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=steps, workers=1), progress=False)
+    once = make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=tmp_path / "once", workers=2), progress=False)
+    (m_steps, a), (m_once, b) = load_dataset_episodes(steps), load_dataset_episodes(once)
+    assert [e.seed for e in a] == [e.seed for e in b]
+    for x, y in zip(a, b):
+        _episodes_equal(x, y)
+    assert m_steps["demo_hash"] == m_once["demo_hash"] and m_steps["demo_hash"].startswith("sha256:")
+
+
 def _copy_dataset(src: Path, dst: Path) -> Path:
     dst.mkdir(parents=True)
     for name in ("manifest.json", "trajectories.h5"):

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import multiprocessing as mp
+import os
 import platform
 import sys
 import time
@@ -32,6 +34,7 @@ from scvla.data.format import (
     FORMAT_VERSION,
     MANIFEST_FILE,
     TRAJ_FILE,
+    DemoHasher,
     Episode,
     load_episode_file,
     save_episode_file,
@@ -63,6 +66,17 @@ class DemoConfig:
     """Worker processes (one simulator each)."""
     max_attempts: int | None = None
     """Stop after this many attempted seeds (default: 20 x num)."""
+
+    def __post_init__(self):
+        get_task(self.task)  # unknown task -> one line with the supported ones
+        for name, value, low in (("--num", self.num, 1), ("--workers", self.workers, 1),
+                                 ("--camera-size", self.camera_size, 16), ("--seed-start", self.seed_start, 0)):
+            if value < low:
+                raise ScvlaError(f"{name} {value}: must be >= {low}")
+        if self.max_attempts is not None and self.max_attempts < self.num:
+            raise ScvlaError(f"--max-attempts {self.max_attempts}: must be at least --num ({self.num})")
+        if self.out is not None and self.out.exists() and not self.out.is_dir():
+            raise ScvlaError(f"--out {self.out} is a file, not a folder: choose a folder path")
 
     def folder(self) -> Path:
         return self.out if self.out is not None else Path("data/demos") / self.task
@@ -204,8 +218,40 @@ def _init_worker(cfg: DemoConfig) -> None:
 
 
 def _run_seed(seed: int) -> dict:
+    """Attempt one seed in a child forked from the freshly built worker.
+
+    The simulator is not bit-for-bit history-free: a plan made after another episode in the
+    same process differs from a fresh one in the last float bits (PhysX contact state), and
+    the planner's re-plans amplify that into different demos. A fork of the worker as it was
+    built gives every seed the same starting process, so an episode depends on (task, seed,
+    settings) only: not on what ran before, how the seeds were split over workers or runs,
+    or where a run was interrupted. (Measured: ~0.6 s per seed, against ~3.3 s to rebuild the
+    three simulators in a new process.)
+    """
     assert _WORKER is not None
-    return _WORKER.run(seed)
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: one attempt, its record through the pipe, then exit without cleanup
+        code = 0
+        try:
+            os.close(read_fd)
+            with os.fdopen(write_fd, "wb") as f:
+                f.write(json.dumps(_WORKER.run(seed)).encode())
+        except BaseException:  # noqa: BLE001 - reported to the parent as a failed attempt
+            import traceback
+
+            traceback.print_exc()
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(write_fd)
+    with os.fdopen(read_fd, "rb") as f:
+        data = f.read()
+    _, status = os.waitpid(pid, 0)
+    if status != 0 or not data:
+        # A crash inside the planner or simulator (a segfault in the child) is a failed seed, not a failed run.
+        return dict(seed=seed, planned=False, replayed=False, length=0, crashed=True)
+    return json.loads(data)
 
 
 # -- the driver --------------------------------------------------------------------------
@@ -231,8 +277,6 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
                     format_version=FORMAT_VERSION)
     spath = folder / "settings.json"
     if spath.exists():
-        import json
-
         try:
             old = json.loads(spath.read_text())
         except Exception:
@@ -247,11 +291,11 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
 
 def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
     """Make (or finish) the dataset; returns its folder."""
-    get_task(cfg.task)
-    if cfg.num < 1:
-        raise ScvlaError(f"--num {cfg.num}: ask for at least one demonstration")
     folder = cfg.folder()
-    (folder / "episodes").mkdir(parents=True, exist_ok=True)
+    try:
+        (folder / "episodes").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ScvlaError(f"cannot create {folder / 'episodes'}: {e.strerror}; choose another --out") from None
     _check_settings(folder, cfg)
     log_path = folder / "attempts.jsonl"
     attempts = {r["seed"]: r for r in read_jsonl(log_path)}
@@ -260,7 +304,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         if r["replayed"] and load_episode_file(episode_path(folder, seed)) is None:
             del attempts[seed]
     successes = sorted(s for s, r in attempts.items() if r["replayed"])
-    max_attempts = cfg.max_attempts or 20 * cfg.num
+    max_attempts = 20 * cfg.num if cfg.max_attempts is None else cfg.max_attempts
     t_start = time.time()
 
     if len(successes) < cfg.num:
@@ -307,7 +351,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
 
 def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: dict, seconds: float) -> None:
     """Consolidate the chosen episodes into trajectories.h5 + manifest.json, atomically."""
-    records = []
+    records, hasher = [], DemoHasher()
     with atomic_path(folder / TRAJ_FILE) as tmp:
         with h5py.File(tmp, "w") as f:
             for i, seed in enumerate(seeds):
@@ -316,6 +360,7 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
                     raise ScvlaError(f"{episode_path(folder, seed)} is unreadable: delete it and re-run the same command")
                 write_episode(f.create_group(f"traj_{i}"), ep)
                 records.append(dict(episode_id=i, seed=seed, length=ep.length))
+                hasher.update(ep)
     tried = [r for r in attempts.values() if r["seed"] <= max(seeds)]
     lengths = [r["length"] for r in records]
     manifest = dict(
@@ -327,6 +372,7 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
         camera_size=cfg.camera_size if cfg.obs == "rgb" else None,
         max_episode_steps=get_task(cfg.task).max_episode_steps,
         num_episodes=len(records),
+        demo_hash=hasher.hexdigest(),
         mean_length=float(np.mean(lengths)),
         stats=dict(
             attempts=len(tried),

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +114,36 @@ def load_episode_file(path: Path) -> Episode | None:
             return read_episode(f["traj_0"])
     except Exception:
         return None
+
+
+class DemoHasher:
+    """Content hash of a demonstration set: seeds, actions and every recorded frame, in order.
+
+    Two folders with the same hash hold the same demonstrations whatever their file bytes
+    (HDF5 layout, timestamps); results trained on different hashes are not comparable.
+    Fed one episode at a time, so an rgb dataset never has to sit in memory whole.
+    """
+
+    def __init__(self):
+        self._h = hashlib.sha256()
+
+    def update(self, ep: Episode) -> None:
+        self._h.update(np.int64(ep.seed).tobytes())
+        for arr in (ep.actions, ep.state, ep.tcp_pose, ep.gripper, ep.qpos, ep.success, ep.rgb):
+            if arr is not None:
+                a = np.ascontiguousarray(arr)
+                self._h.update(str((a.dtype.str, a.shape)).encode())
+                self._h.update(a.tobytes())
+
+    def hexdigest(self) -> str:
+        return "sha256:" + self._h.hexdigest()[:16]
+
+
+def demo_hash(episodes) -> str:
+    hasher = DemoHasher()
+    for ep in episodes:
+        hasher.update(ep)
+    return hasher.hexdigest()
 
 
 # -- reading a finished dataset ---------------------------------------------------------
