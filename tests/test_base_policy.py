@@ -178,3 +178,29 @@ def test_multitask_language_policy(demo_root, tmp_path):
         ep = ds.episodes[ds.tasks.index(task) * len(ds.episodes) // 2]
         out = load_policy(ckpt, task).infer(dict(state=ep.state[0], tcp_pose=ep.tcp_pose[0], gripper=ep.gripper[:1]))
         assert out["actions"].shape == (16, 7) and np.isfinite(out["actions"]).all()
+
+
+def test_ema_weights_and_snapshots(place_sphere_demos, tmp_path):
+    """The checkpoint holds the weight average; training itself is untouched by it; snapshots load."""
+    from scvla.checkpoint import load_train_state
+    from scvla.train.base import ema_decay
+
+    raw = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "raw", steps=40, ema=False))
+    avg = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "ema", steps=40, snapshot_every=20))
+    meta = json.loads((avg / "config.json").read_text())
+    assert meta["weights"] == "ema" and json.loads((raw / "config.json").read_text())["weights"] == "raw"
+    raw_model, _ = load_model(raw)
+    ema_model, _ = load_model(avg)
+    state = load_train_state(avg)
+    assert state["ema_n_averaged"] == 40
+    for k, v in raw_model.state_dict().items():  # the EMA run trained the very same raw weights
+        torch.testing.assert_close(state["raw_weights"][k], v, rtol=0, atol=0)
+    diffs = [float((ema_model.state_dict()[k] - v).abs().max()) for k, v in raw_model.state_dict().items()
+             if v.dtype.is_floating_point]
+    assert max(diffs) > 0, "the average equals the last weights"
+    assert ema_decay(0) == 0.0 and abs(ema_decay(15) - (1 - 16 ** -0.75)) < 1e-12 and ema_decay(10**9) == 0.9999
+    snaps = sorted(p.name for p in (avg.parent / "snapshots").iterdir())
+    assert snaps == ["step_0000020", "step_0000040"]
+    last, _ = load_model(avg.parent / "snapshots" / "step_0000040")
+    for k, v in ema_model.state_dict().items():
+        torch.testing.assert_close(last.state_dict()[k], v, rtol=0, atol=0)

@@ -66,6 +66,13 @@ class TrainBaseConfig:
     val_frames: int = 256
     num_threads: int = 1
     """Torch threads per process (run independent trainings side by side, one thread each)."""
+    ema: bool = True
+    """Evaluate an exponential moving average of the weights (decay 1 - (1 + step)^-0.75, capped at 0.9999: the
+    schedule of ManiSkill's diffusion-policy baseline). The checkpoint's weights are the average; the raw weights
+    travel in its training state for the resume."""
+    snapshot_every: int | None = None
+    """Also keep a loadable copy of the checkpoint every N steps in <run>/snapshots/step_NNNNNNN (learning curves:
+    success against training samples from one run)."""
     resume: bool = True
     """Continue an interrupted run found in --out (False: refuse to touch an existing run)."""
     progress: bool = True
@@ -85,6 +92,22 @@ class TrainBaseConfig:
         if self.batch_size is not None:
             b["batch_size"] = self.batch_size
         return b
+
+
+EMA_POWER, EMA_MAX = 0.75, 0.9999
+
+
+def ema_decay(num_averaged: int) -> float:
+    """Decay of the weight average after `num_averaged` updates: short memory early, long memory late."""
+    return min(1.0 - (1.0 + float(num_averaged)) ** -EMA_POWER, EMA_MAX)
+
+
+def make_ema(model: torch.nn.Module) -> torch.optim.swa_utils.AveragedModel:
+    def avg(averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor) -> torch.Tensor:
+        d = ema_decay(int(num_averaged))
+        return d * averaged + (1.0 - d) * current
+
+    return torch.optim.swa_utils.AveragedModel(model, avg_fn=avg, use_buffers=True)
 
 
 def lr_at(step: int, total: int, warmup_frac: float) -> float:
@@ -149,7 +172,7 @@ def _comparable(record: dict | None) -> dict | None:
     """A run's identity: its config without the switches that don't change the result."""
     if record is None:
         return None
-    cfg = {k: v for k, v in record["cfg"].items() if k not in ("progress", "resume", "num_threads")}
+    cfg = {k: v for k, v in record["cfg"].items() if k not in ("progress", "resume", "num_threads", "snapshot_every")}
     return dict(record, cfg=cfg)
 
 
@@ -204,9 +227,15 @@ def train_base(cfg: TrainBaseConfig) -> Path:
                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, steps, cfg.warmup_frac))
     gen = torch.Generator().manual_seed(cfg.seed + 7919 * rank)
+    ema = make_ema(model) if cfg.ema else None
     start = 0
     if resume_state is not None:
-        load_weights(ckpt, model)
+        if ema is not None:
+            load_weights(ckpt, ema.module)  # the checkpoint's weights are the average ...
+            ema.n_averaged.fill_(resume_state["ema_n_averaged"])
+            model.load_state_dict(resume_state["raw_weights"])  # ... the raw ones are in the training state
+        else:
+            load_weights(ckpt, model)
         opt.load_state_dict(resume_state["optimizer"])
         sched.load_state_dict(resume_state["scheduler"])
         gen.set_state(resume_state["generators"][rank]["sampler"])
@@ -222,7 +251,9 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     meta_base = dict(kind="spi_base", policy=dataclass_dict(policy_cfg), normalizer=ds.normalizer.to_dict(),
                      instructions=ds.instructions, tasks=ds.tasks, obs_mode=obs_mode, train_config=config_record,
                      num_parameters=sum(p.numel() for p in model.parameters()), code=code_version(),
-                     demos=[dict(task=m["task"], episodes=m["num_episodes"]) for m in ds.manifests])
+                     weights="ema" if ema is not None else "raw",
+                     demos=[dict(task=m["task"], episodes=m["num_episodes"], demo_hash=m.get("demo_hash"))
+                            for m in ds.manifests])
 
     def gather_generators() -> list[dict]:
         mine = dict(sampler=gen.get_state(), dataset=ds.rng.bit_generator.state, torch=torch.get_rng_state())
@@ -236,7 +267,11 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         gens = gather_generators()
         if rank == 0:
             state = dict(step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(), generators=gens)
-            save_checkpoint(ckpt, model, dict(meta_base, step=step, done=done), state)
+            if ema is not None:
+                state.update(raw_weights=model.state_dict(), ema_n_averaged=int(ema.n_averaged))
+            save_checkpoint(ckpt, eval_model, dict(meta_base, step=step, done=done), state)
+            if cfg.snapshot_every and step % cfg.snapshot_every == 0:
+                save_checkpoint(run / "snapshots" / f"step_{step:07d}", eval_model, dict(meta_base, step=step, done=done))
 
     writer = None
     if rank == 0:
@@ -253,6 +288,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     bar = tqdm(total=steps, initial=start, desc="train-base", disable=not (cfg.progress and rank == 0),
                dynamic_ncols=True)
     model.train()
+    eval_model = ema.module if ema is not None else model  # what validation, checkpoints and evaluation use
     per_rank = batch_size // world
     t0 = time.time()
     for step in range(start, steps):
@@ -264,6 +300,8 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
+        if ema is not None:
+            ema.update_parameters(model)
         done_steps = step + 1
         if rank == 0:
             bar.update(1)
@@ -276,13 +314,14 @@ def train_base(cfg: TrainBaseConfig) -> Path:
                 writer.add_scalar("charts/lr", sched.get_last_lr()[0], done_steps)
                 writer.add_scalar("charts/steps_per_s", (done_steps - start) / (time.time() - t0), done_steps)
             if done_steps % budget["val_every"] == 0 or done_steps == steps:
-                for k, v in validate(model, ds, val_idx, cfg.val_frames, cfg.seed).items():
+                for k, v in validate(eval_model, ds, val_idx, cfg.val_frames, cfg.seed).items():
                     writer.add_scalar(k, v, done_steps)
-        if done_steps % budget["ckpt_every"] == 0 or done_steps == steps:
+        snap = bool(cfg.snapshot_every) and done_steps % cfg.snapshot_every == 0
+        if done_steps % budget["ckpt_every"] == 0 or done_steps == steps or snap:
             save(done_steps, done=done_steps == steps)
     bar.close()
     if rank == 0:
-        final = validate(model, ds, val_idx, cfg.val_frames, cfg.seed)
+        final = validate(eval_model, ds, val_idx, cfg.val_frames, cfg.seed)
         write_json_atomic(run / "train_summary.json", dict(steps=steps, seconds=round(time.time() - t0, 1), **final))
         writer.close()
         print(f"[train-base] done: {ckpt}  " + "  ".join(f"{k}={v:.4f}" for k, v in final.items()))
