@@ -15,7 +15,8 @@ def _result(task, ablation, successes, lengths):
                             train_code=dict(commit="abc1234def")),
                 summary=dict(episodes=n, successes=sum(successes), success_rate=sum(successes) / n,
                              success_ci95=[0.1, 0.9], mean_length_success=sum(ok) / len(ok) if ok else None),
-                config=dict(seed=1000000, episodes=n), episodes=[])
+                config=dict(seed=1000000, episodes=n),
+                episodes=[dict(seed=1000000 + i, success=bool(x), length=l) for i, (x, l) in enumerate(zip(successes, lengths))])
 
 
 def test_report_from_stored_json(tmp_path):
@@ -28,11 +29,11 @@ def test_report_from_stored_json(tmp_path):
     out = write_report(ReportConfig(results=root))
     text = out.read_text()
     row = next(l for l in text.splitlines() if l.startswith("| ours: SC-VLA (SPI) (per-task, cpu budget)"))
-    assert row.count("0.75 [0.10, 0.90] (n=4)") == 4 and row.endswith("| 0.75 |")
+    assert row.count("0.75 [0.30, 0.95] (n=4)") == 4 and row.endswith("| 0.75 |")  # Wilson interval of 3/4
     length_rows = [l for l in text.splitlines() if l.startswith("| ours: SC-VLA (SPI)")]
     assert "120 (n=3)" in length_rows[1]
     gr = next(l for l in text.splitlines() if l.startswith("| ours: flow-matching DiT"))
-    assert "0.50 [0.10, 0.90] (n=2)" in gr and gr.endswith("| — |")  # three tasks missing: no average
+    assert "0.50 [0.09, 0.91] (n=2)" in gr and gr.endswith("| — |")  # three tasks missing: no average
     assert "| paper: SC-VLA (SPI) | 0.96 | 1.00 | 0.82 | 0.50 | 0.82 |" in text
     assert "| full | 0.82 | 0.75 | 0.75 | 0.75 | 0.75 | 0.75 |" in text
     assert "| w/o both | 0.72 | 0.50 | — | — | — | — |" in text
@@ -81,3 +82,43 @@ def test_report_fig6_from_embedded_curves(tmp_path):
     # the 40k run is the cpu budget's default: no steps suffix; 24k runs get their own rows in Table 1
     assert any(l.startswith("| ours: SC-VLA (SPI, OAR) (per-task, cpu budget) |") for l in text.splitlines())
     assert any("(per-task, cpu budget, 24k RL steps)" in l for l in text.splitlines())
+
+
+def _write(root, name, r):
+    (root / name).parent.mkdir(parents=True, exist_ok=True)
+    (root / name).write_text(json.dumps(r))
+
+
+def test_three_seed_rows_paired_comparisons_and_summary_json(tmp_path):
+    """Rows pool their training seeds; comparisons pair by (training seed, eval seed); other demo sets are refused."""
+    root = tmp_path / "results"
+    full = {42: [1] * 18 + [0] * 2, 43: [1] * 16 + [0] * 4, 44: [1] * 17 + [0] * 3}
+    dit = {42: [1] * 10 + [0] * 10, 43: [1] * 8 + [0] * 12, 44: [1] * 9 + [0] * 11}
+    for seed in (42, 43, 44):
+        for ablation, table in (("full", full), ("no_both", dit)):
+            r = _result("StackCube-v1", ablation, table[seed], [100] * 20)
+            r["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+            _write(root, f"base_cpu/StackCube-v1__{ablation}__s{seed}.json", r)
+        r = _result("PlaceSphere-v1", "full", [1] * 20, [100] * 20)
+        r["policy"].update(train_seed=seed, demo_hash="sha256:bbbb")
+        _write(root, f"base_cpu/PlaceSphere-v1__full__s{seed}.json", r)
+        r = _result("PlaceSphere-v1", "no_both", [1] * 20, [100] * 20)
+        r["policy"].update(train_seed=seed, demo_hash="sha256:cccc")  # another draw of demos
+        _write(root, f"base_cpu/PlaceSphere-v1__no_both__s{seed}.json", r)
+    dev = _result("StackCube-v1", "no_ds", [1] * 20, [100] * 20)
+    dev["config"]["seed"] = 3_000_000  # development seeds never reach the tables
+    _write(root, "dev/StackCube-v1__no_ds.json", dev)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    row = next(r for r in summary["rows"] if r["method"] == "spi" and r["task"] == "StackCube-v1")
+    assert row["seeds"] == [42, 43, 44] and row["episodes"] == 60 and row["demo_hash"] == "sha256:aaaa"
+    assert row["success_per_seed"] == [0.9, 0.8, 0.85] and abs(row["success_mean"] - 0.85) < 1e-12
+    assert row["success_ci95"][0] < 0.85 < row["success_ci95"][1]
+    assert {r["method"] for r in summary["rows"]} == {"spi", "dit"}  # the dev-seed no_ds result is not a row
+    assert "3 seeds x 20" in text
+    (c,) = summary["comparisons"]
+    assert (c["a"], c["b"], c["task"]) == ("spi/full", "dit/no_both", "StackCube-v1")
+    assert abs(c["diff"] - (0.85 - 0.45)) < 1e-12 and c["ci95"][0] > 0 and c["p_value"] < 0.001
+    assert c["verdict"] == "reproduced" and c["pairs"] == 60
+    assert any("PlaceSphere" in x and "demo sets differ" in x for x in summary["refused"])
+    assert "**reproduced**" in text

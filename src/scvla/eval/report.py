@@ -13,6 +13,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvla.eval.compare import SeedResult, paired_comparison, row_stats
 from scvla.io import atomic_path
 from scvla.rl.config import CPU_TOTAL_STEPS as CPU_RL_STEPS
 
@@ -98,10 +99,138 @@ def _sorted_rows(rows: dict) -> list:
     return sorted(rows.items(), key=lambda kv: (ROW_ORDER.get(kv[0][:2], 9), kv[0]))
 
 
-def build_tables(results: list[dict]) -> str:
-    rows: dict[tuple, dict[str, dict]] = defaultdict(dict)
+LEGACY_TRAIN_SEED = 42  # every row made before training seeds were recorded used train-base's default seed
+
+
+def method_of(kind: str, variant: str) -> str:
+    """summary.json's method name: spi, dit (SPI without both queries), spi_oar, dp, act."""
+    if kind == "spi":
+        return "dit" if variant == "no_both" else "spi"
+    if kind == "residual":
+        return "spi_oar"
+    if kind == "lerobot":
+        return {"diffusion": "dp", "act": "act"}.get(variant, variant)
+    return kind
+
+
+def seed_result(r: dict) -> SeedResult:
+    pol = r["policy"]
+    seed = pol.get("train_seed", LEGACY_TRAIN_SEED if pol.get("kind") in ("spi", "lerobot") else None)
+    return SeedResult(train_seed=seed if seed is not None else -1,
+                      success={e["seed"]: bool(e["success"]) for e in r["episodes"]},
+                      length={e["seed"]: int(e["length"]) for e in r["episodes"]})
+
+
+@dataclass
+class Row:
+    """One method on one task at one scope: its results over training seeds and their statistics."""
+
+    kind: str
+    variant: str
+    scope: str
+    task: str
+    results: list[dict]
+
+    @property
+    def seeds(self) -> list[SeedResult]:
+        return [seed_result(r) for r in self.results]
+
+    @property
+    def demo_hashes(self) -> set:
+        return {r["policy"].get("demo_hash") for r in self.results}
+
+    @property
+    def demo_hash(self) -> str | None:
+        """The one demo set every seed of the row was trained on (None: unknown, or mixed)."""
+        h = self.demo_hashes
+        return next(iter(h)) if len(h) == 1 else None
+
+    def stats(self) -> dict:
+        return row_stats(self.seeds)
+
+
+def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
+    """(kind, variant, scope) -> task -> Row; test-seed results only (development seeds choose, they don't report)."""
+    rows: dict[tuple, dict[str, Row]] = defaultdict(dict)
     for r in results:
-        rows[_row_key(r)][r["task"]] = r
+        if r.get("config", {}).get("seed", 1_000_000) >= 2_000_000:
+            continue
+        key = _row_key(r)
+        row = rows[key].setdefault(r["task"], Row(*key, task=r["task"], results=[]))
+        if any(seed_result(x).train_seed == seed_result(r).train_seed for x in row.results):
+            continue  # one result per training seed (the first in path order)
+        row.results.append(r)
+    return rows
+
+
+def _cell(row: Row) -> str:
+    st = row.stats()
+    n = f"n={st['episodes']}" if len(st["seeds"]) == 1 else f"{len(st['seeds'])} seeds x {st['episodes'] // len(st['seeds'])}"
+    return f"{st['success_mean']:.2f} [{st['success_ci95'][0]:.2f}, {st['success_ci95'][1]:.2f}] ({n})"
+
+
+# (a, b, the paper's claim): each compared on every task where both rows exist, paired by seed.
+COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-matching DiT (Table 1)"),
+               (("spi", "full"), ("spi", "no_ds"), "the ds query helps (Table 3)"),
+               (("spi", "full"), ("spi", "no_progress"), "the progress query helps (Table 3)"),
+               (("residual", "full"), ("spi", "full"), "OAR improves its SPI base (Table 1)")]
+
+
+def _name_of(kind: str, variant: str) -> str:
+    return f"{method_of(kind, variant)}/{variant or 'full'}"
+
+
+def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
+    """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
+    out, refused = [], []
+    by_kv = defaultdict(dict)
+    for (kind, variant, scope), by_task in rows.items():
+        if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope:
+            by_kv[(kind, variant, scope.split(", ")[1])].update(by_task)
+    for (a, b, claim) in COMPARISONS:
+        for (kind, variant, profile), by_task in sorted(by_kv.items()):
+            if (kind, variant) != a:
+                continue
+            other = by_kv.get((*b, profile), {})
+            for task in TASKS:
+                ra, rb = by_task.get(task), other.get(task)
+                if ra is None or rb is None:
+                    continue
+                label = f"{_name_of(*a)} vs {_name_of(*b)} on {SHORT[task]} ({profile})"
+                if ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
+                    refused.append(f"{label}: demo sets differ or are unrecorded "
+                                   f"({sorted(map(str, ra.demo_hashes))} vs {sorted(map(str, rb.demo_hashes))})")
+                    continue
+                c = paired_comparison(ra.seeds, rb.seeds)
+                if c is None:
+                    refused.append(f"{label}: no training seed and evaluation seed in common")
+                    continue
+                out.append(dict(a=_name_of(*a), b=_name_of(*b), task=task, profile=profile, claim=claim, **c))
+    return out, refused
+
+
+def summary(results: list[dict]) -> dict:
+    """results/summary.json: every row with its seeds and interval, every paired comparison with its verdict."""
+    rows = collect_rows(results)
+    out_rows = []
+    for (kind, variant, scope), by_task in _sorted_rows(rows):
+        for task in TASKS + sorted(set(by_task) - set(TASKS)):
+            if task not in by_task:
+                continue
+            row = by_task[task]
+            st = row.stats()
+            out_rows.append(dict(method=method_of(kind, variant), variant=variant or "full", task=task,
+                                 profile=row.results[0]["policy"].get("budget") or "?", scope=scope,
+                                 seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
+                                 success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
+                                 length_mean=st["length_mean"], demo_hash=row.demo_hash,
+                                 sources=[r["_path"] for r in row.results]))
+    comps, refused = comparisons(rows)
+    return dict(rows=out_rows, comparisons=comps, refused=refused)
+
+
+def build_tables(results: list[dict]) -> str:
+    rows = collect_rows(results)
     lines = ["## Table 1: success rate (50 episodes, 95% Wilson interval)", "",
              "| method | " + " | ".join(SHORT[t] for t in TASKS) + " | avg |", "|---" * (len(TASKS) + 2) + "|"]
     for name, vals in PAPER_SUCCESS.items():
@@ -109,13 +238,12 @@ def build_tables(results: list[dict]) -> str:
     for (kind, variant, scope), by_task in _sorted_rows(rows):
         cells, rates = [], []
         for t in TASKS:
-            r = by_task.get(t)
-            if r is None:
+            row = by_task.get(t)
+            if row is None:
                 cells.append("—")
                 continue
-            s = r["summary"]
-            rates.append(s["success_rate"])
-            cells.append(f"{s['success_rate']:.2f} [{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}] (n={s['episodes']})")
+            rates.append(row.stats()["success_mean"])
+            cells.append(_cell(row))
         avg = f"{sum(rates) / len(rates):.2f}" if len(rates) == len(TASKS) else "—"
         lines.append(f"| ours: {_name(kind, variant)} ({scope}) | " + " | ".join(cells) + f" | {avg} |")
     lines += ["", "## Table 2: mean completion length of successful episodes (steps)", "",
@@ -125,9 +253,10 @@ def build_tables(results: list[dict]) -> str:
     for (kind, variant, scope), by_task in _sorted_rows(rows):
         cells, lens = [], []
         for t in TASKS:
-            r = by_task.get(t)
-            ml = None if r is None else r["summary"]["mean_length_success"]
-            cells.append("—" if ml is None else f"{ml:.0f} (n={r['summary']['successes']})")
+            row = by_task.get(t)
+            ml = None if row is None else row.stats()["length_mean"]
+            n_succ = 0 if row is None else sum(sum(s.success.values()) for s in row.seeds)
+            cells.append("—" if ml is None else f"{ml:.0f} (n={n_succ})")
             if ml is not None:
                 lens.append(ml)
         avg = f"{sum(lens) / len(lens):.0f}" if len(lens) == len(TASKS) else "—"
@@ -139,21 +268,37 @@ def build_tables(results: list[dict]) -> str:
                   "|---" * (len(TASKS) + 3) + "|"]
         for label, key in (("w/o ds", "no_ds"), ("w/o progress", "no_progress"), ("w/o both", "no_both"),
                            ("full", "full")):
-            by = ablations.get(key, {})
-            cells = [f"{by[t]['summary']['success_rate']:.2f}" if t in by else "—" for t in TASKS]
-            avg = (f"{sum(by[t]['summary']['success_rate'] for t in TASKS) / 4:.2f}"
-                   if all(t in by for t in TASKS) else "—")
+            by = {t: row.stats()["success_mean"] for t, row in ablations.get(key, {}).items()}
+            cells = [f"{by[t]:.2f}" if t in by else "—" for t in TASKS]
+            avg = f"{sum(by[t] for t in TASKS) / 4:.2f}" if all(t in by for t in TASKS) else "—"
             lines.append(f"| {label} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
+    comps, refused = comparisons(rows)
+    lines += ["", "## Paired comparisons (the paper's claims)", "",
+              "Paired by training seed and evaluation seed; 95% interval from a two-level bootstrap (seeds, then "
+              "episodes); p from a sign-flip randomisation test within pairs. *reproduced*: interval above 0 and "
+              "p < 0.05; *contradicted*: below 0 and p < 0.05; otherwise *not shown*.", ""]
+    if comps:
+        lines += ["| claim | task | A - B | 95% interval | p | seeds | verdict |", "|---|---|---|---|---|---|---|"]
+        for c in comps:
+            lines.append(f"| {c['a']} vs {c['b']}: {c['claim']} | {SHORT[c['task']]} | {c['diff']:+.2f} | "
+                         f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] | {c['p_value']:.3f} | {c['seeds']} | "
+                         f"**{c['verdict']}** |")
+    else:
+        lines.append("No comparison can be made yet: no two rows share a recorded demonstration set.")
+    if refused:
+        lines += ["", "Refused (rows trained on other demonstrations are not compared):", ""]
+        lines += [f"- {x}" for x in refused]
     lines += fig6_section(results)
-    lines += ["", "## Sources", "", "| file | task | policy | budget | train steps | eval seeds | commit |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "## Sources", "", "| file | task | policy | budget | train steps | train seed | demo hash | eval seeds "
+              "| commit |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         pol, cfg = r["policy"], r.get("config", {})
         code = pol.get("train_code") or r.get("code") or {}
         commit = (code.get("commit") or "?")[:10] + (" (uncommitted changes)" if code.get("dirty") else "")
         lines.append(f"| `{r['_path']}` | {r['task']} | {_name(*_row_key(r)[:2])} | {pol.get('budget')} | "
-                     f"{pol.get('steps')} | {cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | "
-                     f"`{commit}` |")
+                     f"{pol.get('steps')} | {pol.get('train_seed', '42 (not recorded)')} | "
+                     f"{pol.get('demo_hash') or 'not recorded'} | "
+                     f"{cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | `{commit}` |")
     return "\n".join(lines) + "\n"
 
 
@@ -226,10 +371,14 @@ def write_report(cfg: ReportConfig) -> Path:
             "executed; ACT 1 in, 50 out, 20 executed) `cpu` budget: 1.5k steps of batch 32 (the paper 200k of 64), "
             "DP U-Net widths [64,128,256] with 10 DDIM steps, ACT width 256 / 1024 with 2 encoder layers and lr 1e-4 "
             "(each change is also in the result JSON); evaluation seeds 1000000 onwards, 50 episodes. "
-            "`scvla reproduce --profile cpu` re-runs all of it. Demonstrations are re-drawn whenever they are re-made "
-            "(ManiSkill's motion planner is not seedable), so rows trained at different commits may come from "
-            "different draws of 100 demos; `demos/` holds the manifests of the latest draw.\n\n")
+            "`scvla reproduce --profile cpu` re-runs all of it. Demonstrations are a pure function of (task, seed, "
+            "settings) and every new result records the content hash of the demo set it was trained on; rows "
+            "without a recorded hash were trained on earlier, different draws (the planner's process state leaked "
+            "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
+            "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
         tmp.write_text(head + build_tables(results))
-    print(f"[report] {len(results)} result files, {len(figures)} figures -> {out}")
+    with atomic_path(out.parent / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary(results), indent=2) + "\n")
+    print(f"[report] {len(results)} result files, {len(figures)} figures -> {out} (+ summary.json)")
     return out

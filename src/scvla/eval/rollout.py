@@ -25,7 +25,8 @@ from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
 from scvla.policies.base import ChunkedPolicy
-from scvla.provenance import code_version
+from scvla.provenance import code_version, demo_provenance, portable_path
+from scvla.seeds import TEST_SEED_START, seed_range
 
 EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
 
@@ -178,7 +179,8 @@ class EvalConfig:
     task: str = "PlaceSphere-v1"
     episodes: int = 50
     seed: int = EVAL_SEED_START
-    """First evaluation seed; seeds seed .. seed + episodes - 1 (disjoint from demo seeds)."""
+    """First evaluation seed; seeds seed .. seed + episodes - 1. 1,000,000 on: the test seeds, for final rows only;
+    choose recipes, steps and variants on the development seeds from 3,000,000 (`scvla.seeds`)."""
     execute: int | None = None
     """Actions executed from each chunk before re-planning (default: SPI 5 of 16, the reference code's; LeRobot
     policies their own n_action_steps, DP 8, ACT 20)."""
@@ -241,23 +243,28 @@ def run_eval(cfg: EvalConfig) -> dict:
     execute = cfg.execute or meta.get("n_action_steps") or meta.get("execute") or 5
     if meta.get("kind") == "lerobot":
         spec = PolicySpec("lerobot", str(cfg.checkpoint))
-        policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=str(cfg.checkpoint),
+        policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=portable_path(cfg.checkpoint),
+                             train_seed=meta.get("seed", 42), demo_hash=meta.get("demo_hash"),
                              steps=meta.get("step"), budget=meta.get("budget"), n_action_steps=meta["n_action_steps"],
                              budget_changes=meta.get("budget_changes"), train_code=meta.get("code"),
                              tasks=meta.get("tasks"))
         ds_horizon = 5
     elif meta.get("kind") == "sac_residual":
         spec = PolicySpec("residual", str(cfg.checkpoint))
-        policy_record = dict(kind="residual", variant=residual_variant(train_cfg), checkpoint=str(cfg.checkpoint),
+        base_seed, base_hash = _base_provenance(meta.get("base_checkpoint"))
+        policy_record = dict(kind="residual", variant=residual_variant(train_cfg), checkpoint=portable_path(cfg.checkpoint),
                              steps=meta.get("step"), budget=train_cfg.get("budget"),
-                             base_checkpoint=meta.get("base_checkpoint"),
+                             base_checkpoint=portable_path(meta.get("base_checkpoint")),
+                             train_seed=base_seed, rl_seed=train_cfg.get("seed"), demo_hash=base_hash,
                              residual_scale_eval=meta.get("sac", {}).get("residual_scale_eval"),
                              train_code=meta.get("code"), tasks=meta.get("tasks"),
                              curves=training_curves(Path(cfg.checkpoint).parent))
         ds_horizon = 5
     else:
         spec = PolicySpec("spi", str(cfg.checkpoint))
-        policy_record = dict(kind="spi", checkpoint=str(cfg.checkpoint), ablation=meta["policy"]["ablation"],
+        train_seed, demo_hash = demo_provenance(meta)
+        policy_record = dict(kind="spi", checkpoint=portable_path(cfg.checkpoint), ablation=meta["policy"]["ablation"],
+                             train_seed=train_seed, demo_hash=demo_hash, weights=meta.get("weights", "raw"),
                              steps=meta.get("step"), budget=train_cfg.get("budget"), train_code=meta.get("code"),
                              tasks=meta.get("tasks"))
         ds_horizon = train_cfg.get("data", {}).get("ds_horizon", 5)
@@ -267,7 +274,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     result = dict(
         kind="eval", task=cfg.task, policy=policy_record,
         summary=summary,
-        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | {"execute": execute},
+        config={k: (portable_path(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+        | {"execute": execute, "seed_range": seed_range(cfg.seed)},
         command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
         episodes=records,
     )
@@ -280,6 +288,15 @@ def run_eval(cfg: EvalConfig) -> dict:
     print(f"{cfg.task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
           f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]  mean length (successes) {ml}  -> {out}")
     return result
+
+
+def _base_provenance(base_checkpoint: str | None) -> tuple[int | None, str | None]:
+    """The training seed and demo hash of the base policy a residual refines (None, None if it is gone)."""
+    from scvla.checkpoint import read_meta
+
+    if not base_checkpoint or not Path(base_checkpoint).exists():
+        return None, None
+    return demo_provenance(read_meta(base_checkpoint))
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:

@@ -40,7 +40,8 @@ from scvla.checkpoint import dataclass_dict, load_train_state, read_meta, save_c
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.vector import VectorEnv
 from scvla.errors import ScvlaError
-from scvla.eval.rollout import EVAL_SEED_START, run_episode, summarize
+from scvla.eval.rollout import run_episode, summarize
+from scvla.seeds import DEV_SEED_START, RL_SEEDS_PER_RUN, RL_TRAIN_SEED_START
 from scvla.io import atomic_path, write_json_atomic
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
@@ -54,7 +55,7 @@ Budget = Literal["paper", "cpu", "tiny"]
 EVAL_DEFAULTS: dict[str, tuple[int, int]] = {"paper": (50_000, 50), "cpu": (5_000, 10), "tiny": (160, 1)}
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
-TRAIN_SEED_START = 2_000_000  # demos use seeds 0.., evaluation 1,000,000..: training episodes never overlap
+TRAIN_SEED_START = RL_TRAIN_SEED_START  # training episodes never overlap demo, test or development seeds
 EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "return", "env_return",
                   "guide_return", "lam", "phase")
 EVAL_FIELDS = ("env_step", "episodes", "success_rate", "mean_length", "mean_length_success", "lam")
@@ -247,7 +248,8 @@ def _comparable(record: dict) -> dict:
 
 def evaluate_live(env: ScvlaEnv, policy: ResidualPolicy, episodes: int, execute: int, ds_horizon: int) -> dict:
     """The shared harness's episodes and summary, on the live actor (no checkpoint round trip)."""
-    records = [run_episode(env, policy, EVAL_SEED_START + k, execute, ds_horizon) for k in range(episodes)]
+    # Development seeds: the periodic evaluation steers nothing, but test seeds are kept for final rows only.
+    records = [run_episode(env, policy, DEV_SEED_START + k, execute, ds_horizon) for k in range(episodes)]
     return dict(summarize(records), mean_length=float(np.mean([r["length"] for r in records])))
 
 
@@ -308,7 +310,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     start = step
 
     def seed_of(env: int, k: int) -> int:
-        return TRAIN_SEED_START + 1_000_000 * cfg.seed + k * n_envs + env
+        return TRAIN_SEED_START + RL_SEEDS_PER_RUN * cfg.seed + k * n_envs + env
 
     meta_base = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
                      obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),

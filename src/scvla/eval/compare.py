@@ -1,0 +1,111 @@
+"""Rows over training seeds and paired comparisons between methods (what `scvla report` states).
+
+A *row* is one method on one task at one profile, evaluated on the same evaluation seeds
+for each of its training seeds. Its interval is a two-level bootstrap (training seeds,
+then episodes within each seed), so it holds seed-to-seed spread as well as episode noise.
+
+A *comparison* pairs two rows episode by episode: the same training seed number and the
+same evaluation seed (for OAR against its base: the very base checkpoint it refines, on
+the same seeds). The difference of success rates gets a paired two-level bootstrap
+interval and a p-value from a sign-flip (randomisation) test that swaps A and B within
+each pair, the exact test of "A and B are exchangeable on every paired episode". A paper
+claim "A beats B" is *reproduced* when the interval lies above 0 and p < 0.05,
+*contradicted* when it lies below 0 and p < 0.05, and *not shown* otherwise.
+Rows trained on different demonstration sets (different demo hashes) are never compared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scvla.eval.stats import wilson_interval
+
+N_BOOT = 10_000
+ALPHA = 0.05
+
+
+@dataclass(frozen=True)
+class SeedResult:
+    """One training seed's evaluation: success and length per evaluation seed."""
+
+    train_seed: int
+    success: dict[int, bool]
+    length: dict[int, int]
+
+
+def _boot_mean(per_seed: list[np.ndarray], rng: np.random.Generator, n_boot: int) -> np.ndarray:
+    """Bootstrap distribution of the mean over seeds of per-seed means (seeds, then episodes, resampled)."""
+    k = len(per_seed)
+    out = np.empty(n_boot)
+    for b in range(n_boot):
+        seeds = rng.integers(k, size=k)
+        out[b] = np.mean([per_seed[i][rng.integers(len(per_seed[i]), size=len(per_seed[i]))].mean() for i in seeds])
+    return out
+
+
+def row_stats(seeds: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict:
+    """Mean success over training seeds with its 95% two-level bootstrap interval, and per-seed values."""
+    per_seed = [np.array([float(v) for _, v in sorted(s.success.items())]) for s in seeds]
+    if len(per_seed) == 1:  # one seed: the binomial (Wilson) interval, sane at 0 and 1 unlike a bootstrap
+        ci = list(wilson_interval(int(per_seed[0].sum()), len(per_seed[0])))
+    else:
+        boot = _boot_mean(per_seed, np.random.default_rng(rng_seed), n_boot)
+        ci = [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))]
+    lengths = [l for s in seeds for e, l in s.length.items() if s.success[e]]
+    return dict(
+        seeds=[s.train_seed for s in seeds],
+        episodes=int(sum(len(p) for p in per_seed)),
+        success_mean=float(np.mean([p.mean() for p in per_seed])),
+        success_ci95=ci,
+        success_per_seed=[float(p.mean()) for p in per_seed],
+        length_mean=float(np.mean(lengths)) if lengths else None,
+    )
+
+
+def paired_arrays(a: list[SeedResult], b: list[SeedResult]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per shared training seed, A's and B's successes on their shared evaluation seeds."""
+    b_by = {s.train_seed: s for s in b}
+    out = []
+    for sa in a:
+        sb = b_by.get(sa.train_seed)
+        if sb is None:
+            continue
+        common = sorted(set(sa.success) & set(sb.success))
+        if common:
+            out.append((np.array([float(sa.success[e]) for e in common]), np.array([float(sb.success[e]) for e in common])))
+    return out
+
+
+def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
+    """A - B in success rate, paired by (training seed, evaluation seed); None if nothing pairs."""
+    pairs = paired_arrays(a, b)
+    if not pairs:
+        return None
+    diffs = [xa - xb for xa, xb in pairs]  # per seed, per paired episode: -1, 0 or +1
+    observed = float(np.mean([d.mean() for d in diffs]))
+    rng = np.random.default_rng(rng_seed)
+    boot = _boot_mean(diffs, rng, n_boot)
+    # Sign-flip test: under H0 each pair's difference is as likely to have either sign.
+    flat = np.concatenate(diffs)
+    weights = np.concatenate([np.full(len(d), 1.0 / (len(d) * len(diffs))) for d in diffs])
+    nz = flat != 0
+    if not nz.any():
+        p = 1.0
+    else:
+        signs = rng.choice([-1.0, 1.0], size=(n_boot, int(nz.sum())))
+        null = signs @ (flat[nz] * weights[nz])
+        p = float((np.sum(np.abs(null) >= abs(observed) - 1e-12) + 1) / (n_boot + 1))
+    lo, hi = float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))
+    return dict(diff=observed, ci95=[lo, hi], p_value=p, pairs=int(len(flat)), seeds=len(pairs),
+                discordant=int(nz.sum()), verdict=verdict(lo, hi, p))
+
+
+def verdict(lo: float, hi: float, p: float) -> str:
+    """For a claim "A is better than B" (diff = A - B)."""
+    if lo > 0 and p < ALPHA:
+        return "reproduced"
+    if hi < 0 and p < ALPHA:
+        return "contradicted"
+    return "not shown"

@@ -1,0 +1,52 @@
+"""Paired statistics behind the report's verdicts: exact values on constructed outcomes."""
+
+import pytest
+
+from scvla.eval.compare import SeedResult, paired_comparison, row_stats, verdict
+from scvla.eval.stats import wilson_interval
+
+pytestmark = pytest.mark.unit
+
+
+def _seed(train_seed, outcomes, start=1_000_000):
+    return SeedResult(train_seed, {start + i: bool(x) for i, x in enumerate(outcomes)},
+                      {start + i: 100 + i for i in range(len(outcomes))})
+
+
+def test_one_seed_row_is_the_wilson_interval():
+    st = row_stats([_seed(42, [1, 1, 0, 1])])
+    assert st["success_mean"] == 0.75 and st["success_ci95"] == list(wilson_interval(3, 4))
+    assert st["length_mean"] == (100 + 101 + 103) / 3 and st["seeds"] == [42] and st["episodes"] == 4
+
+
+def test_sign_flip_p_value_matches_its_exact_value():
+    # 5 discordant pairs, all for A: the exact two-sided p of the sign-flip test is 2 / 2^5 = 0.0625.
+    a = [_seed(42, [1] * 5 + [1] * 10 + [0] * 5)]
+    b = [_seed(42, [0] * 5 + [1] * 10 + [0] * 5)]
+    c = paired_comparison(a, b, n_boot=20_000)
+    assert c["diff"] == pytest.approx(0.25) and c["discordant"] == 5
+    assert c["p_value"] == pytest.approx(0.0625, abs=0.006)
+    assert c["verdict"] == "not shown"  # five wins out of twenty episodes is not enough
+
+
+def test_identical_and_opposite_outcomes():
+    same = [_seed(1, [1, 0] * 10)]
+    c = paired_comparison(same, same)
+    assert c["diff"] == 0 and c["p_value"] == 1.0 and c["verdict"] == "not shown"
+    worse = paired_comparison([_seed(1, [0] * 30)], [_seed(1, [1] * 30)])
+    assert worse["diff"] == -1.0 and worse["ci95"] == [-1.0, -1.0] and worse["verdict"] == "contradicted"
+
+
+def test_pairing_uses_shared_seeds_only():
+    a = [_seed(1, [1] * 10), _seed(2, [1] * 10)]
+    b = [_seed(2, [0] * 10), _seed(3, [0] * 10)]
+    c = paired_comparison(a, b)
+    assert c["seeds"] == 1 and c["pairs"] == 10 and c["diff"] == 1.0
+    assert paired_comparison([_seed(1, [1])], [_seed(9, [1])]) is None
+
+
+def test_verdict_needs_interval_and_p():
+    assert verdict(0.01, 0.2, 0.01) == "reproduced"
+    assert verdict(-0.01, 0.2, 0.01) == "not shown"
+    assert verdict(0.01, 0.2, 0.2) == "not shown"
+    assert verdict(-0.3, -0.1, 0.001) == "contradicted"
