@@ -204,3 +204,24 @@ def test_ema_weights_and_snapshots(place_sphere_demos, tmp_path):
     last, _ = load_model(avg.parent / "snapshots" / "step_0000040")
     for k, v in ema_model.state_dict().items():
         torch.testing.assert_close(last.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_learning_curve_from_snapshots(place_sphere_demos, tmp_path):
+    """`scvla curve` evaluates each snapshot once on development seeds and writes table, plot and points."""
+    from scvla.eval.curve import CurveConfig, run_curve
+
+    ckpt = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "run", steps=20, snapshot_every=10))
+    cfg = CurveConfig(run=ckpt.parent, episodes=1, max_episode_steps=15, out=tmp_path / "curve", progress=False)
+    out = run_curve(cfg)
+    data = json.loads((out / "curve.json").read_text())
+    assert [p["step"] for p in data["points"]] == [10, 20] and [p["samples"] for p in data["points"]] == [80, 160]
+    assert all(p["train_seconds"] > 0 for p in data["points"])
+    for p in data["points"]:
+        res = json.loads((out / p["source"]).read_text())
+        assert [e["seed"] for e in res["episodes"]] == [3_000_000] and res["config"]["seed_range"] == "dev"
+    assert (out / "curve.md").read_text().count("\n| 1") == 1 and (out / "curve.png").stat().st_size > 1000
+    first = (out / data["points"][0]["source"]).stat().st_mtime_ns
+    run_curve(cfg)  # re-running evaluates nothing again
+    assert (out / data["points"][0]["source"]).stat().st_mtime_ns == first
+    with pytest.raises(ScvlaError, match="development seeds"):
+        CurveConfig(run=ckpt.parent, seed=1_000_000)

@@ -16,6 +16,7 @@ from scvla.baselines.train_lerobot import TrainLeRobotConfig
 from scvla.bench.rl_bench import RLBenchConfig
 from scvla.data.demos import DemoConfig
 from scvla.errors import ScvlaError
+from scvla.eval.curve import CurveConfig
 from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.pipeline.main_job import PipelineConfig
@@ -105,6 +106,16 @@ class Eval(EvalConfig):
 
 
 @dataclass(frozen=True)
+class Curve(CurveConfig):
+    """Success on development seeds against training samples, from a run's snapshots (table, plot, JSON)."""
+
+    def run(self) -> None:
+        from scvla.eval.curve import run_curve
+
+        run_curve(self)
+
+
+@dataclass(frozen=True)
 class Report(ReportConfig):
     """Rebuild results/README.md (tables next to the paper's numbers) from the result JSON alone."""
 
@@ -162,6 +173,7 @@ Commands = Union[
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Curve, tyro.conf.subcommand("curve")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],
     Annotated[TrainLeRobot, tyro.conf.subcommand("train-lerobot")],

@@ -228,7 +228,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, steps, cfg.warmup_frac))
     gen = torch.Generator().manual_seed(cfg.seed + 7919 * rank)
     ema = make_ema(model) if cfg.ema else None
-    start = 0
+    start, prev_seconds = 0, 0.0
     if resume_state is not None:
         if ema is not None:
             load_weights(ckpt, ema.module)  # the checkpoint's weights are the average ...
@@ -242,6 +242,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         ds.rng.bit_generator.state = resume_state["generators"][rank]["dataset"]
         torch.set_rng_state(resume_state["generators"][rank]["torch"])
         start = resume_state["step"]
+        prev_seconds = resume_state.get("train_seconds", 0.0)
     elif rank == 0:
         run.mkdir(parents=True, exist_ok=True)
     train_model = model
@@ -266,12 +267,15 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     def save(step: int, done: bool) -> None:
         gens = gather_generators()
         if rank == 0:
-            state = dict(step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(), generators=gens)
+            seconds = round(prev_seconds + time.time() - t0, 1)
+            state = dict(step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(), generators=gens,
+                         train_seconds=seconds)
+            meta = dict(meta_base, step=step, done=done, train_seconds=seconds)
             if ema is not None:
                 state.update(raw_weights=model.state_dict(), ema_n_averaged=int(ema.n_averaged))
-            save_checkpoint(ckpt, eval_model, dict(meta_base, step=step, done=done), state)
+            save_checkpoint(ckpt, eval_model, meta, state)
             if cfg.snapshot_every and step % cfg.snapshot_every == 0:
-                save_checkpoint(run / "snapshots" / f"step_{step:07d}", eval_model, dict(meta_base, step=step, done=done))
+                save_checkpoint(run / "snapshots" / f"step_{step:07d}", eval_model, meta)
 
     writer = None
     if rank == 0:
