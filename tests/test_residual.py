@@ -220,3 +220,75 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
     assert "ratio to bare" in text and "collection scaling 1 -> 2 workers" in text
     with pytest.raises(ScvlaError, match="no base checkpoint"):
         run_rl_bench(RLBenchConfig(task=TASK, base=tmp_path / "missing"))
+
+
+def test_residual_networks_see_o_w_at_order_one(tiny_base, place_sphere_demos):
+    """With the base's dataset statistics, every moving o_w dimension enters actor and critics at O(1)."""
+    from scvla.checkpoint import read_meta
+    from scvla.data.dataset import DemoDataset, Normalizer
+    from scvla.rl import SACAgent, imagination_obs, sac_config_for
+    from scvla.rl.sac import OBS_STD_FLOOR, imagination_obs_stats
+
+    norm = Normalizer.from_dict(read_meta(tiny_base)["normalizer"])
+    stats = imagination_obs_stats(norm.proprio.mean, norm.proprio.std, norm.delta_state.mean, norm.delta_state.std)
+    ds = DemoDataset([place_sphere_demos])
+    eps = ds.episodes
+    # o_w on the demo frames, with the training targets standing in for ds_hat / p_hat
+    rows = [ds[i] for i in range(0, len(ds), 3)]
+    o_w = imagination_obs(
+        np.stack([eps[int(ds.index[i, 0])].tcp_pose[int(ds.index[i, 1])] for i in range(0, len(ds), 3)]),
+        np.stack([eps[int(ds.index[i, 0])].gripper[int(ds.index[i, 1])] for i in range(0, len(ds), 3)]),
+        norm.delta_state.unnormalize(np.stack([r["delta_state"].numpy() for r in rows])),
+        np.stack([r["progress"].numpy() for r in rows]))
+    raw_std = o_w.std(0)
+    assert raw_std[8:11].max() < 0.05, "ds_hat position is centimetres in raw units"
+    agent = SACAgent(dataclasses.replace(sac_config_for(TASK, "tiny"), obs_norm="base_stats"), obs_stats=stats)
+    x = torch.from_numpy(o_w)
+    for net in (agent.actor, agent.critic):
+        z = net.norm(x).numpy()
+        moving = raw_std > 10 * OBS_STD_FLOOR
+        assert np.all(np.abs(z.mean(0)[moving]) < 2.5) and np.all((z.std(0)[moving] > 0.2) & (z.std(0)[moving] < 5))
+    torch.testing.assert_close(agent.actor.norm.std, torch.from_numpy(stats[1]))
+    # the paper's recipe keeps raw units: no normalisation layer at all
+    assert isinstance(SACAgent(sac_config_for(TASK, "tiny")).actor.norm, torch.nn.Identity)
+
+
+def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
+    from scvla.rl.config import sac_config_for, spread_scales
+
+    cfg = _cfg(tiny_base, tmp_path / "x")
+    assert cfg.sac_config().obs_norm == "base_stats" and cfg.sac_config().critic_input == "executed"
+    paper = dataclasses.replace(cfg, recipe="paper", obs_norm="base_stats", critic_input="base_raw_res")
+    assert paper.sac_config().obs_norm == "none" and paper.sac_config().critic_input == "executed"
+    std = np.array([0.06, 0.05, 0.08, 0.01, 0.02, 0.3, 1.0])
+    assert spread_scales(std) == (0.00950, 0.00475)
+    spread = dataclasses.replace(cfg, residual_scale="spread").sac_config(action_std=std)
+    assert (spread.residual_scale_train, spread.residual_scale_eval) == (0.0095, 0.00475)
+    table8 = sac_config_for("PegInsertionSide-v1", "cpu")
+    assert (table8.residual_scale_train, table8.residual_scale_eval) == (0.1, 0.03)
+    other = sac_config_for("PickCube-v1", "cpu", action_std=std)  # outside Table 8: spread scales, default schedule
+    assert other.residual_scale_train == 0.0095 and other.total_steps == 40_000
+    with pytest.raises(KeyError, match="not in Table 8"):
+        sac_config_for("PickCube-v1", "cpu")
+    from scvla.rl import SACAgent
+
+    agent = SACAgent(dataclasses.replace(sac_config_for(TASK, "tiny"), critic_input="base_raw_res"))
+    a_base, a_res = torch.full((2, 7), 0.5), torch.full((2, 7), 0.25)
+    assert torch.equal(agent.critic_action(a_base, a_res, 0.01), torch.cat([a_base, a_res], -1))
+
+
+def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
+    """A fifth task (PickCube-v1): demos, Stage I, Stage II with derived residual scales, both evaluations."""
+    from scvla.pipeline.main_job import PipelineConfig, run_pipeline
+
+    cfg = PipelineConfig(task="PickCube-v1", out=tmp_path, demos=2, demo_workers=1, base_steps=20, base_threads=1,
+                         rl_steps=576, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=1,
+                         max_episode_steps=30, video=False)
+    report = run_pipeline(cfg)
+    res = json.loads((tmp_path / "report" / "results.json").read_text())
+    assert res["residual"]["task"] == "PickCube-v1" and res["residual"]["summary"]["episodes"] == 1
+    meta = json.loads((tmp_path / "residual" / "checkpoint" / "config.json").read_text())
+    check = meta["residual_scale_check"]
+    assert check["rule"].startswith("derived") and meta["sac"]["residual_scale_train"] == pytest.approx(
+        0.15 * check["base_pos_action_std"], rel=1e-2)
+    assert report.exists()

@@ -23,7 +23,7 @@ import torch
 from scvla.checkpoint import load_weights, read_meta
 from scvla.errors import ScvlaError
 from scvla.policies.base import ChunkedPolicy
-from scvla.rl.sac import ResidualActor, combine_action, imagination_obs
+from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
 
 KIND = "sac_residual"  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
 
@@ -76,9 +76,11 @@ class ResidualPolicy:
 
 
 def build_actor(sac: dict) -> ResidualActor:
-    """The actor network described by a checkpoint's SAC config (a `SACConfig` as a dict)."""
+    """The actor network described by a checkpoint's SAC config (a `SACConfig` as a dict); the observation
+    statistics of a normalised actor are placeholders here, filled from the checkpoint's weights."""
+    norm = ObsNorm(np.zeros(16), np.ones(16)) if sac.get("obs_norm", "none") == "base_stats" else None
     return ResidualActor(hidden=tuple(sac["hidden_dims"]), log_std_min=sac["log_std_min"],
-                         log_std_max=sac["log_std_max"])
+                         log_std_max=sac["log_std_max"], obs_norm=norm)
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,

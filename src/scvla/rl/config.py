@@ -35,7 +35,8 @@ OBS_DIM = 16
 ACT_DIM = 7
 """pd_ee_delta_pose: delta position 3, delta rotation 3, gripper 1."""
 
-CRITIC_INPUTS = ("executed", "base_res")
+CRITIC_INPUTS = ("executed", "base_res", "base_raw_res")
+OBS_NORMS = ("none", "base_stats")
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,11 @@ class SACConfig:
     log_std_max: float = 2.0
     """Upper clamp of the actor's log standard deviation."""
     critic_input: str = "executed"
-    """"executed": Q(o_w, clip(a_base + lambda a_res)); "base_res": Q(o_w, a_base, lambda a_res)."""
+    """"executed": Q(o_w, clip(a_base + lambda a_res)); "base_res": Q(o_w, a_base, lambda a_res);
+    "base_raw_res": Q(o_w, a_base, a_res) (the residual at O(1))."""
+    obs_norm: str = "none"
+    """"none": o_w in raw units (the paper's); "base_stats": normalised with the base policy's dataset statistics
+    (`scvla train-residual`'s default, see `TrainResidualConfig.obs_norm`)."""
     action_low: float = -1.0
     """Lower bound of the executed (normalised) action."""
     action_high: float = 1.0
@@ -142,6 +147,8 @@ class SACConfig:
             bad("log_std_min", f"< log_std_max ({self.log_std_max})")
         if self.critic_input not in CRITIC_INPUTS:
             bad("critic_input", f"one of {CRITIC_INPUTS}")
+        if self.obs_norm not in OBS_NORMS:
+            bad("obs_norm", f"one of {OBS_NORMS}")
         if not self.action_low < self.action_high:
             bad("action_low", f"< action_high ({self.action_high})")
         if self.eta_schedule not in ETA_SCHEDULES:
@@ -170,6 +177,23 @@ CPU_TOTAL_STEPS: dict[str, int] = {
 }
 
 BUDGETS = ("paper", "cpu", "tiny")
+SCALE_RULES = ("table8", "spread")
+# "spread": lambda_train = SPREAD_FRACTION x the mean std of the base's demo position actions, lambda_eval half of it.
+# Table 8's 0.01 is 0.11 / 0.15 / 0.19 of that spread on StackCube / PlaceSphere / LiftPegUpright (measured on the
+# 100-demo sets here: 0.089 / 0.066 / 0.054); its PegInsertionSide 0.1 is ~1.5x, as large as the base's own actions.
+SPREAD_FRACTION = 0.15
+# A task outside Table 8 gets StackCube's schedule (total / warm-up / injection), scaled per budget like the others.
+DEFAULT_SCHEDULE = (500_000, 30_000, 100_000)
+CPU_DEFAULT_TOTAL = 40_000
+
+
+def spread_scales(action_std) -> tuple[float, float]:
+    """(lambda_train, lambda_eval) from the per-dimension std of the base's demonstration actions."""
+    import numpy as np
+
+    pos = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
+    train = float(f"{SPREAD_FRACTION * pos:.3g}")
+    return train, float(f"{train / 2:.3g}")
 
 
 def _did_you_mean(name: str, known) -> str:
@@ -177,19 +201,32 @@ def _did_you_mean(name: str, known) -> str:
     return f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
 
 
-def sac_config_for(task: str, budget: str = "paper") -> SACConfig:
-    """The SAC configuration for `task` at a named budget ("paper", "cpu" or "tiny")."""
-    if task not in PAPER_TASKS:
-        raise KeyError(f"unknown task {task!r}; known: {sorted(PAPER_TASKS)}.{_did_you_mean(task, PAPER_TASKS)}")
+def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", action_std=None) -> SACConfig:
+    """The SAC configuration for `task` at a named budget ("paper", "cpu" or "tiny").
+
+    scale "table8": Table 8's residual scales; "spread": from the base's action spread (`spread_scales`, needs
+    `action_std`). A task outside Table 8 uses StackCube's schedule and the "spread" scales whatever `scale` says.
+    """
     if budget not in BUDGETS:
         raise KeyError(f"unknown budget {budget!r}; known: {list(BUDGETS)}.{_did_you_mean(budget, BUDGETS)}")
-    total, starts, explore, scale_train, scale_eval = PAPER_TASKS[task]
+    if scale not in SCALE_RULES:
+        raise KeyError(f"unknown residual scale rule {scale!r}; known: {list(SCALE_RULES)}")
+    known = task in PAPER_TASKS
+    if known:
+        total, starts, explore, scale_train, scale_eval = PAPER_TASKS[task]
+    else:
+        (total, starts, explore), scale = DEFAULT_SCHEDULE, "spread"
+    if scale == "spread":
+        if action_std is None:
+            raise KeyError(f"{task!r} is not in Table 8: its residual scale comes from the base policy's action "
+                           "spread, so pass the base's action std")
+        scale_train, scale_eval = spread_scales(action_std)
     common = dict(task=task, residual_scale_train=scale_train, residual_scale_eval=scale_eval)
     if budget == "paper":
         return SACConfig(total_steps=total, learning_starts=starts, exploration_steps=explore,
                          buffer_size=total, **common)
     if budget == "cpu":
-        cpu_total = CPU_TOTAL_STEPS[task]
+        cpu_total = CPU_TOTAL_STEPS.get(task, CPU_DEFAULT_TOTAL)
         frac = cpu_total / total  # keep Table 8's warm-up and injection fractions
         return SACConfig(total_steps=cpu_total, learning_starts=round(starts * frac),
                          exploration_steps=round(explore * frac), buffer_size=cpu_total,
@@ -199,4 +236,5 @@ def sac_config_for(task: str, budget: str = "paper") -> SACConfig:
                      batch_size=32, training_freq=16, hidden_dims=(32, 32), **common)
 
 
-__all__ = ["ACT_DIM", "BUDGETS", "CPU_TOTAL_STEPS", "OBS_DIM", "PAPER_TASKS", "SACConfig", "sac_config_for"]
+__all__ = ["ACT_DIM", "BUDGETS", "CPU_TOTAL_STEPS", "OBS_DIM", "PAPER_TASKS", "SACConfig", "SCALE_RULES",
+           "sac_config_for", "spread_scales"]

@@ -8,6 +8,14 @@ Its input is the sparse-world-imagination observation o_w (16,), see `imaginatio
 Critic input, a documented choice (`SACConfig.critic_input`):
     "executed" (default): Q(o_w, a), a = clip(a_base + lambda a_res), the action the env ran.
     "base_res":           Q(o_w, [a_base, lambda a_res]), the two parts kept apart.
+    "base_raw_res":       Q(o_w, [a_base, a_res]), the residual unscaled: with lambda = 0.01 the executed
+                          action moves by at most 0.01 while base actions spread 0.05-0.15 across states,
+                          so dQ/da under "executed" mostly measures the base; here it sees the residual at O(1).
+
+Observation normalisation (`SACConfig.obs_norm`): o_w mixes metres (TCP position, ds_hat ~0.01 m),
+a unit quaternion, the gripper opening (~0.01 m spread) and p_hat in [0, 1]. With "base_stats" the actor
+and critics first map it to O(1) units with fixed statistics from the base policy's own dataset
+(`imagination_obs_stats`), stored as buffers in the networks (so in every checkpoint); "none" is the paper's.
 The replayed action is rebuilt with the lambda stored with the transition (what ran then); the
 target's next action and the actor's action use the current lambda given to `update`.
 """
@@ -69,12 +77,42 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class ObsNorm(nn.Module):
+    """(o_w - mean) / std with fixed statistics (buffers: saved and loaded with the network's weights)."""
+
+    def __init__(self, mean, std):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(np.asarray(std), dtype=torch.float32).clone())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.mean) / self.std
+
+
+OBS_STD_FLOOR = 1e-3  # a dimension that never moves in the demos (e.g. a quaternion component) stays finite
+
+
+def imagination_obs_stats(proprio_mean, proprio_std, ds_mean, ds_std) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of o_w from the base policy's dataset statistics: TCP pose + gripper (its proprio
+    stats), ds_hat (its delta-state target stats) and p_hat (uniform on [0, 1]: 0.5, 1/sqrt(12))."""
+    mean = np.concatenate([np.asarray(proprio_mean, np.float64).reshape(8), np.asarray(ds_mean, np.float64).reshape(7),
+                           [0.5]])
+    std = np.concatenate([np.asarray(proprio_std, np.float64).reshape(8), np.asarray(ds_std, np.float64).reshape(7),
+                          [1.0 / math.sqrt(12.0)]])
+    return mean.astype(np.float32), np.maximum(std, OBS_STD_FLOOR).astype(np.float32)
+
+
+def _norm_or_identity(obs_norm: ObsNorm | None) -> nn.Module:
+    return copy.deepcopy(obs_norm) if obs_norm is not None else nn.Identity()
+
+
 class ResidualActor(nn.Module):
     """Tanh-Gaussian policy over a_res in (-1, 1)^act_dim; the mean head starts at exactly zero."""
 
     def __init__(self, obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM, hidden: tuple[int, ...] = (256, 256, 256),
-                 log_std_min: float = -5.0, log_std_max: float = 2.0):
+                 log_std_min: float = -5.0, log_std_max: float = 2.0, obs_norm: ObsNorm | None = None):
         super().__init__()
+        self.norm = _norm_or_identity(obs_norm)  # Identity has no weights: checkpoints without it still load
         self.trunk = mlp(obs_dim, hidden[:-1], hidden[-1])
         self.mean = nn.Linear(hidden[-1], act_dim)
         self.log_std = nn.Linear(hidden[-1], act_dim)
@@ -83,7 +121,7 @@ class ResidualActor(nn.Module):
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
 
     def dist_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = F.relu(self.trunk(obs))  # (B, H)
+        h = F.relu(self.trunk(self.norm(obs)))  # (B, H)
         mean = self.mean(h)  # (B, A)
         log_std = self.log_std(h).clamp(self.log_std_min, self.log_std_max)  # (B, A)
         return mean, log_std
@@ -115,13 +153,15 @@ class ResidualActor(nn.Module):
 class TwinQ(nn.Module):
     """Two independent Q-networks Q_i(o_w, action input) -> (B,)."""
 
-    def __init__(self, obs_dim: int, act_in_dim: int, hidden: tuple[int, ...] = (256, 256, 256)):
+    def __init__(self, obs_dim: int, act_in_dim: int, hidden: tuple[int, ...] = (256, 256, 256),
+                 obs_norm: ObsNorm | None = None):
         super().__init__()
+        self.norm = _norm_or_identity(obs_norm)
         self.q1 = mlp(obs_dim + act_in_dim, hidden, 1)
         self.q2 = mlp(obs_dim + act_in_dim, hidden, 1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, act], dim=-1)  # (B, obs_dim + act_in_dim)
+        x = torch.cat([self.norm(obs), act], dim=-1)  # (B, obs_dim + act_in_dim)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
@@ -129,13 +169,17 @@ class SACAgent:
     """Actor, twin critics and their targets, optimisers, temperature; `update` is one SAC step."""
 
     def __init__(self, cfg: SACConfig, device: str | torch.device = "cpu", obs_dim: int = OBS_DIM,
-                 act_dim: int = ACT_DIM):
+                 act_dim: int = ACT_DIM, obs_stats: tuple[np.ndarray, np.ndarray] | None = None):
         self.cfg, self.device = cfg, torch.device(device)
         act_in = act_dim if cfg.critic_input == "executed" else 2 * act_dim
+        if cfg.obs_norm == "base_stats" and obs_stats is None:
+            raise ValueError("SACConfig.obs_norm='base_stats' needs obs_stats (see imagination_obs_stats)")
+        norm = ObsNorm(*obs_stats) if cfg.obs_norm == "base_stats" else None
         with torch.random.fork_rng(devices=[]):  # seeded init that leaves the global RNG alone
             torch.manual_seed(cfg.seed)
-            self.actor = ResidualActor(obs_dim, act_dim, cfg.hidden_dims, cfg.log_std_min, cfg.log_std_max)
-            self.critic = TwinQ(obs_dim, act_in, cfg.hidden_dims)
+            self.actor = ResidualActor(obs_dim, act_dim, cfg.hidden_dims, cfg.log_std_min, cfg.log_std_max,
+                                       obs_norm=norm)
+            self.critic = TwinQ(obs_dim, act_in, cfg.hidden_dims, obs_norm=norm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         for m in (self.actor, self.critic, self.critic_target):
             m.to(self.device)
@@ -156,6 +200,8 @@ class SACAgent:
         """The action part of the critic input (see the module docstring)."""
         if self.cfg.critic_input == "executed":
             return combine_action(a_base, a_res, lam, self.cfg.action_low, self.cfg.action_high)  # (B, A)
+        if self.cfg.critic_input == "base_raw_res":
+            return torch.cat([a_base, a_res], -1)  # (B, 2A)
         return torch.cat([a_base, torch.as_tensor(lam, dtype=a_res.dtype, device=a_res.device) * a_res], -1)
 
     @torch.no_grad()

@@ -47,8 +47,11 @@ from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
 from scvla.provenance import code_version
+from scvla.data.dataset import Normalizer
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward,
                       get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
+from scvla.rl.config import PAPER_TASKS
+from scvla.rl.sac import imagination_obs_stats
 
 Budget = Literal["paper", "cpu", "tiny"]
 # Per budget: (eval_every env steps, eval_episodes). Reference code: every 100k steps, 50 episodes.
@@ -100,6 +103,15 @@ class TrainResidualConfig:
     """Override the replay capacity (default: the budget's, i.e. its total steps)."""
     w_guide: float | None = None
     """Override the guidance weight (paper: 0.6)."""
+    recipe: Literal["default", "paper"] = "default"
+    """'paper': the paper's recipe exactly (raw o_w, critic on the executed action, Table 8 scales), overriding the
+    three options below; 'default': those options as given."""
+    obs_norm: Literal["base_stats", "none"] = "base_stats"
+    """o_w into the actor and critics: normalised with the base's dataset statistics, or raw (the paper's)."""
+    critic_input: Literal["executed", "base_res", "base_raw_res"] = "executed"
+    """What the critics score with o_w: the executed action, [a_base, lambda a_res], or [a_base, a_res]."""
+    residual_scale: Literal["table8", "spread"] = "table8"
+    """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
     eta: str = "reference"
     """Progress schedule eta(p_hat) of the guidance weight (`scvla.rl.ETA_SCHEDULES`); 'constant' is an ablation."""
     use_guidance: bool = True
@@ -158,12 +170,18 @@ class TrainResidualConfig:
             return self.out
         return Path("runs/residual") / f"{self.task}__{self.variant}__s{self.seed}"
 
-    def sac_config(self) -> SACConfig:
-        """The budget's SACConfig with this config's overrides, seed and reward settings."""
+    def sac_config(self, action_std=None) -> SACConfig:
+        """The budget's SACConfig with this config's overrides, seed and reward settings.
+        `action_std`: the base's demo action std (for the "spread" residual scale and tasks outside Table 8)."""
         over = {k: getattr(self, k) for k in SAC_OVERRIDES if getattr(self, k) is not None}
+        paper = self.recipe == "paper"
         try:
-            return dataclasses.replace(sac_config_for(self.task, self.budget), seed=self.seed, eta_schedule=self.eta,
-                                       use_guidance=self.use_guidance, time_penalty=self.time_penalty, **over)
+            base = sac_config_for(self.task, self.budget, scale="table8" if paper else self.residual_scale,
+                                  action_std=action_std)
+            return dataclasses.replace(base, seed=self.seed, eta_schedule=self.eta, use_guidance=self.use_guidance,
+                                       time_penalty=self.time_penalty,
+                                       obs_norm="none" if paper else self.obs_norm,
+                                       critic_input="executed" if paper else self.critic_input, **over)
         except (KeyError, ValueError) as e:
             raise ScvlaError(str(e.args[0])) from None
 
@@ -171,6 +189,15 @@ class TrainResidualConfig:
         every, episodes = EVAL_DEFAULTS[self.budget]
         every, episodes = self.eval_every or every, self.eval_episodes or episodes
         return every, episodes, self.ckpt_every or every
+
+
+def scale_report(sac: SACConfig, action_std) -> dict:
+    """How the residual scale compares with the base's own action spread (printed and kept in the checkpoint)."""
+    pos_std = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
+    table8 = sac.task in PAPER_TASKS and PAPER_TASKS[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
+    return dict(rule="Table 8" if table8 else "derived from the base's action spread / overridden",
+                base_pos_action_std=pos_std, base_action_std=[float(x) for x in np.asarray(action_std)],
+                train_over_base_pos_std=sac.residual_scale_train / max(pos_std, 1e-9))
 
 
 # ----------------------------------------------------------------------------- per-env bookkeeping
@@ -259,9 +286,6 @@ def evaluate_live(env: ScvlaEnv, policy: ResidualPolicy, episodes: int, execute:
 def train_residual(cfg: TrainResidualConfig) -> Path:
     """Train (or resume, or skip if finished) and return the checkpoint folder."""
     torch.set_num_threads(cfg.num_threads)
-    sac = cfg.sac_config()
-    schedule = ResidualSchedule.from_config(sac)
-    eval_every, eval_episodes, ckpt_every = cfg.cadence()
     run, n_envs = cfg.run_dir(), cfg.num_envs
     ckpt = run / "checkpoint"
     base_ckpt = Path(cfg.base).resolve()
@@ -270,6 +294,13 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         raise ScvlaError(f"--base {cfg.base} is a {base_meta.get('kind')!r} checkpoint, not an SPI base policy")
     if cfg.task not in base_meta["tasks"]:
         raise ScvlaError(f"--base {cfg.base} was trained on {base_meta['tasks']}, not {cfg.task!r}")
+    base_norm = Normalizer.from_dict(base_meta["normalizer"])
+    sac = cfg.sac_config(action_std=base_norm.action.std)
+    schedule = ResidualSchedule.from_config(sac)
+    eval_every, eval_episodes, ckpt_every = cfg.cadence()
+    obs_stats = imagination_obs_stats(base_norm.proprio.mean, base_norm.proprio.std, base_norm.delta_state.mean,
+                                      base_norm.delta_state.std)
+    scale_note = scale_report(sac, base_norm.action.std)
     record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
                   base_step=base_meta.get("step"))
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
@@ -291,7 +322,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
     ds_horizon = base_meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5)
-    agent = SACAgent(sac)
+    agent = SACAgent(sac, obs_stats=obs_stats)
     rb = ReplayBuffer(sac.buffer_size, seed=sac.seed)
     step, updates, ep_done = 0, 0, 0
     next_train, next_eval, next_ckpt = sac.learning_starts + sac.training_freq, 0, ckpt_every
@@ -314,7 +345,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
 
     meta_base = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
                      obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
-                     train_config=record, num_parameters=agent.num_params(), code=code_version())
+                     train_config=record, num_parameters=agent.num_params(), code=code_version(),
+                     residual_scale_check=scale_note)
 
     def save(done: bool) -> None:
         train_state = dict(step=step, updates=updates, episodes=ep_done, next_train=next_train, next_eval=next_eval,
@@ -332,8 +364,11 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         rows = {**{f"cfg.{k}": v for k, v in record["cfg"].items()},
                 **{f"sac.{k}": v for k, v in record["sac"].items()}}
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in rows.items()))
-        print(f"[train-residual] {cfg.task} ({cfg.variant}): {sac.total_steps} steps, {n_envs} envs, "
-              f"{agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
+        print(f"[train-residual] {cfg.task} ({cfg.variant}, recipe {cfg.recipe}): {sac.total_steps} steps, "
+              f"{n_envs} envs, {agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
+        print(f"[train-residual] residual scale: train {sac.residual_scale_train}, eval {sac.residual_scale_eval} "
+              f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
+              f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.obs_norm}, critic sees {sac.critic_input}")
     ep_log = CsvLog(run / "episodes.csv", EPISODE_FIELDS, start if state else None)
     eval_log = CsvLog(run / "eval.csv", EVAL_FIELDS, start if state else None)
     env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
