@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import sys
 from dataclasses import dataclass
@@ -180,6 +181,13 @@ Commands = Union[
 ]
 
 
+# Errors of the file system the user controls (permissions, a read-only disk, a full disk, a name too long,
+# a file where a folder should be or the reverse): one line naming the path. Any other OSError, or one
+# without a path, is a bug and keeps its traceback.
+USER_FS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENAMETOOLONG,
+                  errno.EISDIR, errno.ENOTDIR, errno.EEXIST, errno.ENOTEMPTY, errno.ELOOP, errno.EFBIG}
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
@@ -187,6 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         cmd.run()
     except ScvlaError as e:
         print(f"scvla: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.filename is None or e.errno not in USER_FS_ERRORS:
+            raise
+        print(f"scvla: error: cannot access {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("scvla: interrupted; re-run the same command to resume", file=sys.stderr)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scvla import checks
 from scvla.baselines.lerobot_env import run_side
 from scvla.data.format import load_dataset_episodes
 from scvla.errors import ScvlaError
@@ -40,6 +41,15 @@ class ExportLeRobotConfig:
     """Dataset id recorded in its metadata (default: scvla/<task> or scvla/all); nothing is uploaded."""
     overwrite: bool = False
     """Replace an existing export."""
+
+    def __post_init__(self):
+        if not self.data:
+            raise ScvlaError("--data: pass at least one demo folder (data/demos/<task>)")
+        for f in self.data:
+            checks.input_dir("--data", f, "demo folder")
+        if len(set(map(Path, self.data))) != len(self.data):
+            raise ScvlaError(f"--data {' '.join(map(str, self.data))}: a folder is given twice; pass each once")
+        checks.output_path("--out", self.out, "dir")
 
 
 def episodes_npz(folders: list[Path], path: Path) -> tuple[list[str], int]:

@@ -22,17 +22,17 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
+from scvla import checks
 from scvla.baselines.export import ExportLeRobotConfig, export_lerobot
 from scvla.baselines.lerobot_env import lerobot_python
 from scvla.baselines.lerobot_policy import PRETRAINED
-from scvla.checkpoint import CHECKPOINT_FORMAT, META
-from scvla.data.format import MANIFEST_FILE, load_manifest
+from scvla.checkpoint import CHECKPOINT_FORMAT, META, commit_folder, new_temp_folder
+from scvla.data.format import MANIFEST_FILE, check_manifest, load_manifest
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
@@ -107,8 +107,22 @@ class TrainLeRobotConfig:
     progress: bool = True
     """Show LeRobot's progress bar (off: its log lines only, in <run>/lerobot_train.log)."""
 
+    def __post_init__(self):
+        resolve_tasks(self.task)  # an unknown task fails here, in one line
+        checks.one_of("--policy", self.policy, list(SHORT))
+        checks.one_of("--budget", self.budget, list(BUDGETS))
+        checks.at_least("--steps", self.steps, 1)
+        checks.at_least("--batch-size", self.batch_size, 1)
+        checks.at_least("--num-threads", self.num_threads, 1)
+        checks.at_least("--seed", self.seed, 0)
+        checks.output_path("--out", self.run_dir(), "dir")
+        checks.output_path("--export-root", self.export_root, "dir")
+
     def run_dir(self) -> Path:
         return Path(self.out or Path("runs/lerobot") / f"{self.task}__{SHORT[self.policy]}__s{self.seed}")
+
+    def total_steps(self) -> int:
+        return BUDGETS[self.budget][0] if self.steps is None else self.steps
 
 
 def _source_digest(folders: list[Path]) -> str:
@@ -118,10 +132,12 @@ def _source_digest(folders: list[Path]) -> str:
     return h.hexdigest()[:16]
 
 
-def ensure_export(folders: list[Path], out: Path) -> Path:
+def ensure_export(folders: list[Path], out: Path, tasks: list[str] | None = None) -> Path:
     """The LeRobotDataset of `folders`, (re-)exported when missing or made from other demos than theirs."""
     for f in folders:
         load_manifest(f)  # one clear error for a missing or broken demo folder
+    for f, task in zip(folders, tasks or []):
+        check_manifest(f, task=task)  # the folder of task T holds T's demos
     digest, stamp = _source_digest(folders), out / "scvla_source.json"
     if stamp.exists() and json.loads(stamp.read_text()).get("manifest_sha256") == digest:
         return out
@@ -157,11 +173,11 @@ def _read_json(path: Path, default):
 
 
 def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str]:
-    steps, batch, save = BUDGETS[cfg.budget]
-    steps = cfg.steps or steps
+    _, batch, save = BUDGETS[cfg.budget]
+    steps, batch = cfg.total_steps(), batch if cfg.batch_size is None else cfg.batch_size
     return [f"--dataset.repo_id=scvla/{cfg.task}", f"--dataset.root={dataset}", f"--policy.type={cfg.policy}",
             f"--policy.device={cfg.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
-            f"--output_dir={out}", f"--steps={steps}", f"--batch_size={cfg.batch_size or batch}", "--num_workers=0",
+            f"--output_dir={out}", f"--steps={steps}", f"--batch_size={batch}", "--num_workers=0",
             f"--save_freq={min(save, steps)}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
             f"--seed={cfg.seed}", *policy_args(cfg.policy, cfg.budget)]
 
@@ -169,13 +185,11 @@ def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str
 def _write_checkpoint(run: Path, pretrained: Path, meta: dict) -> Path:
     """<run>/checkpoint = LeRobot's saved policy + our config.json, made in a temp folder and renamed."""
     final = run / "checkpoint"
-    tmp = Path(tempfile.mkdtemp(prefix=".checkpoint.", dir=run))
+    tmp = new_temp_folder(final)
     try:
         shutil.copytree(pretrained, tmp / PRETRAINED)
         (tmp / META).write_text(json.dumps(dict(meta, checkpoint_format=CHECKPOINT_FORMAT), indent=2))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        commit_folder(tmp, final)  # fsync, then renames: a crash never leaves the run without a checkpoint
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
@@ -185,14 +199,14 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     run = cfg.run_dir()
     lr_out = run / "lerobot"  # LeRobot's own output folder (its checkpoints, for --resume)
     ckpt = run / "checkpoint"
-    steps = cfg.steps or BUDGETS[cfg.budget][0]
+    steps = cfg.total_steps()
     if _read_json(ckpt / META, {}).get("step") == steps:  # a torn / missing one is rebuilt below
         print(f"[train-lerobot] {run} is complete ({steps} steps); delete it to train again")
         return ckpt
     tasks = resolve_tasks(cfg.task)
     if len(tasks) > 1 and cfg.task != "all":
         raise ScvlaError(f"--task {cfg.task!r}: pass one task or 'all' (the paper's four)")
-    dataset = ensure_export([cfg.data_root / t for t in tasks], cfg.export_root / cfg.task)
+    dataset = ensure_export([cfg.data_root / t for t in tasks], cfg.export_root / cfg.task, tasks)
     run.mkdir(parents=True, exist_ok=True)
     py = lerobot_python()
     train = str(py.parent / "lerobot-train")

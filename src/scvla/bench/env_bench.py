@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from scvla import checks
+from scvla.errors import ScvlaError
+
 from scvla.envs.factory import EnvConfig, ScvlaEnv, make_maniskill_env
 from scvla.envs.tasks import resolve_tasks
 
@@ -28,6 +31,15 @@ class EnvBenchConfig:
     rounds: int = 3
     camera_size: int = 128
     seed: int = 0
+
+    def __post_init__(self):
+        checks.at_least("--env.steps", self.steps, 1)
+        checks.at_least("--env.rounds", self.rounds, 1)
+        checks.at_least("--env.camera-size", self.camera_size, 16)
+        checks.at_least("--env.seed", self.seed, 0)
+        bad = [m for m in self.obs_modes if m not in ("state", "rgb")]
+        if bad or not self.obs_modes:
+            raise ScvlaError(f"--env.obs-modes {' '.join(self.obs_modes)!r}: use state, rgb or both")
 
 
 def _rate(step, n: int, actions: np.ndarray) -> float:

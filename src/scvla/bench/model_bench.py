@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from scvla import checks
 from scvla.data.dataset import DatasetConfig, Normalizer
 from scvla.data.normalize import Stats
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
@@ -30,6 +31,16 @@ class ModelBenchConfig:
     batch_size: int = 32
     data: Path | None = None
     """Demo folder for `bench train` (default: synthetic batches, data loading excluded)."""
+
+    def __post_init__(self):
+        from scvla.errors import ScvlaError
+        from scvla.models.dit import DIT_PRESETS
+
+        if self.dit_preset not in DIT_PRESETS:
+            raise ScvlaError(f"--model.dit-preset {self.dit_preset!r} is unknown: use one of {sorted(DIT_PRESETS)}")
+        for f in ("state_dim", "iters", "threads", "batch_size"):
+            checks.at_least("--model." + f.replace("_", "-"), getattr(self, f), 1)
+        checks.input_dir("--model.data", self.data, "demo folder")
 
 
 def _synthetic_normalizer(state_dim: int) -> Normalizer:

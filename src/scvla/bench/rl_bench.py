@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from scvla import checks
 from scvla.envs.factory import EnvConfig, make_maniskill_env
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
@@ -54,6 +55,13 @@ class RLBenchConfig:
     """Episode limit during the timed runs (resets are part of the cost)."""
     out: Path | None = None
     """Also write the numbers as JSON here."""
+
+    def __post_init__(self):
+        for f in ("steps", "bare_steps", "update_iters", "max_episode_steps"):
+            checks.at_least("--rl." + f.replace("_", "-"), getattr(self, f), 1)
+        if not self.workers or any(not (isinstance(w, int) and w >= 1) for w in self.workers):
+            raise ScvlaError(f"--rl.workers {' '.join(map(str, self.workers))!r}: pass worker counts >= 1")
+        checks.output_path("--rl.out", self.out, "file")
 
 
 def _bare_rate(task: str, n: int, max_episode_steps: int, seed: int = 0) -> float:

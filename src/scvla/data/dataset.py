@@ -39,9 +39,10 @@ class DatasetConfig:
 
     def __post_init__(self):
         if self.action_horizon < 1:
-            raise ScvlaError(f"action_horizon={self.action_horizon}: must be >= 1")
+            raise ScvlaError(f"--data.action-horizon {self.action_horizon}: must be >= 1")
         if self.ds_horizon < 1 or not (0 <= self.ds_jitter <= self.ds_horizon):
-            raise ScvlaError(f"ds_horizon={self.ds_horizon}, ds_jitter={self.ds_jitter}: need H >= 1 and 0 <= D <= H")
+            raise ScvlaError(f"--data.ds-horizon {self.ds_horizon}, --data.ds-jitter {self.ds_jitter}: "
+                             "need H >= 1 and 0 <= D <= H")
 
 
 @dataclass

@@ -176,6 +176,19 @@ def load_manifest(folder: str | Path) -> dict:
     return manifest
 
 
+def check_manifest(folder: str | Path, task: str | None = None, obs_mode: str | None = None) -> dict:
+    """The folder's manifest, checked against what the command asks for (task, observation mode)."""
+    manifest = load_manifest(folder)
+    mpath = Path(folder) / MANIFEST_FILE
+    if task is not None and manifest["task"] != task:
+        raise ScvlaError(f"{mpath} holds {manifest['task']} demonstrations, not {task}: point --data-root at a folder "
+                         f"whose {task}/ holds that task's demos (made by `scvla demos --task {task}`)")
+    if obs_mode is not None and manifest.get("obs_mode") != obs_mode:
+        raise ScvlaError(f"{mpath} was recorded with obs mode {manifest.get('obs_mode')!r}, but this needs "
+                         f"{obs_mode!r}: re-make it with `scvla demos --task {manifest['task']} --obs {obs_mode}`")
+    return manifest
+
+
 def load_dataset_episodes(folder: str | Path, load_rgb: bool = True) -> tuple[dict, list[Episode]]:
     """All episodes of a finished dataset folder, checked against its manifest."""
     folder = Path(folder)

@@ -49,10 +49,12 @@ class EnvConfig:
             raise ScvlaError(f"obs_mode={self.obs_mode!r} is not supported: use 'state' or 'rgb'")
         if self.camera_size < 16:
             raise ScvlaError(f"camera_size={self.camera_size} is too small: use 16 or more")
+        if self.max_episode_steps is not None and not self.max_episode_steps >= 1:
+            raise ScvlaError(f"max_episode_steps={self.max_episode_steps}: must be >= 1")
 
     @property
     def episode_limit(self) -> int:
-        return self.max_episode_steps or get_task(self.task).max_episode_steps
+        return get_task(self.task).max_episode_steps if self.max_episode_steps is None else self.max_episode_steps
 
 
 def _np(x: Any) -> np.ndarray:

@@ -19,8 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from scvla import checks
+from scvla.checkpoint import require
 from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
@@ -29,6 +32,12 @@ from scvla.provenance import code_version, demo_provenance, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
 
 EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
+# What each checkpoint kind's config.json must hold for `scvla eval` (checked before anything is built).
+REQUIRED_META: dict[str, dict[str, type]] = {
+    "spi_base": dict(policy=dict, normalizer=dict, instructions=list, tasks=list, obs_mode=str),
+    "sac_residual": dict(task=str, tasks=list, sac=dict, base_checkpoint=str, execute=int, obs_mode=str),
+    "lerobot": dict(policy_type=str, n_action_steps=int, tasks=list),
+}
 
 
 @dataclass(frozen=True)
@@ -195,6 +204,18 @@ class EvalConfig:
     """Also render the first episode to <out>.mp4 (rgb rendering; slow)."""
     progress: bool = True
 
+    def __post_init__(self):
+        get_task(self.task)  # an unknown task fails here, in one line
+        checks.at_least("--episodes", self.episodes, 1)
+        checks.at_least("--seed", self.seed, 0)
+        checks.at_least("--execute", self.execute, 1)
+        checks.at_least("--workers", self.workers, 1)
+        checks.one_of("--obs", self.obs, ["state", "rgb"])
+        checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
+        checks.output_path("--out", self.out_path(), "file")
+        if self.video:
+            checks.output_path("--out", self.out_path().with_suffix(".mp4"), "file")
+
     def out_path(self) -> Path:
         if self.out is not None:
             return self.out
@@ -231,6 +252,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     from scvla.checkpoint import read_meta
 
     meta = read_meta(cfg.checkpoint)
+    kind = meta.get("kind")
+    if kind not in REQUIRED_META:
+        raise ScvlaError(f"{cfg.checkpoint} is a {kind!r} checkpoint: scvla eval takes {', '.join(REQUIRED_META)} "
+                         "checkpoints (from train-base, train-residual, train-lerobot)")
+    require(cfg.checkpoint, meta, **REQUIRED_META[kind])
     obs_mode = cfg.obs or meta.get("obs_mode", "state")
     if meta.get("obs_mode") and obs_mode != meta["obs_mode"]:
         raise ScvlaError(f"{cfg.checkpoint} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
@@ -240,7 +266,7 @@ def run_eval(cfg: EvalConfig) -> dict:
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     train_cfg = meta.get("train_config", {}).get("cfg", {})
-    execute = cfg.execute or meta.get("n_action_steps") or meta.get("execute") or 5
+    execute = next(v for v in (cfg.execute, meta.get("n_action_steps"), meta.get("execute"), 5) if v is not None)
     if meta.get("kind") == "lerobot":
         spec = PolicySpec("lerobot", str(cfg.checkpoint))
         policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=portable_path(cfg.checkpoint),
@@ -268,6 +294,8 @@ def run_eval(cfg: EvalConfig) -> dict:
                              steps=meta.get("step"), budget=train_cfg.get("budget"), train_code=meta.get("code"),
                              tasks=meta.get("tasks"))
         ds_horizon = train_cfg.get("data", {}).get("ds_horizon", 5)
+    if spec.kind in ("spi", "residual"):
+        build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     t0 = time.time()
     summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, execute, cfg.workers,
                                 ds_horizon=ds_horizon, progress=cfg.progress)

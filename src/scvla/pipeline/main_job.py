@@ -17,6 +17,7 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvla import checks
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import atomic_path, write_json_atomic
@@ -54,6 +55,32 @@ class PipelineConfig:
     """Render one rollout of the final policy (mp4; a PNG strip without an mp4 writer)."""
     dry_run: bool = False
     """Print the stages and whether each is cached, then stop."""
+
+    def __post_init__(self):
+        resolve_tasks(self.task)  # a wrong task name fails here, in one line
+        if "," in self.task or self.task == "all":
+            raise ScvlaError(f"--task {self.task!r}: scvla pipeline runs one task; use `scvla reproduce` for several")
+        for f in ("demos", "demo_workers", "base_steps", "base_threads", "rl_steps", "eval_episodes",
+                  "max_episode_steps"):
+            checks.at_least("--" + f.replace("_", "-"), getattr(self, f), 1)
+        checks.at_least("--rl-learning-starts", self.rl_learning_starts, 0)
+        checks.at_least("--rl-exploration-steps", self.rl_exploration_steps, 0)
+        checks.at_least("--seed", self.seed, 0)
+        checks.output_path("--out", self.out, "dir")
+        # The Stage II settings as its stage will pass them: a bad combination fails now, not after Stage I.
+        from scvla.train.residual import TrainResidualConfig
+
+        try:
+            TrainResidualConfig(base=self.out / "base" / "checkpoint", task=self.task, budget="cpu",
+                                out=self.out / "residual", seed=self.seed, total_steps=self.rl_steps,
+                                learning_starts=self.rl_learning_starts, exploration_steps=self.rl_exploration_steps,
+                                max_episode_steps=self.max_episode_steps)
+        except ScvlaError as e:
+            msg = str(e)
+            for ours, theirs in (("--rl-steps", "--total-steps"), ("--rl-learning-starts", "--learning-starts"),
+                                 ("--rl-exploration-steps", "--exploration-steps")):
+                msg = msg.replace(theirs, ours)
+            raise ScvlaError(f"{msg} (Stage II runs at the cpu budget's batch size 256)") from None
 
 
 def plan(cfg: PipelineConfig) -> list[Stage]:
@@ -167,9 +194,6 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
 
 
 def run_pipeline(cfg: PipelineConfig) -> Path | None:
-    resolve_tasks(cfg.task)  # a wrong task name fails here, in one line
-    if "," in cfg.task or cfg.task == "all":
-        raise ScvlaError("scvla pipeline runs one task; use `scvla reproduce` for several")
     stages = plan(cfg)
     runner = StageRunner(cfg.out / "stages.json", jobs=1)
     if cfg.dry_run:

@@ -72,6 +72,15 @@ class ReproduceConfig:
     report: bool = True
     """Rebuild results/README.md at the end."""
 
+    def __post_init__(self):
+        if self.jobs < 1:
+            raise ScvlaError(f"--jobs {self.jobs}: must be >= 1")
+        if not resolve_tasks(self.tasks):  # a wrong task name fails here, in one line
+            raise ScvlaError(f"--tasks {self.tasks!r}: name at least one task, or 'all'")
+        unknown = [g for g in self.only if g not in GROUPS]
+        if unknown or not self.only:
+            raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
+
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: Profile) -> Stage:
     return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
@@ -188,8 +197,6 @@ def adopt_existing(s: Stage) -> bool:
 
 
 def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
-    if cfg.jobs < 1:
-        raise ScvlaError(f"--jobs must be >= 1, got {cfg.jobs}")
     stages = build_plan(cfg)
     root = Path(f"runs/reproduce_{cfg.profile}")
     runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt_existing)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from scvla.checkpoint import load_weights, read_meta
+from scvla.checkpoint import load_weights, read_meta, require
 from scvla.errors import ScvlaError
 from scvla.policies.base import ChunkedPolicy
 from scvla.rl.sac import ResidualActor, combine_action, imagination_obs
@@ -90,14 +90,20 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
     if meta.get("kind") != KIND:
         raise ScvlaError(f"{folder} is a {meta.get('kind')!r} checkpoint, not a residual policy "
                          "(written by `scvla train-residual`)")
+    require(folder, meta, task=str, sac=dict, base_checkpoint=str, execute=int)
     if task != meta["task"]:
         raise ScvlaError(f"{folder} was trained on {meta['task']!r}, not {task!r}")
     base_ckpt = Path(meta["base_checkpoint"])
     if not base_ckpt.exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {base_ckpt}, which no longer exists")
     base = load_policy(base_ckpt, task, obs_mode=obs_mode, seed=seed)
-    actor = build_actor(meta["sac"])
+    try:
+        actor = build_actor(meta["sac"])
+        sac = meta["sac"]
+        lam = sac["residual_scale_eval"] if lam is None else lam
+        low, high = sac["action_low"], sac["action_high"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ScvlaError(f"{Path(folder) / 'config.json'}: 'sac' is incomplete or malformed ({type(e).__name__}: {e}); "
+                         "use another checkpoint or re-train") from None
     load_weights(folder, actor)
-    sac = meta["sac"]
-    return ResidualPolicy(base, actor.eval(), sac["residual_scale_eval"] if lam is None else lam,
-                          execute=meta["execute"], action_low=sac["action_low"], action_high=sac["action_high"])
+    return ResidualPolicy(base, actor.eval(), lam, execute=meta["execute"], action_low=low, action_high=high)

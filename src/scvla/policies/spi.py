@@ -53,18 +53,29 @@ class PolicyConfig:
     lambda_ds: float = 0.1
 
     def __post_init__(self):
+        from scvla import checks
         from scvla.errors import ScvlaError
         from scvla.models.dit import DIT_PRESETS
 
         if self.dit_preset not in DIT_PRESETS:
-            raise ScvlaError(f"policy.dit_preset={self.dit_preset!r} is unknown: use one of {sorted(DIT_PRESETS)}")
+            raise ScvlaError(f"--policy.dit-preset {self.dit_preset!r} is unknown: use one of {sorted(DIT_PRESETS)}")
+        checks.one_of("--policy.ablation", self.ablation, list(ABLATIONS))
+        checks.one_of("--policy.spi-mode", self.spi_mode, ["regression", "flow"])
         bad = [e for e in self.obs_encoders if e not in ("state", "rgb", "language")]
         if bad or not self.obs_encoders:
-            raise ScvlaError(f"policy.obs_encoders={self.obs_encoders!r}: use a non-empty subset of state, rgb, language")
+            raise ScvlaError(f"--policy.obs-encoders {' '.join(self.obs_encoders)!r}: use a non-empty subset of "
+                             "state, rgb, language")
+        checks.at_least("--policy.depth", self.depth, 1)
+        checks.at_least("--policy.width", self.width, 1)
+        checks.at_least("--policy.state-tokens", self.state_tokens, 1)
+        checks.at_least("--policy.num-views", self.num_views, 1)
+        checks.at_least("--policy.lambda-prog", self.lambda_prog, 0.0)
+        checks.at_least("--policy.lambda-ds", self.lambda_ds, 0.0)
         try:
             self.dit_config()
-        except ValueError as e:
-            raise ScvlaError(str(e)) from None
+        except ValueError as e:  # name the options as typed where they are ours
+            msg = str(e).replace("DiTConfig.width=", "--policy.width ").replace("DiTConfig.depth=", "--policy.depth ")
+            raise ScvlaError(msg) from None
 
     def dit_config(self, state_dim: int = 8) -> DiTConfig:
         over = {k: v for k, v in dict(depth=self.depth, width=self.width).items() if v is not None}
@@ -140,6 +151,13 @@ class SPIPolicy:
 
     def batch_from_obs(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
         n = self.model.normalizer
+        width = len(n.state[self.task].mean)
+        if any(o["state"].shape[-1] != width for o in obs_list):
+            from scvla.errors import ScvlaError
+
+            raise ScvlaError(f"the {self.task} env gives a state vector of {obs_list[0]['state'].shape[-1]} values but "
+                             f"this checkpoint was trained on {width}: its demos were of another task or ManiSkill "
+                             "version; re-train it on this task's demos")
         state = np.stack([n.state_in(self.task, o["state"]) for o in obs_list])
         proprio = np.stack([n.proprio.normalize(np.concatenate([o["tcp_pose"], o["gripper"]])) for o in obs_list])
         batch = {keys.STATE: torch.from_numpy(state), keys.PROPRIO: torch.from_numpy(proprio),

@@ -20,10 +20,13 @@ from typing import Literal
 import numpy as np
 import torch
 
+from scvla import checks
 from scvla.provenance import code_version
-from scvla.checkpoint import dataclass_dict, load_train_state, load_weights, read_meta, save_checkpoint
+from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
+                              save_checkpoint)
 from scvla.data import keys
 from scvla.data.dataset import DatasetConfig, DemoDataset
+from scvla.data.format import check_manifest
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
@@ -78,6 +81,20 @@ class TrainBaseConfig:
     progress: bool = True
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     data: DatasetConfig = field(default_factory=DatasetConfig)
+
+    def __post_init__(self):
+        if not resolve_tasks(self.task):  # an unknown task fails here, in one line
+            raise ScvlaError(f"--task {self.task!r}: name at least one task")
+        checks.at_least("--steps", self.steps, 1)
+        checks.at_least("--batch-size", self.batch_size, 1)
+        checks.positive("--lr", self.lr)
+        checks.at_least("--weight-decay", self.weight_decay, 0.0)
+        checks.in_range("--warmup-frac", self.warmup_frac, 0.0, 1.0)
+        checks.in_range("--val-fraction", self.val_fraction, 0.0, 1.0)
+        checks.at_least("--val-frames", self.val_frames, 1)
+        checks.at_least("--num-threads", self.num_threads, 1)
+        checks.at_least("--seed", self.seed, 0)
+        checks.output_path("--out", self.run_dir(), "dir")
 
     def run_dir(self) -> Path:
         if self.out is not None:
@@ -203,8 +220,12 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         policy_cfg = dataclasses.replace(policy_cfg, obs_encoders=(*policy_cfg.obs_encoders, "language"))
     config_record = dict(cfg=json.loads(json.dumps(dataclass_dict(cfg), default=str)), budget=budget, tasks=tasks)
 
+    # The demo folders must hold what the command asks for (task, camera frames) before anything is read.
+    for task, folder in zip(tasks, folders):
+        check_manifest(folder, task=task, obs_mode="rgb" if data_cfg.use_rgb else None)
+
     resume_state = None
-    if (ckpt / "config.json").exists():
+    if checkpoint_exists(ckpt):  # also recovers a checkpoint a crash left only as .checkpoint.old
         meta = read_meta(ckpt)
         if not cfg.resume:
             raise ScvlaError(f"{run} already holds a run: pass --resume or choose another --out")
@@ -215,10 +236,16 @@ def train_base(cfg: TrainBaseConfig) -> Path:
                 print(f"[train-base] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
         resume_state = load_train_state(ckpt)
+        if resume_state is None:
+            raise ScvlaError(f"{ckpt} has no training state to resume from: delete {run} to train from scratch, "
+                             "or choose another --out")
 
     ds = DemoDataset(folders, data_cfg, seed=cfg.seed + 1000 * rank)
     obs_mode = ds.manifests[0]["obs_mode"]
     train_idx, val_idx = _split(ds, cfg.val_fraction)
+    if len(train_idx) == 0:
+        raise ScvlaError(f"--val-fraction {cfg.val_fraction} holds out every episode of {', '.join(tasks)}: "
+                         "lower it (or make more demos)")
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = SPIPolicyModel(policy_cfg, ds.normalizer, ds.instructions)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
@@ -243,6 +270,8 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         torch.set_rng_state(resume_state["generators"][rank]["torch"])
         start = resume_state["step"]
         prev_seconds = resume_state.get("train_seconds", 0.0)
+        if rank == 0:
+            print(f"[train-base] resuming {run} from step {start} of {steps}")
     elif rank == 0:
         run.mkdir(parents=True, exist_ok=True)
     train_model = model

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import re
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -36,8 +37,10 @@ from typing import Literal
 import numpy as np
 import torch
 
-from scvla.checkpoint import dataclass_dict, load_train_state, read_meta, save_checkpoint
+from scvla import checks
+from scvla.checkpoint import checkpoint_exists, dataclass_dict, load_train_state, read_meta, require, save_checkpoint
 from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.envs.tasks import get_task
 from scvla.envs.vector import VectorEnv
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import run_episode, summarize
@@ -130,21 +133,21 @@ class TrainResidualConfig:
     """Show a progress bar."""
 
     def __post_init__(self):
-        if self.num_envs < 1:
-            raise ScvlaError(f"TrainResidualConfig.num_envs must be >= 1, got {self.num_envs}")
-        if not 1 <= self.execute <= 16:
-            raise ScvlaError(f"TrainResidualConfig.execute must be in 1..16 (the chunk length), got {self.execute}")
-        if self.r_env not in ("normalized_dense", "sparse"):
-            raise ScvlaError(f"TrainResidualConfig.r_env must be 'normalized_dense' or 'sparse', got {self.r_env!r}")
-        if self.guide_origin not in ("step", "chunk"):
-            raise ScvlaError(f"TrainResidualConfig.guide_origin must be 'step' or 'chunk', got {self.guide_origin!r}")
-        for f in ("eval_every", "eval_episodes", "ckpt_every"):
-            if getattr(self, f) is not None and getattr(self, f) < 1:
-                raise ScvlaError(f"TrainResidualConfig.{f} must be >= 1, got {getattr(self, f)}")
+        checks.at_least("--num-envs", self.num_envs, 1)
+        checks.in_range("--execute", self.execute, 1, 16, hi_open=False)  # 16: the chunk length
+        checks.one_of("--r-env", self.r_env, ["normalized_dense", "sparse"])
+        checks.one_of("--guide-origin", self.guide_origin, ["step", "chunk"])
+        for f in ("eval_every", "eval_episodes", "ckpt_every", "max_episode_steps", "num_threads"):
+            checks.at_least(_flag(f), getattr(self, f), 1)
+        checks.at_least("--seed", self.seed, 0)
+        checks.finite("--time-penalty", self.time_penalty)
         try:
             get_eta_schedule(self.eta)
         except KeyError as e:
-            raise ScvlaError(str(e.args[0])) from None
+            raise ScvlaError(f"--eta {self.eta!r}: {e.args[0]}") from None
+        get_task(self.task)  # an unknown task fails here, in one line
+        self.sac_config()  # every override and their combination, checked now rather than at the first update
+        checks.output_path("--out", self.run_dir(), "dir")
 
     @property
     def variant(self) -> str:
@@ -165,12 +168,20 @@ class TrainResidualConfig:
             return dataclasses.replace(sac_config_for(self.task, self.budget), seed=self.seed, eta_schedule=self.eta,
                                        use_guidance=self.use_guidance, time_penalty=self.time_penalty, **over)
         except (KeyError, ValueError) as e:
-            raise ScvlaError(str(e.args[0])) from None
+            # "SACConfig.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
+            msg = re.sub(r"SACConfig\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
+                         else m.group(0), str(e.args[0]))
+            raise ScvlaError(msg) from None
 
     def cadence(self) -> tuple[int, int, int]:
         every, episodes = EVAL_DEFAULTS[self.budget]
-        every, episodes = self.eval_every or every, self.eval_episodes or episodes
-        return every, episodes, self.ckpt_every or every
+        every = every if self.eval_every is None else self.eval_every
+        episodes = episodes if self.eval_episodes is None else self.eval_episodes
+        return every, episodes, every if self.ckpt_every is None else self.ckpt_every
+
+
+def _flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
 
 
 # ----------------------------------------------------------------------------- per-env bookkeeping
@@ -268,6 +279,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     base_meta = read_meta(base_ckpt)
     if base_meta.get("kind") != "spi_base":
         raise ScvlaError(f"--base {cfg.base} is a {base_meta.get('kind')!r} checkpoint, not an SPI base policy")
+    require(base_ckpt, base_meta, tasks=list, obs_mode=str)
     if cfg.task not in base_meta["tasks"]:
         raise ScvlaError(f"--base {cfg.base} was trained on {base_meta['tasks']}, not {cfg.task!r}")
     record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
@@ -275,10 +287,12 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
     state = None
-    if (ckpt / "config.json").exists():
+    if checkpoint_exists(ckpt):  # also recovers a checkpoint a crash left only as .checkpoint.old
         meta = read_meta(ckpt)
         if not cfg.resume:
             raise ScvlaError(f"{run} already holds a run: pass --resume or choose another --out")
+        if meta.get("kind") == KIND:
+            require(ckpt, meta, train_config=dict, step=int)
         if meta.get("kind") != KIND or _comparable(meta["train_config"]) != _comparable(record):
             raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
         if meta["step"] >= sac.total_steps:
@@ -286,7 +300,9 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             return ckpt
         state = load_train_state(ckpt)
         if state is None:
-            raise ScvlaError(f"{ckpt} has no training state to resume from: use another --out")
+            raise ScvlaError(f"{ckpt} has no training state to resume from: delete {run} to train from scratch, "
+                             "or choose another --out")
+        print(f"[train-residual] resuming {run} from step {meta['step']} of {sac.total_steps}")
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
