@@ -1,9 +1,9 @@
 """Option checks for config `__post_init__`: each failure is one `ScvlaError` that names the
 option as it is typed on the command line (`--steps 0: must be >= 1`).
 
-Path checks only look (nothing is created or touched): an output path whose name is too long,
-that sits under a file, that is a file where a folder is expected (or the reverse), or whose
-first existing folder is not writable fails before any work is done.
+Path checks leave nothing behind: an output path whose name is too long, that sits under a file,
+that is a file where a folder is expected (or the reverse), or whose first existing folder is not
+writable (judged by trying: an empty probe file, removed at once) fails before any work is done.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import tempfile
 from pathlib import Path
 
 from scvla.errors import ScvlaError
@@ -93,13 +94,29 @@ def output_path(option: str, path: str | os.PathLike | None, kind: str = "dir") 
         if kind == "file" and path.is_dir():
             raise _bad(option, str(path), "is a folder, not a file: pass a file path")
         target = path if kind == "dir" else path.parent
-        if not os.access(target, os.W_OK | os.X_OK):
-            raise _bad(option, str(path), f"cannot write into {target} (read-only or no permission)")
+        why = _not_writable(target)
+        if why:
+            raise _bad(option, str(path), f"cannot write into {target} ({why})")
         return
     if not ancestor.is_dir():
         raise _bad(option, str(path), f"{ancestor} is a file, not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise _bad(option, str(path), f"cannot create it: {ancestor} is read-only or not writable by you")
+    why = _not_writable(ancestor)
+    if why:
+        raise _bad(option, str(path), f"cannot create it in {ancestor} ({why})")
+
+
+def _not_writable(folder: Path) -> str | None:
+    """Why files cannot be created in `folder`, or None. Permission bits first, then a real try (a
+    read-only mount, or root on a file system that refuses writes): an empty file, removed at once."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "read-only or not writable by you"
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".scvla-probe-", dir=folder)
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    os.close(fd)
+    os.unlink(probe)
+    return None
 
 
 def input_dir(option: str, path: str | os.PathLike | None, what: str = "folder") -> None:
