@@ -159,7 +159,7 @@ def test_config_ablations_and_errors(tiny_base, tmp_path):
     assert dataclasses.replace(cfg, eta="constant").sac_config().eta_schedule == "constant"
     with pytest.raises(ScvlaError, match="Did you mean 'constant'"):
         dataclasses.replace(cfg, eta="constnat")
-    with pytest.raises(ScvlaError, match="learning_starts"):
+    with pytest.raises(ScvlaError, match="--learning-starts must be >= batch_size"):
         dataclasses.replace(cfg, learning_starts=8).sac_config()  # below the batch size
     with pytest.raises(ScvlaError, match="trained on"):
         train_residual(dataclasses.replace(cfg, task="StackCube-v1"))
