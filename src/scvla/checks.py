@@ -125,6 +125,6 @@ def input_dir(option: str, path: str | os.PathLike | None, what: str = "folder")
         return
     path = Path(path)
     if not path.exists():
-        raise _bad(option, str(path), f"no such {what}")
+        raise _bad(option, str(path), f"does not exist (no such {what})")
     if not path.is_dir():
         raise _bad(option, str(path), f"is a file, not a {what}")
