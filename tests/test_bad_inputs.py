@@ -54,7 +54,6 @@ TR = f"train-residual --base {BASE} --task {TASK} --budget tiny --out {{out}}/tr
 EV = f"eval --task {TASK} --out {{out}}/e.json --checkpoint"
 PL = f"pipeline --task {TASK} --out {{out}}/pl"
 DEMO = f"{{in}}/demos/{TASK}"
-LEAD = "demos.py validation is the lead's (issue 14 item 3)"
 
 CASES: dict[str, Case] = {
     # demos (the CLI-level cases; demos.py's own are the lead's)
@@ -63,13 +62,12 @@ CASES: dict[str, Case] = {
     "demos-unknown-task": Case("demos --task Nope-v1 --num 1 --out {out}/d", "unknown task 'Nope-v1'"),
     "demos-num-not-int": Case("demos --num many --out {out}/d", "--num", usage=True),
     "demos-obs-choice": Case("demos --obs depth --out {out}/d", "--obs", usage=True),
-    "demos-workers-0": Case(f"demos --task {TASK} --num 1 --workers 0 --out {{out}}/d", "--workers 0", pending=LEAD),
-    "demos-camera-size-8": Case(f"demos --task {TASK} --num 1 --camera-size 8 --out {{out}}/d", "camera",
-                                pending=LEAD + " (today: a traceback in every worker, and a hang)"),
-    "demos-max-attempts-0": Case(f"demos --task {TASK} --num 1 --max-attempts 0 --out {{out}}/d", "--max-attempts 0",
-                                 pending=LEAD + " (today: silently replaced by the default)"),
-    "demos-seed-start-negative": Case(f"demos --task {TASK} --num 1 --seed-start -1 --out {{out}}/d", "--seed-start",
-                                      pending=LEAD + " (today: runs)"),
+    "demos-workers-0": Case(f"demos --task {TASK} --num 1 --workers 0 --out {{out}}/d", "--workers 0"),
+    "demos-camera-size-8": Case(f"demos --task {TASK} --num 1 --camera-size 8 --out {{out}}/d", "--camera-size 8"),
+    "demos-max-attempts-0": Case(f"demos --task {TASK} --num 1 --max-attempts 0 --out {{out}}/d", "--max-attempts 0"),
+    "demos-seed-start-negative": Case(f"demos --task {TASK} --num 1 --seed-start -1 --out {{out}}/d", "--seed-start -1"),
+    "demos-out-is-file": Case(f"demos --task {TASK} --num 1 --out {{in}}/afile", "is a file, not a folder"),
+    "demos-out-under-file": Case(f"demos --task {TASK} --num 1 --out {{in}}/afile/d", "Not a directory"),
     # train-base: options
     "train-base-steps-0": Case(f"{TB} --steps 0", "--steps 0: must be >= 1"),
     "train-base-steps-negative": Case(f"{TB} --steps -5", "--steps -5: must be >= 1"),
@@ -83,6 +81,7 @@ CASES: dict[str, Case] = {
     "train-base-warmup-frac": Case(f"{TB} --warmup-frac 1.5", "--warmup-frac 1.5"),
     "train-base-val-frames-0": Case(f"{TB} --val-frames 0", "--val-frames 0"),
     "train-base-seed-negative": Case(f"{TB} --seed -1", "--seed -1"),
+    "train-base-snapshot-every-0": Case(f"{TB} --snapshot-every 0", "--snapshot-every 0"),
     "train-base-unknown-task": Case(f"{TB} --task Nope-v1", "unknown task 'Nope-v1'"),
     "train-base-budget-choice": Case(f"{TB} --budget huge", "--budget", usage=True),
     "train-base-policy-depth-0": Case(f"{TB} --policy.depth 0", "--policy.depth 0"),
@@ -150,6 +149,11 @@ CASES: dict[str, Case] = {
                                 "afile is a file, not a folder"),
     "eval-out-read-only": Case(f"eval --task {TASK} --checkpoint {BASE} --out {{ro}}/e.json", "cannot create it in"),
     "eval-out-too-long": Case(f"eval --task {TASK} --checkpoint {BASE} --out {{out}}/{LONG}.json", "bytes long"),
+    # curve
+    "curve-no-run": Case("curve --run {in}/nothing --out {out}/c", "does not exist"),
+    "curve-no-snapshots": Case("curve --run {in}/base --out {out}/c", "has no snapshots/"),
+    "curve-execute-0": Case("curve --run {in}/base --execute 0 --out {out}/c", "--execute 0"),
+    "curve-test-seeds": Case("curve --run {in}/base --seed 1000000 --out {out}/c", "development seeds"),
     # pipeline
     "pipeline-demos-0": Case(f"{PL} --demos 0", "--demos 0"),
     "pipeline-demo-workers-0": Case(f"{PL} --demo-workers 0", "--demo-workers 0"),

@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
         cmd = tyro.cli(Commands, args=argv, prog="scvla")
-        cmd.run()
+        type(cmd).run(cmd)  # not cmd.run(): a config field may be called `run` (`scvla curve --run`)
     except ScvlaError as e:
         print(f"scvla: error: {e}", file=sys.stderr)
         return 2

@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvla import checks
 from scvla.errors import ScvlaError
 from scvla.io import atomic_path, write_json_atomic
 from scvla.seeds import DEV_SEED_START
@@ -46,6 +47,10 @@ class CurveConfig:
         if self.seed < DEV_SEED_START:
             raise ScvlaError(f"--seed {self.seed}: learning curves choose recipes, so they use development seeds "
                              f"(>= {DEV_SEED_START}); test seeds are for final rows only")
+        checks.at_least("--execute", self.execute, 1)
+        checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
+        checks.input_dir("--run", self.run, "run folder")
+        checks.output_path("--out", self.out_dir(), "dir")
 
     def out_dir(self) -> Path:
         return self.out if self.out is not None else Path("results/dev") / self.run.name

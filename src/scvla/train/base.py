@@ -93,6 +93,7 @@ class TrainBaseConfig:
         checks.in_range("--val-fraction", self.val_fraction, 0.0, 1.0)
         checks.at_least("--val-frames", self.val_frames, 1)
         checks.at_least("--num-threads", self.num_threads, 1)
+        checks.at_least("--snapshot-every", self.snapshot_every, 1)
         checks.at_least("--seed", self.seed, 0)
         checks.output_path("--out", self.run_dir(), "dir")
 
