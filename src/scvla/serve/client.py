@@ -1,0 +1,143 @@
+"""A served policy as a local `Policy`: the evaluation harness (or a robot loop) cannot tell the difference.
+
+    policy = connect("ws://127.0.0.1:8000")   # API key: api_key=... or $SCVLA_API_KEY
+    policy.reset(); policy.reseed(seed)        # per episode (optional for a robot)
+    out = policy.infer(obs)                    # {"actions": (16, 7), "progress": (1,), "delta_state": (7,)}
+
+A residual server gives a `RemoteStepPolicy`, a per-step policy like `ResidualPolicy`:
+`act(obs) -> (action, planned)`, with `last` holding the latest base plan's progress and delta-state.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from websockets.exceptions import ConnectionClosed, InvalidStatus, InvalidURI
+from websockets.sync.client import ClientConnection, connect as ws_connect
+
+from scvla.errors import ScvlaError
+from scvla.serve import codec
+from scvla.serve import protocol as P
+
+API_KEY_ENV = "SCVLA_API_KEY"
+
+
+def _open(uri: str, api_key: str | None, timeout: float) -> tuple[ClientConnection, dict]:
+    key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+    headers = {"Authorization": f"Api-Key {key}"} if key else None
+    try:
+        ws = ws_connect(uri, additional_headers=headers, compression=None, max_size=None, open_timeout=timeout)
+    except InvalidStatus as e:
+        body = (e.response.body or b"").decode(errors="replace").strip()
+        raise ScvlaError(f"policy server at {uri} refused the connection: HTTP {e.response.status_code} {body}") from None
+    except InvalidURI:
+        raise ScvlaError(f"{uri!r} is not a websocket address: use ws://HOST:PORT") from None
+    except (OSError, TimeoutError) as e:
+        raise ScvlaError(f"no policy server at {uri} ({e}): start one with `scvla serve --checkpoint C`") from None
+    try:
+        metadata = codec.unpackb(ws.recv(timeout=timeout))
+    except ConnectionClosed as e:
+        raise ScvlaError(f"policy server at {uri} closed the connection: {e.rcvd.reason if e.rcvd else e}") from None
+    if not isinstance(metadata, dict) or metadata.get("protocol") != P.PROTOCOL:
+        ws.close()
+        raise ScvlaError(f"{uri} is not an `scvla serve` server (no {P.PROTOCOL!r} metadata frame)")
+    return ws, metadata
+
+
+class RemotePolicy:
+    """A chunk policy served by `scvla serve` (one websocket connection, one policy state on the server)."""
+
+    def __init__(self, uri: str, api_key: str | None = None, timeout: float = 30.0):
+        self.uri, self.timeout = uri, timeout
+        self.ws, self.metadata = _open(uri, api_key, timeout)
+        self.keys = list(self.metadata["observation"])
+        self.last_timing: dict = {}
+
+    def request(self, msg: dict) -> dict:
+        """Send one message, return its reply; a server error becomes an `ScvlaError`."""
+        try:
+            self.ws.send(codec.packb(msg))
+            reply = codec.unpackb(self.ws.recv(timeout=self.timeout))
+        except ConnectionClosed as e:
+            raise ScvlaError(f"policy server at {self.uri} closed the connection: "
+                             f"{e.rcvd.reason if e.rcvd and e.rcvd.reason else e}") from None
+        except TimeoutError:
+            raise ScvlaError(f"policy server at {self.uri} sent no reply within {self.timeout:.0f} s") from None
+        if P.ERROR in reply:
+            raise ScvlaError(f"policy server at {self.uri}: {reply[P.ERROR]}")
+        return reply
+
+    def _infer_reply(self, obs: dict[str, np.ndarray]) -> dict:
+        reply = self.request({k: obs[k] for k in self.keys})
+        self.last_timing = reply.get(P.SERVER_TIMING, {})
+        return reply
+
+    @staticmethod
+    def _as_policy_output(reply: dict) -> dict[str, np.ndarray]:
+        out = {"actions": reply[P.ACTIONS]}
+        if P.P_HAT in reply:
+            out["progress"] = reply[P.P_HAT]
+        if P.DS_HAT in reply:
+            out["delta_state"] = reply[P.DS_HAT]
+        return out
+
+    def reset(self) -> None:
+        self.request({P.CONTROL: P.RESET})
+
+    def reseed(self, seed: int) -> None:
+        self.request({P.CONTROL: P.RESEED, P.SEED: int(seed)})
+
+    def infer(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return self._as_policy_output(self._infer_reply(obs))
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        ws = getattr(self, "ws", None)
+        if ws is not None:
+            ws.close()
+
+
+class RemoteStepPolicy(RemotePolicy):
+    """A per-step policy (base + residual) served by `scvla serve`: `act(obs) -> (action, planned)`."""
+
+    def __init__(self, uri: str, api_key: str | None = None, timeout: float = 30.0):
+        super().__init__(uri, api_key, timeout)
+        self.execute = int(self.metadata["checkpoint"]["execute"])  # the base chunk's re-planning period
+        self.last: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        super().reset()
+        self.last = {}
+
+    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, bool]:
+        reply = self._infer_reply(obs)
+        self.last = self._as_policy_output(reply)
+        return reply[P.ACTIONS][0], bool(reply[P.PLANNED])
+
+
+def connect(uri: str, api_key: str | None = None, task: str | None = None, timeout: float = 30.0) -> RemotePolicy:
+    """The policy served at `uri`, as the class its kind needs; `task` (if given) must be the served one."""
+    policy = RemotePolicy(uri, api_key, timeout)
+    served = policy.metadata["task"]
+    if task is not None and task != served:
+        policy.close()
+        raise ScvlaError(f"the server at {uri} serves {served!r}, not {task!r}: evaluate with --task {served}")
+    if policy.metadata["policy_kind"] == "residual":
+        policy.close()
+        return RemoteStepPolicy(uri, api_key, timeout)
+    return policy
+
+
+def served_checkpoint(uri: str, api_key: str | None = None) -> dict:
+    """The served checkpoint's record (from the metadata frame), with the task it is served for."""
+    with RemotePolicy(uri, api_key) as policy:
+        return dict(policy.metadata["checkpoint"], served_task=policy.metadata["task"])

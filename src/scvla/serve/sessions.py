@@ -1,0 +1,154 @@
+"""A checkpoint loaded once for serving, and one policy state per connection.
+
+The weights (DiT, residual actor) are shared by every connection; what is per connection is the
+policy's state: the flow-noise generator and, for base + residual, the base chunk being executed.
+Connections therefore never see each other's noise stream or chunk queue. The shared modules are
+only read (`eval()`, no_grad), so concurrent inferences in the server's thread pool are safe.
+
+Served kinds, through the same `Policy` contract the evaluation harness uses:
+  spi       a chunk policy: one observation -> the chunk (16 x 7); execute `execute` actions, then re-plan
+  residual  base + residual, a per-step policy: one observation -> one action (a 1 x 7 chunk); the base
+            chunk is re-planned server-side every `execute` steps, so a client sends every control step
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from scvla.checkpoint import read_meta
+from scvla.errors import ScvlaError
+from scvla.serve import protocol as P
+
+ACTION_DIM = 7  # pd_ee_delta_pose: 3 position + 3 rotation (axis-angle) deltas + gripper, in [-1, 1]
+CONTROL_MODE = "pd_ee_delta_pose"
+
+
+class Session:
+    """One connection's policy: `step(obs)` -> the reply's payload (without server_timing)."""
+
+    def __init__(self, policy, per_step: bool):
+        self.policy, self.per_step = policy, per_step
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def reseed(self, seed: int) -> None:
+        self.policy.reseed(seed)
+
+    def step(self, obs: dict[str, np.ndarray]) -> dict:
+        if self.per_step:
+            action, planned = self.policy.act(obs)
+            out, reply = self.policy.last, {P.ACTIONS: action[None], P.PLANNED: bool(planned)}
+        else:
+            out = self.policy.infer(obs)
+            reply = {P.ACTIONS: out["actions"]}
+        if "progress" in out:
+            reply[P.P_HAT] = out["progress"]
+        if "delta_state" in out:
+            reply[P.DS_HAT] = out["delta_state"]
+        return reply
+
+
+@dataclass(frozen=True)
+class ServedPolicy:
+    """A loaded checkpoint: its metadata frame and a factory of per-connection sessions."""
+
+    kind: str
+    task: str
+    fields: list[P.ObsField]
+    chunk_length: int
+    """Actions in each reply."""
+    execute: int
+    """Actions a client executes from each reply before sending the next observation."""
+    record: dict
+    """What `scvla eval --remote` records about the served checkpoint (no server paths)."""
+    new_policy: Callable[[], object]
+
+    def new_session(self) -> Session:
+        return Session(self.new_policy(), per_step=self.kind == "residual")
+
+    def metadata(self) -> dict:
+        return {
+            "protocol": P.PROTOCOL, "policy_kind": self.kind, "task": self.task, "control_mode": CONTROL_MODE,
+            "chunk_length": self.chunk_length, "action_dim": ACTION_DIM, "execute": self.execute,
+            "observation": {f.key: f.spec() for f in self.fields},
+            "checkpoint": self.record,
+        }
+
+
+def _pick_task(meta: dict, task: str | None, folder: Path) -> str:
+    tasks = meta.get("tasks", [])
+    if task is None:
+        if len(tasks) != 1:
+            raise ScvlaError(f"{folder} was trained on {tasks}: pick the one to serve with --task")
+        return tasks[0]
+    if task not in tasks:
+        raise ScvlaError(f"{folder} was trained on {tasks}, not {task!r}: serve one of those with --task")
+    return task
+
+
+def _spi_record(meta: dict, folder: Path) -> dict:
+    train_cfg = meta.get("train_config", {}).get("cfg", {})
+    return dict(kind="spi", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
+                obs_mode=meta["obs_mode"], ablation=meta["policy"]["ablation"], budget=train_cfg.get("budget"),
+                ds_horizon=train_cfg.get("data", {}).get("ds_horizon", 5), train_code=meta.get("code"))
+
+
+def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 5,
+                lam: float | None = None) -> ServedPolicy:
+    """An SPI base checkpoint (`scvla train-base`) or a residual one (`scvla train-residual`), ready to serve.
+
+    execute: for an SPI checkpoint, the actions a client should run from each chunk (recommended in the
+    metadata; the server cannot enforce it). A residual checkpoint re-plans at its own training period.
+    lam: the residual scale (default: the checkpoint's evaluation scale).
+    """
+    from scvla.policies.loading import load_model
+    from scvla.policies.spi import SPIPolicy
+
+    folder = Path(checkpoint)
+    meta = read_meta(folder)
+    kind = meta.get("kind")
+    if kind == "lerobot":
+        raise ScvlaError(f"{folder} is a LeRobot baseline: serve it with LeRobot's own policy server; "
+                         "`scvla serve` serves SPI base and residual checkpoints")
+    if kind not in ("spi_base", "sac_residual"):
+        raise ScvlaError(f"{folder} is a {kind!r} checkpoint: `scvla serve` serves SPI base and residual checkpoints")
+    task = _pick_task(meta, task, folder)
+    base_folder = Path(meta["base_checkpoint"]) if kind == "sac_residual" else folder
+    if not (base_folder / "config.json").exists():
+        raise ScvlaError(f"{folder} refers to the base checkpoint {base_folder}, which no longer exists")
+    model, base_meta = load_model(base_folder)
+    norm, pcfg = model.normalizer, model.cfg
+    fields = P.observation_fields(base_meta["obs_mode"], state_dim=len(norm.state[task].mean),
+                                  num_views=pcfg.num_views)
+    record = _spi_record(base_meta, base_folder)
+    if kind == "spi_base":
+        if not 1 <= execute <= model.dit_cfg.action_horizon:
+            raise ScvlaError(f"execute={execute}: must be in 1..{model.dit_cfg.action_horizon} (the chunk length)")
+        return ServedPolicy("spi", task, fields, model.dit_cfg.action_horizon, execute, dict(record, execute=execute),
+                            lambda: SPIPolicy(model, task))
+
+    from scvla.checkpoint import load_weights
+    from scvla.eval.rollout import residual_variant
+    from scvla.policies.residual import ResidualPolicy, build_actor
+
+    sac = meta["sac"]
+    actor = build_actor(sac)
+    load_weights(folder, actor)
+    actor.eval()
+    scale = sac["residual_scale_eval"] if lam is None else float(lam)
+    train_cfg = meta.get("train_config", {}).get("cfg", {})
+    record = dict(kind="residual", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
+                  obs_mode=meta["obs_mode"], variant=residual_variant(train_cfg), budget=train_cfg.get("budget"),
+                  residual_scale=scale, execute=meta["execute"], ds_horizon=5, train_code=meta.get("code"),
+                  base=record)
+
+    def new_policy() -> ResidualPolicy:
+        return ResidualPolicy(SPIPolicy(model, task), actor, scale, execute=meta["execute"],
+                              action_low=sac["action_low"], action_high=sac["action_high"])
+
+    return ServedPolicy("residual", task, fields, 1, 1, record, new_policy)
