@@ -20,6 +20,8 @@ from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.pipeline.main_job import PipelineConfig
 from scvla.pipeline.reproduce import ReproduceConfig
+from scvla.bench.serve_bench import ServeBenchConfig
+from scvla.serve.server import ServeConfig
 from scvla.train.base import TrainBaseConfig
 from scvla.train.residual import TrainResidualConfig
 
@@ -48,12 +50,14 @@ class Bench:
     env: env steps/s per task and the scvla wrapper's overhead against bare ManiSkill.
     latency: one action chunk (p50/p95, one thread) against its FLOP / matmul lower bound.
     train: base-policy training steps/s and samples/s.
-    rl: Stage II collection / training steps/s against the bare simulator (1 -> 2 workers), SAC update cost."""
+    rl: Stage II collection / training steps/s against the bare simulator (1 -> 2 workers), SAC update cost.
+    serve: `scvla serve` round trip over loopback against in-process inference (p50/p95), throughput at 1/2/4 clients."""
 
-    what: tyro.conf.Positional[Literal["env", "latency", "train", "rl"]] = "env"
+    what: tyro.conf.Positional[Literal["env", "latency", "train", "rl", "serve"]] = "env"
     env: EnvBenchConfig = EnvBenchConfig()
     model: ModelBenchConfig = ModelBenchConfig()
     rl: RLBenchConfig = RLBenchConfig()
+    serve: ServeBenchConfig = ServeBenchConfig()
 
     def run(self) -> None:
         if self.what == "env":
@@ -68,6 +72,10 @@ class Bench:
             from scvla.bench.rl_bench import run_rl_bench
 
             run_rl_bench(self.rl)
+        elif self.what == "serve":
+            from scvla.bench.serve_bench import run_serve_bench
+
+            run_serve_bench(self.serve)
         else:
             from scvla.bench.model_bench import bench_train
 
@@ -102,6 +110,16 @@ class Eval(EvalConfig):
         from scvla.eval.rollout import run_eval
 
         run_eval(self)
+
+
+@dataclass(frozen=True)
+class Serve(ServeConfig):
+    """Serve a checkpoint to a robot: openpi's websocket protocol (msgpack + numpy), metadata on connect, /healthz."""
+
+    def run(self) -> None:
+        from scvla.serve.server import run_server
+
+        run_server(self)
 
 
 @dataclass(frozen=True)
@@ -162,6 +180,7 @@ Commands = Union[
     Annotated[TrainBase, tyro.conf.subcommand("train-base")],
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Serve, tyro.conf.subcommand("serve")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],
     Annotated[TrainLeRobot, tyro.conf.subcommand("train-lerobot")],

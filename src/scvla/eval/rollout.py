@@ -34,8 +34,9 @@ EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overl
 class PolicySpec:
     """How a worker builds the policy: picklable, so it crosses process boundaries."""
 
-    kind: str  # "spi", "residual" or "lerobot"
+    kind: str  # "spi", "residual", "lerobot" or "remote"
     checkpoint: str
+    """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
     lam: float | None = None
     """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
 
@@ -53,6 +54,10 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
         from scvla.baselines.lerobot_policy import LeRobotPolicy
 
         return LeRobotPolicy(spec.checkpoint, task)
+    if spec.kind == "remote":  # one connection, so one server-side policy state, per worker
+        from scvla.serve.client import connect
+
+        return connect(spec.checkpoint, task=task)
     raise ScvlaError(f"unknown policy kind {spec.kind!r}")
 
 
@@ -173,8 +178,11 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
 class EvalConfig:
     """`scvla eval`: closed-loop success rate and completion length of a policy in ManiSkill."""
 
-    checkpoint: Path
+    checkpoint: Path | None = None
     """Checkpoint folder (e.g. runs/base/<run>/checkpoint)."""
+    remote: str | None = None
+    """Instead of a checkpoint: ws://HOST:PORT of `scvla serve`; the same episodes are run against the served
+    policy (its checkpoint's record comes from the server's metadata; API key from $SCVLA_API_KEY)."""
     task: str = "PlaceSphere-v1"
     episodes: int = 50
     seed: int = EVAL_SEED_START
@@ -193,9 +201,17 @@ class EvalConfig:
     """Also render the first episode to <out>.mp4 (rgb rendering; slow)."""
     progress: bool = True
 
+    def __post_init__(self):
+        if (self.checkpoint is None) == (self.remote is None):
+            raise ScvlaError("pass exactly one of --checkpoint FOLDER (in-process) or --remote ws://HOST:PORT")
+        if self.remote is not None and self.video:
+            raise ScvlaError("--video renders in-process: pass --checkpoint instead of --remote")
+
     def out_path(self) -> Path:
         if self.out is not None:
             return self.out
+        if self.remote is not None:
+            return Path("outputs") / "eval_remote" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
         return Path(self.checkpoint).parent / "eval" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
 
 
@@ -228,18 +244,28 @@ def training_curves(run_dir: Path) -> dict | None:
 def run_eval(cfg: EvalConfig) -> dict:
     from scvla.checkpoint import read_meta
 
-    meta = read_meta(cfg.checkpoint)
+    if cfg.remote is not None:
+        from scvla.serve.client import served_checkpoint
+
+        meta = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
+    else:
+        meta = read_meta(cfg.checkpoint)
+    source = cfg.checkpoint or cfg.remote
     obs_mode = cfg.obs or meta.get("obs_mode", "state")
     if meta.get("obs_mode") and obs_mode != meta["obs_mode"]:
-        raise ScvlaError(f"{cfg.checkpoint} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
+        raise ScvlaError(f"{source} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
                          f"drop --obs or pass --obs {meta['obs_mode']}")
     if cfg.task not in meta.get("tasks", []):
-        raise ScvlaError(f"{cfg.checkpoint} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
+        raise ScvlaError(f"{source} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     train_cfg = meta.get("train_config", {}).get("cfg", {})
     execute = cfg.execute or meta.get("n_action_steps") or meta.get("execute") or 5
-    if meta.get("kind") == "lerobot":
+    if cfg.remote is not None:
+        spec = PolicySpec("remote", cfg.remote)
+        policy_record = dict(kind="remote", remote=cfg.remote, served=meta)
+        ds_horizon = meta["ds_horizon"]
+    elif meta.get("kind") == "lerobot":
         spec = PolicySpec("lerobot", str(cfg.checkpoint))
         policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=str(cfg.checkpoint),
                              steps=meta.get("step"), budget=meta.get("budget"), n_action_steps=meta["n_action_steps"],

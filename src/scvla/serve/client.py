@@ -100,11 +100,6 @@ class RemotePolicy:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def __del__(self):
-        ws = getattr(self, "ws", None)
-        if ws is not None:
-            ws.close()
-
 
 class RemoteStepPolicy(RemotePolicy):
     """A per-step policy (base + residual) served by `scvla serve`: `act(obs) -> (action, planned)`."""
@@ -138,6 +133,7 @@ def connect(uri: str, api_key: str | None = None, task: str | None = None, timeo
 
 
 def served_checkpoint(uri: str, api_key: str | None = None) -> dict:
-    """The served checkpoint's record (from the metadata frame), with the task it is served for."""
+    """The served checkpoint's record (from the metadata frame); `tasks` is the one task it is served for."""
     with RemotePolicy(uri, api_key) as policy:
-        return dict(policy.metadata["checkpoint"], served_task=policy.metadata["task"])
+        record = policy.metadata["checkpoint"]
+        return dict(record, tasks=[policy.metadata["task"]], trained_tasks=record["tasks"])

@@ -99,7 +99,11 @@ class PolicyServer:
 
     def __init__(self, served: ServedPolicy, cfg: ServeConfig):
         self.served, self.cfg = served, cfg
-        self.executor = ThreadPoolExecutor(cfg.max_concurrent_inferences, thread_name_prefix="scvla-infer")
+        import torch
+
+        # torch's intra-op thread count is set per thread: give each inference thread the configured one
+        self.executor = ThreadPoolExecutor(cfg.max_concurrent_inferences, thread_name_prefix="scvla-infer",
+                                           initializer=torch.set_num_threads, initargs=(cfg.threads,))
         limits = dict(max_connections=cfg.max_connections, max_concurrent_inferences=cfg.max_concurrent_inferences,
                       max_frame_bytes=cfg.max_frame_bytes)
         self.metadata_frame = codec.packb(dict(served.metadata(), limits=limits))

@@ -98,6 +98,22 @@ def _spi_record(meta: dict, folder: Path) -> dict:
                 ds_horizon=train_cfg.get("data", {}).get("ds_horizon", 5), train_code=meta.get("code"))
 
 
+def _fields(model, task: str, obs_mode: str) -> list[P.ObsField]:
+    return P.observation_fields(obs_mode, state_dim=len(model.normalizer.state[task].mean),
+                                num_views=model.cfg.num_views)
+
+
+def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> ServedPolicy:
+    """An in-memory SPI model (`SPIPolicyModel`) as a served chunk policy."""
+    from scvla.policies.spi import SPIPolicy
+
+    horizon = model.dit_cfg.action_horizon
+    if not 1 <= execute <= horizon:
+        raise ScvlaError(f"execute={execute}: must be in 1..{horizon} (the chunk length)")
+    return ServedPolicy("spi", task, _fields(model, task, obs_mode), horizon, execute, dict(record, execute=execute),
+                        lambda: SPIPolicy(model, task))
+
+
 def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 5,
                 lam: float | None = None) -> ServedPolicy:
     """An SPI base checkpoint (`scvla train-base`) or a residual one (`scvla train-residual`), ready to serve.
@@ -107,7 +123,6 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     lam: the residual scale (default: the checkpoint's evaluation scale).
     """
     from scvla.policies.loading import load_model
-    from scvla.policies.spi import SPIPolicy
 
     folder = Path(checkpoint)
     meta = read_meta(folder)
@@ -122,19 +137,14 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     if not (base_folder / "config.json").exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {base_folder}, which no longer exists")
     model, base_meta = load_model(base_folder)
-    norm, pcfg = model.normalizer, model.cfg
-    fields = P.observation_fields(base_meta["obs_mode"], state_dim=len(norm.state[task].mean),
-                                  num_views=pcfg.num_views)
     record = _spi_record(base_meta, base_folder)
     if kind == "spi_base":
-        if not 1 <= execute <= model.dit_cfg.action_horizon:
-            raise ScvlaError(f"execute={execute}: must be in 1..{model.dit_cfg.action_horizon} (the chunk length)")
-        return ServedPolicy("spi", task, fields, model.dit_cfg.action_horizon, execute, dict(record, execute=execute),
-                            lambda: SPIPolicy(model, task))
+        return served_spi(model, task, base_meta["obs_mode"], execute, record)
 
     from scvla.checkpoint import load_weights
     from scvla.eval.rollout import residual_variant
     from scvla.policies.residual import ResidualPolicy, build_actor
+    from scvla.policies.spi import SPIPolicy
 
     sac = meta["sac"]
     actor = build_actor(sac)
@@ -151,4 +161,4 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
         return ResidualPolicy(SPIPolicy(model, task), actor, scale, execute=meta["execute"],
                               action_low=sac["action_low"], action_high=sac["action_high"])
 
-    return ServedPolicy("residual", task, fields, 1, 1, record, new_policy)
+    return ServedPolicy("residual", task, _fields(model, task, base_meta["obs_mode"]), 1, 1, record, new_policy)
