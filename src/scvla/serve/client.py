@@ -27,7 +27,10 @@ def _open(uri: str, api_key: str | None, timeout: float) -> tuple[ClientConnecti
     key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
     headers = {"Authorization": f"Api-Key {key}"} if key else None
     try:
-        ws = ws_connect(uri, additional_headers=headers, compression=None, max_size=None, open_timeout=timeout)
+        # entered by hand: the connection lives as long as this policy, not a `with` block (websockets >= 17.1
+        # warns about a bare connect())
+        ws = ws_connect(uri, additional_headers=headers, compression=None, max_size=None,
+                        open_timeout=timeout).__enter__()
     except InvalidStatus as e:
         body = (e.response.body or b"").decode(errors="replace").strip()
         raise ScvlaError(f"policy server at {uri} refused the connection: HTTP {e.response.status_code} {body}") from None
@@ -76,10 +79,10 @@ class RemotePolicy:
     @staticmethod
     def _as_policy_output(reply: dict) -> dict[str, np.ndarray]:
         out = {"actions": reply[P.ACTIONS]}
-        if P.P_HAT in reply:
-            out["progress"] = reply[P.P_HAT]
+        if P.P_HAT in reply:  # float32 -> float -> float32 is exact
+            out["progress"] = np.array([reply[P.P_HAT]], dtype=np.float32)
         if P.DS_HAT in reply:
-            out["delta_state"] = reply[P.DS_HAT]
+            out["delta_state"] = np.array(reply[P.DS_HAT], dtype=np.float32)
         return out
 
     def reset(self) -> None:

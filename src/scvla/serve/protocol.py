@@ -2,9 +2,11 @@
 
 Conversation (openpi's): on connect the server sends one metadata frame; then every frame the client sends
 is an observation dict and gets exactly one reply dict:
-    {"actions": (chunk, 7), "p_hat": (1,), "ds_hat": (7,), "server_timing": {...}}     or     {"error": "..."}
-p_hat / ds_hat are absent for an SPI ablation without that head. A residual policy also says "planned"
-(whether a new base chunk was drawn for this step).
+    {"actions": (chunk, 7) array, "p_hat": float, "ds_hat": 7 floats, "server_timing": {...}}   or   {"error": "..."}
+p_hat (predicted task progress, 0..1) and ds_hat (predicted TCP motion over the next ds_horizon steps:
+position m, rotation rad, gripper) are plain numbers, so openpi's ActionChunkBroker (which slices every
+array along the chunk axis) passes them through; they are absent for an SPI ablation without that head.
+A residual policy also says "planned" (whether a new base chunk was drawn for this step).
 
 Control messages (ours, optional; the plain openpi client never needs them): a frame {"control": "reset"}
 clears this connection's per-episode state (the residual's base chunk queue); {"control": "reseed",

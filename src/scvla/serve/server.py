@@ -17,6 +17,7 @@ import asyncio
 import hmac
 import ipaddress
 import logging
+import signal
 import sys
 import threading
 import time
@@ -256,12 +257,13 @@ def run_server(cfg: ServeConfig) -> None:
         print(f"scvla serve: {served.kind} policy for {served.task} on ws://{cfg.host}:{server.port} "
               f"(chunk {served.chunk_length} x 7, execute {served.execute}; health: http://{cfg.host}:{server.port}"
               f"{HEALTH_PATH}); Ctrl-C stops", flush=True)
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C, or a service manager stopping us
+            asyncio.get_running_loop().add_signal_handler(sig, stop.set)
         try:
-            await asyncio.Future()  # until cancelled
+            await stop.wait()
         finally:
             await server.close()
-
-    try:
-        asyncio.run(main())
-    except KeyboardInterrupt:
         print("scvla serve: stopped", file=sys.stderr)
+
+    asyncio.run(main())

@@ -46,10 +46,11 @@ class Session:
         else:
             out = self.policy.infer(obs)
             reply = {P.ACTIONS: out["actions"]}
+        # plain numbers, not arrays: openpi's ActionChunkBroker slices every array along the chunk axis
         if "progress" in out:
-            reply[P.P_HAT] = out["progress"]
+            reply[P.P_HAT] = float(out["progress"][0])
         if "delta_state" in out:
-            reply[P.DS_HAT] = out["delta_state"]
+            reply[P.DS_HAT] = [float(x) for x in out["delta_state"]]
         return reply
 
 
