@@ -157,6 +157,8 @@ def test_loopback_only_by_default_and_a_warning_otherwise(tiny_base, obs, capsys
     assert main(["serve", "--checkpoint", str(tiny_base), "--host", "0.0.0.0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a loopback address" in err and "Traceback" not in err
+    with _serve(tiny_base, host="::1") as s, RemotePolicy(s.uri) as p:  # IPv6 loopback
+        assert s.uri.startswith("ws://[::1]:") and p.infer(obs)["actions"].shape == (16, 7)
     with _serve(tiny_base, host="0.0.0.0", allow_remote=True) as s:
         assert "warning" in capsys.readouterr().err
         with RemotePolicy(s.uri) as p:

@@ -141,7 +141,10 @@ def run_serve_bench(cfg: ServeBenchConfig) -> dict:
                max_concurrent_inferences=cfg.max_concurrent_inferences,
                inprocess_p50_ms=ms(t_local, 50), inprocess_p95_ms=ms(t_local, 95),
                remote_p50_ms=ms(t_remote, 50), remote_p95_ms=ms(t_remote, 95),
-               server_infer_p50_ms=ms(t_server, 50))
+               server_infer_p50_ms=ms(t_server, 50),
+               # per call: round trip minus the server's own inference time = what the wire and the loop add
+               transport_p50_ms=ms(np.subtract(t_remote, t_server), 50),
+               transport_p95_ms=ms(np.subtract(t_remote, t_server), 95))
     res.update(ratio_p50=res["remote_p50_ms"] / res["inprocess_p50_ms"],
                ratio_p95=res["remote_p95_ms"] / res["inprocess_p95_ms"],
                overhead_p50_ms=res["remote_p50_ms"] - res["inprocess_p50_ms"],
@@ -152,7 +155,8 @@ def run_serve_bench(cfg: ServeBenchConfig) -> dict:
     print(f"serve ({res['policy']}, chunk {served.chunk_length} x 7): in-process p50 {res['inprocess_p50_ms']:.2f} ms "
           f"p95 {res['inprocess_p95_ms']:.2f} | loopback round trip p50 {res['remote_p50_ms']:.2f} ms "
           f"p95 {res['remote_p95_ms']:.2f} | ratio p50 {res['ratio_p50']:.2f}x, p95 {res['ratio_p95']:.2f}x | "
-          f"added p50 {res['overhead_p50_ms']:.2f} ms, p95 {res['overhead_p95_ms']:.2f} ms")
+          f"added p50 {res['overhead_p50_ms']:.2f} ms, p95 {res['overhead_p95_ms']:.2f} ms | round trip minus "
+          f"server inference p50 {res['transport_p50_ms']:.2f} ms, p95 {res['transport_p95_ms']:.2f}")
     print("throughput (chunks/s): " + ", ".join(f"{n} client{'s' if n != '1' else ''} {v:.0f}"
                                                 for n, v in throughput.items())
           + f" | in-process, one thread {res['inprocess_chunks_per_s']:.0f}")

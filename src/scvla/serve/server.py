@@ -49,6 +49,12 @@ def is_loopback(host: str) -> bool:
         return False  # a host name other than localhost may resolve to anything
 
 
+def ws_uri(host: str, port: int) -> str:
+    """Where a client on this machine reaches a server bound to host:port."""
+    host = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
 @dataclass(frozen=True)
 class ServeConfig:
     """`scvla serve`: an openpi-compatible websocket policy server for a trained checkpoint."""
@@ -203,8 +209,7 @@ class ServerThread:
 
     @property
     def uri(self) -> str:
-        host = self.server.cfg.host
-        return f"ws://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{self.server.port}"
+        return ws_uri(self.server.cfg.host, self.server.port)
 
     def _run(self) -> None:
         async def main() -> None:
@@ -254,9 +259,10 @@ def run_server(cfg: ServeConfig) -> None:
             await server.start()
         except OSError as e:
             raise ScvlaError(f"cannot bind {cfg.host}:{cfg.port} ({e.strerror}): pick another --port") from None
-        print(f"scvla serve: {served.kind} policy for {served.task} on ws://{cfg.host}:{server.port} "
-              f"(chunk {served.chunk_length} x 7, execute {served.execute}; health: http://{cfg.host}:{server.port}"
-              f"{HEALTH_PATH}); Ctrl-C stops", flush=True)
+        uri = ws_uri(cfg.host, server.port)
+        print(f"scvla serve: {served.kind} policy for {served.task} on {uri} (chunk {served.chunk_length} x 7, "
+              f"execute {served.execute}; health: {uri.replace('ws://', 'http://')}{HEALTH_PATH}); Ctrl-C stops",
+              flush=True)
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C, or a service manager stopping us
             asyncio.get_running_loop().add_signal_handler(sig, stop.set)
