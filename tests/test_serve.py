@@ -33,7 +33,7 @@ from scvla.policies.loading import load_policy
 from scvla.policies.spi import PolicyConfig
 from scvla.serve import codec
 from scvla.serve.client import RemotePolicy, RemoteStepPolicy, connect
-from scvla.serve.server import ServeConfig, ServerThread
+from scvla.serve.server import ServeConfig, ServerConfig, ServerThread
 from scvla.serve.sessions import load_served
 from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.residual import TrainResidualConfig, train_residual
@@ -72,7 +72,7 @@ def obs() -> dict[str, np.ndarray]:
 
 
 def _serve(checkpoint: Path, **kw) -> ServerThread:
-    return ServerThread(load_served(checkpoint), ServeConfig(checkpoint=checkpoint, port=0, **kw))
+    return ServerThread(load_served(checkpoint), ServerConfig(port=0, **kw))
 
 
 @pytest.fixture(scope="module")
@@ -152,8 +152,9 @@ def test_remote_eval_equals_in_process_for_base_plus_residual(tiny_residual, tmp
 def test_loopback_only_by_default_and_a_warning_otherwise(tiny_base, obs, capsys):
     for host in ("127.0.0.1", "localhost", "::1"):
         ServeConfig(checkpoint=tiny_base, host=host)
-    with pytest.raises(ScvlaError, match="allow-remote"):
-        ServeConfig(checkpoint=tiny_base, host="0.0.0.0")
+    for host in ("0.0.0.0", "192.168.1.20", "robot-pc.local"):
+        with pytest.raises(ScvlaError, match="allow-remote"):
+            ServeConfig(checkpoint=tiny_base, host=host)
     assert main(["serve", "--checkpoint", str(tiny_base), "--host", "0.0.0.0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a loopback address" in err and "Traceback" not in err
@@ -282,7 +283,7 @@ def test_slow_inference_and_slow_clients_block_no_one(tiny_base, obs):
         made.append(1)
         return HeldUp(served.new_policy()) if len(made) == 1 else served.new_policy()
 
-    cfg = ServeConfig(checkpoint=tiny_base, port=0, max_concurrent_inferences=2)
+    cfg = ServerConfig(port=0, max_concurrent_inferences=2)
     with ServerThread(dataclasses.replace(served, new_policy=new_policy), cfg) as s:
         stalled = socket.create_connection(("127.0.0.1", s.server.port))  # a client that never finishes its
         stalled.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")               # handshake
@@ -336,13 +337,18 @@ def test_concurrent_clients_keep_their_own_state_up_to_the_limit(tiny_base, obs)
 
 # -- configuration and benchmark -----------------------------------------------------------------------------
 
-def test_config_errors_are_one_line(tiny_base, capsys):
+def test_config_errors_are_one_line(tiny_base, capsys, tmp_path):
     for args, msg in ((["--port", "70000"], "port=70000"), (["--max-connections", "0"], "max_connections=0"),
                       (["--max-concurrent-inferences", "0"], "max_concurrent_inferences=0"),
                       (["--task", "StackCube-v1"], "trained on")):
         assert main(["serve", "--checkpoint", str(tiny_base), *args]) == 2
         err = capsys.readouterr().err
         assert err.startswith("scvla: error: ") and msg in err and err.count("\n") == 1
+    lerobot = tmp_path / "lerobot"
+    lerobot.mkdir()
+    (lerobot / "config.json").write_text(json.dumps(dict(kind="lerobot", checkpoint_format=1)))
+    with pytest.raises(ScvlaError, match="LeRobot baseline"):
+        load_served(lerobot)
     with pytest.raises(ScvlaError, match="exactly one of"):
         EvalConfig(checkpoint=tiny_base, remote="ws://127.0.0.1:1")
     with pytest.raises(ScvlaError, match="no policy server at"):

@@ -59,11 +59,10 @@ def _served(cfg: ServeBenchConfig):
 
 
 def _server_process(cfg: ServeBenchConfig, ports, stop) -> None:
-    from scvla.serve.server import ServeConfig, ServerThread
+    from scvla.serve.server import ServerConfig, ServerThread
 
     served = _served(cfg)
-    scfg = ServeConfig(checkpoint=Path("."), port=0, max_concurrent_inferences=cfg.max_concurrent_inferences)
-    with ServerThread(served, scfg) as server:
+    with ServerThread(served, ServerConfig(port=0, max_concurrent_inferences=cfg.max_concurrent_inferences)) as server:
         ports.put(server.server.port)
         stop.wait()
 
@@ -137,6 +136,7 @@ def run_serve_bench(cfg: ServeBenchConfig) -> dict:
         proc.join(timeout=30)
     ms = lambda ts, q: float(np.percentile(ts, q) * 1e3)  # noqa: E731
     res = dict(command=shlex.join(["scvla", *sys.argv[1:]]), code=code_version(), cpus=os.cpu_count(),
+               load_avg_1m=os.getloadavg()[0],  # this machine is shared: the load says how noisy the numbers are
                policy=served.record.get("name"), chunk=[served.chunk_length, 7], iters=cfg.iters,
                max_concurrent_inferences=cfg.max_concurrent_inferences,
                inprocess_p50_ms=ms(t_local, 50), inprocess_p95_ms=ms(t_local, 95),

@@ -56,13 +56,9 @@ def ws_uri(host: str, port: int) -> str:
 
 
 @dataclass(frozen=True)
-class ServeConfig:
-    """`scvla serve`: an openpi-compatible websocket policy server for a trained checkpoint."""
+class ServerConfig:
+    """Where and how the server listens; its limits."""
 
-    checkpoint: Path
-    """SPI base (`scvla train-base`) or residual (`scvla train-residual`) checkpoint folder."""
-    task: str | None = None
-    """Task to serve (default: the checkpoint's only task)."""
     host: str = "127.0.0.1"
     """Address to bind. Loopback by default; anything else needs --allow-remote."""
     port: int = 8000
@@ -71,10 +67,6 @@ class ServeConfig:
     """Allow binding a non-loopback address (reachable from the network: set --api-key too)."""
     api_key: str | None = None
     """Require the header 'Authorization: Api-Key <key>' (what openpi's client sends). Default: $SCVLA_API_KEY."""
-    execute: int = 5
-    """SPI only: actions a client should execute from each 16-action chunk before re-planning (in the metadata)."""
-    lam: float | None = None
-    """Residual only: residual scale (default: the checkpoint's evaluation scale)."""
     max_connections: int = 8
     """Open connections at once; more are closed with code 1013 (try again later)."""
     max_concurrent_inferences: int = 2
@@ -87,7 +79,7 @@ class ServeConfig:
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
             raise ScvlaError(f"port={self.port}: must be in 0..65535 (0 picks a free port)")
-        for name in ("max_connections", "max_concurrent_inferences", "max_frame_bytes", "threads", "execute"):
+        for name in ("max_connections", "max_concurrent_inferences", "threads"):
             if getattr(self, name) < 1:
                 raise ScvlaError(f"{name}={getattr(self, name)}: must be >= 1")
         if self.max_frame_bytes < 1024:
@@ -97,6 +89,25 @@ class ServeConfig:
                              "the network; pass --allow-remote (and --api-key) to bind it on purpose")
         if self.api_key is not None and not self.api_key.strip():
             raise ScvlaError("api_key is empty: pass a non-empty key or leave it out")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServeConfig(ServerConfig):
+    """`scvla serve`: an openpi-compatible websocket policy server for a trained checkpoint."""
+
+    checkpoint: Path
+    """SPI base (`scvla train-base`) or residual (`scvla train-residual`) checkpoint folder."""
+    task: str | None = None
+    """Task to serve (default: the checkpoint's only task)."""
+    execute: int = 5
+    """SPI only: actions a client should execute from each 16-action chunk before re-planning (in the metadata)."""
+    lam: float | None = None
+    """Residual only: residual scale (default: the checkpoint's evaluation scale)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.execute < 1:
+            raise ScvlaError(f"execute={self.execute}: must be >= 1")
         if self.lam is not None and not self.lam >= 0:
             raise ScvlaError(f"lam={self.lam}: must be >= 0")
 
@@ -104,7 +115,7 @@ class ServeConfig:
 class PolicyServer:
     """Serves one `ServedPolicy` on `cfg.host:cfg.port`; `start()` inside a running event loop."""
 
-    def __init__(self, served: ServedPolicy, cfg: ServeConfig):
+    def __init__(self, served: ServedPolicy, cfg: ServerConfig):
         self.served, self.cfg = served, cfg
         import torch
 
@@ -199,7 +210,7 @@ class ServerThread:
     with ServerThread(served, cfg) as s: ...  # s.uri is ws://host:port
     """
 
-    def __init__(self, served: ServedPolicy, cfg: ServeConfig):
+    def __init__(self, served: ServedPolicy, cfg: ServerConfig):
         self.server = PolicyServer(served, cfg)
         self._ready = threading.Event()
         self._error: BaseException | None = None
