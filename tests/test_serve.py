@@ -72,7 +72,7 @@ def obs() -> dict[str, np.ndarray]:
 
 
 def _serve(checkpoint: Path, **kw) -> ServerThread:
-    return ServerThread(load_served(checkpoint), ServerConfig(port=0, **kw))
+    return ServerThread(load_served(checkpoint), ServerConfig(**{"port": 0, **kw}))  # port 0: a free one
 
 
 @pytest.fixture(scope="module")
@@ -353,6 +353,11 @@ def test_config_errors_are_one_line(tiny_base, capsys, tmp_path):
         EvalConfig(checkpoint=tiny_base, remote="ws://127.0.0.1:1")
     with pytest.raises(ScvlaError, match="no policy server at"):
         connect("ws://127.0.0.1:9", timeout=2)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(ScvlaError, match="cannot serve on"):
+            _serve(tiny_base, port=taken.getsockname()[1]).__enter__()
 
 
 def test_serve_benchmark_reports_ratios_and_throughput(tiny_base, tmp_path):

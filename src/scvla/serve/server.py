@@ -182,7 +182,10 @@ class PolicyServer:
             msg = codec.unpackb(frame)
             if isinstance(msg, dict) and P.CONTROL in msg:
                 cmd, seed = P.check_control(msg)
-                session.reset() if cmd == P.RESET else session.reseed(seed)
+                if cmd == P.RESET:
+                    session.reset()
+                else:
+                    session.reseed(seed)
                 return codec.packb({P.OK: True})
             obs = P.check_observation(msg, self.served.fields)
         except (codec.WireError, P.ProtocolError) as e:
