@@ -93,9 +93,13 @@ def _pick_task(meta: dict, task: str | None, folder: Path) -> str:
 
 
 def _spi_record(meta: dict, folder: Path) -> dict:
+    from scvla.provenance import demo_provenance
+
     train_cfg = meta.get("train_config", {}).get("cfg", {})
+    train_seed, demo_hash = demo_provenance(meta)
     return dict(kind="spi", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
                 obs_mode=meta["obs_mode"], ablation=meta["policy"]["ablation"], budget=train_cfg.get("budget"),
+                train_seed=train_seed, demo_hash=demo_hash, weights=meta.get("weights", "raw"),
                 ds_horizon=train_cfg.get("data", {}).get("ds_horizon", 5), train_code=meta.get("code"))
 
 
@@ -156,6 +160,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     record = dict(kind="residual", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
                   obs_mode=meta["obs_mode"], variant=residual_variant(train_cfg), budget=train_cfg.get("budget"),
                   residual_scale=scale, execute=meta["execute"], ds_horizon=5, train_code=meta.get("code"),
+                  rl_seed=train_cfg.get("seed"), train_seed=record["train_seed"], demo_hash=record["demo_hash"],
                   base=record)
 
     def new_policy() -> ResidualPolicy:
