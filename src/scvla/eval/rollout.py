@@ -44,8 +44,9 @@ REQUIRED_META: dict[str, dict[str, type]] = {
 class PolicySpec:
     """How a worker builds the policy: picklable, so it crosses process boundaries."""
 
-    kind: str  # "spi", "residual" or "lerobot"
+    kind: str  # "spi", "residual", "lerobot" or "remote"
     checkpoint: str
+    """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
     lam: float | None = None
     """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
 
@@ -63,6 +64,10 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
         from scvla.baselines.lerobot_policy import LeRobotPolicy
 
         return LeRobotPolicy(spec.checkpoint, task)
+    if spec.kind == "remote":  # one connection, so one server-side policy state, per worker
+        from scvla.serve.client import connect
+
+        return connect(spec.checkpoint, task=task)
     raise ScvlaError(f"unknown policy kind {spec.kind!r}")
 
 
@@ -183,8 +188,11 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
 class EvalConfig:
     """`scvla eval`: closed-loop success rate and completion length of a policy in ManiSkill."""
 
-    checkpoint: Path
+    checkpoint: Path | None = None
     """Checkpoint folder (e.g. runs/base/<run>/checkpoint)."""
+    remote: str | None = None
+    """Instead of a checkpoint: ws://HOST:PORT of `scvla serve`; the same episodes are run against the served
+    policy (its checkpoint's record comes from the server's metadata; API key from $SCVLA_API_KEY)."""
     task: str = "PlaceSphere-v1"
     episodes: int = 50
     seed: int = EVAL_SEED_START
@@ -205,6 +213,10 @@ class EvalConfig:
     progress: bool = True
 
     def __post_init__(self):
+        if (self.checkpoint is None) == (self.remote is None):
+            raise ScvlaError("pass exactly one of --checkpoint FOLDER (in-process) or --remote ws://HOST:PORT")
+        if self.remote is not None and self.video:
+            raise ScvlaError("--video renders in-process: pass --checkpoint instead of --remote")
         get_task(self.task)  # an unknown task fails here, in one line
         checks.at_least("--episodes", self.episodes, 1)
         checks.at_least("--seed", self.seed, 0)
@@ -219,6 +231,8 @@ class EvalConfig:
     def out_path(self) -> Path:
         if self.out is not None:
             return self.out
+        if self.remote is not None:
+            return Path("outputs") / "eval_remote" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
         return Path(self.checkpoint).parent / "eval" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
 
 
@@ -251,23 +265,33 @@ def training_curves(run_dir: Path) -> dict | None:
 def run_eval(cfg: EvalConfig) -> dict:
     from scvla.checkpoint import read_meta
 
-    meta = read_meta(cfg.checkpoint)
-    kind = meta.get("kind")
-    if kind not in REQUIRED_META:
-        raise ScvlaError(f"{cfg.checkpoint} is a {kind!r} checkpoint: scvla eval takes {', '.join(REQUIRED_META)} "
-                         "checkpoints (from train-base, train-residual, train-lerobot)")
-    require(cfg.checkpoint, meta, **REQUIRED_META[kind])
+    if cfg.remote is not None:
+        from scvla.serve.client import served_checkpoint
+
+        meta = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
+    else:
+        meta = read_meta(cfg.checkpoint)
+        kind = meta.get("kind")
+        if kind not in REQUIRED_META:
+            raise ScvlaError(f"{cfg.checkpoint} is a {kind!r} checkpoint: scvla eval takes {', '.join(REQUIRED_META)} "
+                             "checkpoints (from train-base, train-residual, train-lerobot)")
+        require(cfg.checkpoint, meta, **REQUIRED_META[kind])
+    source = cfg.checkpoint or cfg.remote
     obs_mode = cfg.obs or meta.get("obs_mode", "state")
     if meta.get("obs_mode") and obs_mode != meta["obs_mode"]:
-        raise ScvlaError(f"{cfg.checkpoint} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
+        raise ScvlaError(f"{source} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
                          f"drop --obs or pass --obs {meta['obs_mode']}")
     if cfg.task not in meta.get("tasks", []):
-        raise ScvlaError(f"{cfg.checkpoint} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
+        raise ScvlaError(f"{source} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     train_cfg = meta.get("train_config", {}).get("cfg", {})
     execute = next(v for v in (cfg.execute, meta.get("n_action_steps"), meta.get("execute"), 5) if v is not None)
-    if meta.get("kind") == "lerobot":
+    if cfg.remote is not None:
+        spec = PolicySpec("remote", cfg.remote)
+        policy_record = dict(kind="remote", remote=cfg.remote, served=meta)
+        ds_horizon = meta["ds_horizon"]
+    elif meta.get("kind") == "lerobot":
         spec = PolicySpec("lerobot", str(cfg.checkpoint))
         policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=portable_path(cfg.checkpoint),
                              train_seed=meta.get("seed", 42), demo_hash=meta.get("demo_hash"),
