@@ -32,6 +32,8 @@ from scvla.cli import main
 from scvla.policies.spi import PolicyConfig
 from scvla.train.base import TrainBaseConfig, train_base
 
+pytestmark = pytest.mark.sim
+
 TASK = "PlaceSphere-v1"
 LONG = "n" * 300  # longer than any file system's name limit (255)
 

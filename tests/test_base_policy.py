@@ -22,6 +22,8 @@ from scvla.policies.loading import load_model, load_policy
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
 from scvla.train.base import TrainBaseConfig, _collate, train_base
 
+pytestmark = pytest.mark.sim
+
 
 def test_tiny_model_overfits_real_frames(place_sphere_demos):
     torch.manual_seed(0)

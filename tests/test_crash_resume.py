@@ -32,6 +32,8 @@ from scvla.cli import main
 from scvla.policies.spi import PolicyConfig
 from scvla.train.base import TrainBaseConfig, train_base
 
+pytestmark = pytest.mark.e2e
+
 TASK = "PlaceSphere-v1"
 ROOT = Path(__file__).parents[1]
 

@@ -10,6 +10,8 @@ from scvla.data import keys
 from scvla.data.dataset import STATS_FILE, DatasetConfig, DemoDataset
 from scvla.envs.tasks import PAPER_TASKS
 
+pytestmark = pytest.mark.sim
+
 
 def scipy_ds(pose_t, g_t, pose_f, g_f):
     rt = R.from_quat([*pose_t[4:], pose_t[3]])

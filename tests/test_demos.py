@@ -21,6 +21,8 @@ from scvla.envs import EnvConfig, make_env
 from scvla.envs.tasks import PAPER_TASKS
 from scvla.errors import ScvlaError
 
+pytestmark = pytest.mark.sim
+
 
 @pytest.mark.parametrize("task", list(PAPER_TASKS))
 def test_two_demos_per_task(demo_root, task):

@@ -6,6 +6,8 @@ import pytest
 from scvla.envs import EnvConfig, get_task, make_env, supported_tasks
 from scvla.errors import ScvlaError
 
+pytestmark = pytest.mark.sim
+
 
 def test_unknown_task_lists_supported():
     with pytest.raises(ScvlaError) as e:

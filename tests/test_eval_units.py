@@ -7,6 +7,8 @@ from scvla.eval.rollout import summarize
 from scvla.eval.stats import wilson_interval
 from scvla.policies.base import ChunkedPolicy
 
+pytestmark = pytest.mark.unit
+
 
 def test_wilson_interval_known_values():
     lo, hi = wilson_interval(48, 50)

@@ -18,6 +18,8 @@ from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig, run_eval
 
+pytestmark = pytest.mark.e2e
+
 
 
 @needs_lerobot

@@ -13,6 +13,8 @@ from tests.conftest import needs_lerobot
 from scvla.data.format import load_dataset_episodes
 from scvla.errors import ScvlaError
 
+pytestmark = pytest.mark.e2e
+
 
 
 @needs_lerobot

@@ -23,6 +23,8 @@ from scvla.models.encoders import (
     StateEncoder,
 )
 
+pytestmark = pytest.mark.unit
+
 torch.set_num_threads(1)
 
 N_OBS = 4  # observation tokens in the synthetic batches

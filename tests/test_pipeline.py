@@ -9,6 +9,8 @@ import pytest
 from scvla.cli import main
 from scvla.pipeline.main_job import PipelineConfig, run_pipeline
 
+pytestmark = pytest.mark.e2e
+
 TASK = "PlaceSphere-v1"
 
 

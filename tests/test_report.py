@@ -2,7 +2,11 @@
 
 import json
 
+import pytest
+
 from scvla.eval.report import ReportConfig, write_report
+
+pytestmark = pytest.mark.unit
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
 

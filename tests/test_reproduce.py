@@ -8,6 +8,8 @@ import pytest
 from scvla.errors import ScvlaError
 from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
 
+pytestmark = pytest.mark.unit
+
 
 def test_plan_covers_tables_and_fig6():
     stages = build_plan(ReproduceConfig(profile="cpu"))

@@ -30,6 +30,8 @@ from scvla.rl import ResidualActor
 from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.residual import TrainResidualConfig, train_residual
 
+pytestmark = pytest.mark.sim
+
 TASK = "PlaceSphere-v1"
 torch.set_num_threads(1)
 

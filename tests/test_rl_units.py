@@ -16,6 +16,8 @@ from scvla.rl import (ETA_SCHEDULES, OBS_SLICES, PAPER_TASKS, Phase, ReplayBuffe
                       ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward, get_eta_schedule,
                       guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
 
+pytestmark = pytest.mark.unit
+
 torch.set_num_threads(1)
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])  # wxyz

@@ -40,7 +40,7 @@ from scvla.train.residual import TrainResidualConfig, train_residual
 
 TASK = "PlaceSphere-v1"
 KEYS = ("state", "tcp_pose", "gripper")
-pytestmark = [pytest.mark.timeout(300),  # a hung socket fails the test instead of the whole run
+pytestmark = [pytest.mark.sim, pytest.mark.timeout(300),  # a hung socket fails the test instead of the whole run
               pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")]  # openpi's
 torch.set_num_threads(1)
 

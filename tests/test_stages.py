@@ -11,6 +11,8 @@ import pytest
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner
 
+pytestmark = pytest.mark.unit  # a stand-in program, no simulator
+
 PROGRAM = """
 import sys, pathlib
 out, tag, log = sys.argv[1], sys.argv[2], sys.argv[3]

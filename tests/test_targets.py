@@ -6,6 +6,8 @@ from scipy.spatial.transform import Rotation as R
 
 from scvla.data.targets import delta_state, future_index, matrix_to_rpy, progress, quat_wxyz_to_matrix
 
+pytestmark = pytest.mark.unit
+
 
 def pose(pos, rot: R) -> np.ndarray:
     x, y, z, w = rot.as_quat()  # scipy is xyzw

@@ -36,13 +36,17 @@ class SeedResult:
 
 
 def _boot_mean(per_seed: list[np.ndarray], rng: np.random.Generator, n_boot: int) -> np.ndarray:
-    """Bootstrap distribution of the mean over seeds of per-seed means (seeds, then episodes, resampled)."""
+    """Bootstrap distribution of the mean over seeds of per-seed means (seeds, then episodes, resampled).
+
+    Vectorised: for every replicate b and slot j an episode resample of every seed is drawn (E[b, j, i]),
+    and slot j then takes the seed the seed-level resample put there.
+    """
     k = len(per_seed)
-    out = np.empty(n_boot)
-    for b in range(n_boot):
-        seeds = rng.integers(k, size=k)
-        out[b] = np.mean([per_seed[i][rng.integers(len(per_seed[i]), size=len(per_seed[i]))].mean() for i in seeds])
-    return out
+    seeds = rng.integers(k, size=(n_boot, k))
+    means = np.empty((n_boot, k, k))
+    for i, x in enumerate(per_seed):
+        means[:, :, i] = x[rng.integers(len(x), size=(n_boot, k, len(x)))].mean(-1)
+    return means[np.arange(n_boot)[:, None], np.arange(k)[None, :], seeds].mean(1)
 
 
 def row_stats(seeds: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict:

@@ -212,6 +212,9 @@ def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", acti
     if scale not in SCALE_RULES:
         raise KeyError(f"unknown residual scale rule {scale!r}; known: {list(SCALE_RULES)}")
     known = task in PAPER_TASKS
+    close = difflib.get_close_matches(task, list(PAPER_TASKS), n=1, cutoff=0.8)
+    if not known and close:  # a typo of a Table 8 task, not another task
+        raise KeyError(f"unknown task {task!r}; known: {sorted(PAPER_TASKS)}. Did you mean {close[0]!r}?")
     if known:
         total, starts, explore, scale_train, scale_eval = PAPER_TASKS[task]
     else:
