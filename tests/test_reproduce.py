@@ -17,10 +17,16 @@ def test_plan_covers_tables_and_fig6():
     assert len(names) == len(set(names))
     evals = [s for s in stages if s.argv[0] == "eval"]
     per_task = {s.name for s in evals if s.name.startswith("eval-base/") and "/all/" not in s.name}
-    assert len(per_task) == 4 * 4  # four tasks x (full, no_both, no_ds, no_progress)
-    assert {n.split("/")[-1] for n in names if n.startswith("eval-residual/")} == {"full", "no_guide_sparse",
-                                                                                    "eta_constant"}
-    fig6 = {n.split("/")[1] for n in names if n.endswith(("no_guide_sparse", "eta_constant"))}
+    assert len(per_task) == 4 * 4 * 3  # four tasks x (full, no_both, no_ds, no_progress) x three training seeds
+    train = next(s for s in stages if s.name == "train-base/StackCube-v1/no_ds/s44")
+    assert train.argv[train.argv.index("--seed") + 1] == "44"
+    assert {n.split("/")[2] for n in names if n.startswith("eval-residual/")} == {"full", "no_guidance+sparse",
+                                                                                   "constant_eta"}
+    oar = [n for n in names if n.startswith("eval-residual/StackCube-v1/full/")]
+    assert oar == ["eval-residual/StackCube-v1/full/b42", "eval-residual/StackCube-v1/full/b43"]
+    res = next(s for s in stages if s.name == "train-residual/StackCube-v1/full/b43")
+    assert res.argv[res.argv.index("--base") + 1] == "runs/base/StackCube-v1__full__s43/checkpoint"
+    fig6 = {n.split("/")[1] for n in names if "/no_guidance+sparse/" in n or "/constant_eta/" in n}
     assert fig6 == {"PlaceSphere-v1", "PegInsertionSide-v1"}
     assert sum(1 for n in names if n.startswith("eval-base/all/")) == 8  # multi-task, evaluated per task
     tasks = ("StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1")
@@ -36,14 +42,14 @@ def test_plan_covers_tables_and_fig6():
         assert s.argv[s.argv.index("--episodes") + 1] == "50" and "--seed" not in s.argv
     order = {n: i for i, n in enumerate(names)}
     assert all(order[d] < order[s.name] for s in stages for d in s.needs)
-    ablation = next(s for s in stages if s.name == "train-residual/PlaceSphere-v1/no_guide_sparse")
+    ablation = next(s for s in stages if s.name == "train-residual/PlaceSphere-v1/no_guidance+sparse/b42")
     assert ablation.argv[-5:] == ["--total-steps", "16000", "--no-use-guidance", "--r-env", "sparse"]
     paper = build_plan(ReproduceConfig(profile="paper", only=("fig6",)))
     assert all("--total-steps" not in s.argv for s in paper) and all(
         s.argv[s.argv.index("--budget") + 1] == "paper" for s in paper if "--budget" in s.argv)
     sub = build_plan(ReproduceConfig(only=("table3",), tasks="PlaceSphere-v1"))
-    assert [s.name for s in sub if s.argv[0] == "eval"] == ["eval-base/PlaceSphere-v1/no_ds",
-                                                           "eval-base/PlaceSphere-v1/no_progress"]
+    assert [s.name for s in sub if s.argv[0] == "eval"] == [f"eval-base/PlaceSphere-v1/{a}/s{seed}"
+                                                           for seed in (42, 43, 44) for a in ("no_ds", "no_progress")]
     with pytest.raises(ScvlaError, match="paper's tasks"):
         build_plan(ReproduceConfig(tasks="PickCube-v1"))
 
@@ -51,16 +57,24 @@ def test_plan_covers_tables_and_fig6():
 def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     stage = next(s for s in build_plan(ReproduceConfig(only=("table1",), tasks="StackCube-v1"))
-                 if s.name == "eval-base/StackCube-v1/full")
+                 if s.name == "eval-base/StackCube-v1/full/s42")
     out = stage.outputs[0]
     out.parent.mkdir(parents=True)
     assert not adopt_existing(stage)  # nothing there yet
     cmd = ["scvla", *stage.argv]
     cmd[cmd.index("--workers") + 1] = "2"  # workers do not change a result
-    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd)}))
+    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa"}
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy}))
+    assert not adopt_existing(stage)  # no demo set made yet: its hash is unknown
+    manifest = tmp_path / "data/demos/StackCube-v1/manifest.json"
+    manifest.parent.mkdir(parents=True)
+    manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
     assert adopt_existing(stage)
+    manifest.write_text(json.dumps({"demo_hash": "sha256:bbbb"}))  # trained on another draw of demos: re-run
+    assert not adopt_existing(stage)
+    manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
     cmd[cmd.index("--episodes") + 1] = "20"  # other episodes do
-    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd)}))
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy}))
     assert not adopt_existing(stage)
     out.write_text("{torn")
     assert not adopt_existing(stage)

@@ -157,7 +157,7 @@ def test_config_ablations_and_errors(tiny_base, tmp_path):
     assert cfg.sac_config().use_guidance and cfg.sac_config().eta_schedule == "reference"
     no_guide = dataclasses.replace(cfg, out=None, use_guidance=False, r_env="sparse")
     assert not no_guide.sac_config().use_guidance
-    assert no_guide.run_dir() == Path("runs/residual") / f"{TASK}__no_guide+sparse__s0"
+    assert no_guide.run_dir() == Path("runs/residual") / f"{TASK}__no_guidance_sparse__s0"
     assert dataclasses.replace(cfg, eta="constant").sac_config().eta_schedule == "constant"
     with pytest.raises(ScvlaError, match="Did you mean 'constant'"):
         dataclasses.replace(cfg, eta="constnat")

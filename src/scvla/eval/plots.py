@@ -1,7 +1,7 @@
 """Learning curves of residual runs (like the paper's Fig. 6), from the CSV logs alone.
 
-    plot_learning_curves({"OAR": "runs/residual/PlaceSphere-v1__oar__s0",
-                          "w/o guidance": "runs/residual/PlaceSphere-v1__no_guide+sparse__s0"},
+    plot_learning_curves({"OAR": "runs/residual/PlaceSphere-v1__full__s0",
+                          "w/o guidance": "runs/residual/PlaceSphere-v1__no_guidance_sparse__s0"},
                          "fig6_placesphere.png")
 
 Each run is a run folder (or a CSV file) written by `scvla.train.residual`. Two panels share

@@ -16,6 +16,7 @@ from pathlib import Path
 from scvla import checks
 from scvla.eval.compare import SeedResult, paired_comparison, row_stats
 from scvla.io import atomic_path
+from scvla.rl.variants import LABELS as VARIANT_LABELS
 from scvla.rl.config import CPU_TOTAL_STEPS as CPU_RL_STEPS
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
@@ -168,8 +169,11 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
             continue
         key = _row_key(r)
         row = rows[key].setdefault(r["task"], Row(*key, task=r["task"], results=[]))
-        if any(seed_result(x).train_seed == seed_result(r).train_seed for x in row.results):
-            continue  # one result per training seed (the first in path order)
+        same = [x for x in row.results if seed_result(x).train_seed == seed_result(r).train_seed]
+        if same:  # one result per training seed: one trained on a recorded demo set beats a legacy one
+            if same[0]["policy"].get("demo_hash") is None and r["policy"].get("demo_hash") is not None:
+                row.results[row.results.index(same[0])] = r
+            continue
         row.results.append(r)
     return rows
 
@@ -313,8 +317,7 @@ def build_tables(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-FIG6_LABELS = {"full": "SC-VLA (OAR)", "no_guidance+sparse": "w/o guidance reward (sparse r_env)",
-               "no_guidance": "w/o guidance reward", "constant_eta": "constant guidance weight"}
+FIG6_LABELS = VARIANT_LABELS
 
 
 def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:

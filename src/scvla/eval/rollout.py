@@ -237,12 +237,11 @@ class EvalConfig:
 
 
 def residual_variant(train_cfg: dict) -> str:
-    """Short name of a residual run's reward variant: full, no_guidance(+sparse), constant_eta(+sparse)."""
-    name = ("no_guidance" if not train_cfg.get("use_guidance", True)
-            else "constant_eta" if train_cfg.get("eta") == "constant" else "full")
-    if train_cfg.get("r_env", "normalized_dense") != "normalized_dense":
-        name += f"+{train_cfg['r_env']}"
-    return name
+    """Short name of a residual run's reward variant (`scvla.rl.variants`)."""
+    from scvla.rl.variants import reward_variant
+
+    return reward_variant(train_cfg.get("use_guidance", True), train_cfg.get("eta", "reference"),
+                          train_cfg.get("r_env", "normalized_dense"))
 
 
 def training_curves(run_dir: Path) -> dict | None:

@@ -35,10 +35,10 @@ from typing import Literal
 from scvla.envs.tasks import PAPER_TASKS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+from scvla.rl.variants import FIG6_VARIANTS, file_name
 
 GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
-FIG6_VARIANTS = {"no_guide_sparse": ["--no-use-guidance", "--r-env", "sparse"], "eta_constant": ["--eta", "constant"]}
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,10 @@ class Profile:
     lerobot_budget: str = "cpu"
     demos: int = 100
     episodes: int = 50
+    seeds: tuple[int, ...] = (42, 43, 44)
+    """Training seeds of every per-task Stage I row (Tables 1 and 3): a row's interval holds seed-to-seed spread."""
+    oar_base_seeds: tuple[int, ...] = (42, 43)
+    """Stage I seeds whose checkpoints Stage II refines (50 test episodes each, paired with that very base)."""
 
 
 PROFILES = {"paper": Profile("paper", "paper", None, "paper"), "cpu": Profile("cpu", "cpu", 16_000, "cpu")}
@@ -104,32 +108,32 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                                                                                   "manifest.json"], owned=False))
         return f"demos/{t}"
 
-    def base(t: str, ablation: str) -> str:
+    def base(t: str, ablation: str, seed: int = 42) -> str:
         needs = [demos(x) for x in (PAPER_TASKS if t == "all" else [t])]
-        run = Path("runs/base") / f"{t}__{ablation}__s42"
-        name = f"train-base/{t}/{ablation}"
+        run = Path("runs/base") / f"{t}__{ablation}__s{seed}"
+        name = f"train-base/{t}/{ablation}/s{seed}"
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", prof.base_budget,
-                         "--no-progress"], [run / "checkpoint" / "config.json", run / "train_summary.json"],
-                  needs=needs, owned=False))
+                         "--seed", str(seed), "--no-progress"],
+                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False))
         return name
 
-    def eval_base(t: str, ablation: str, on: str | None = None) -> None:
-        trained = base(t, ablation)
+    def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42) -> None:
+        trained = base(t, ablation, seed)
         on = on or t
-        out = res_base / (f"{t}__{ablation}.json" if t != "all" else f"all__{ablation}__{on}.json")
-        add(_eval(f"eval-base/{t}/{ablation}" + (f"/{on}" if t == "all" else ""), trained,
-                  Path("runs/base") / f"{t}__{ablation}__s42" / "checkpoint", on, out, prof))
+        out = res_base / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
+        add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else ""), trained,
+                  Path("runs/base") / f"{t}__{ablation}__s{seed}" / "checkpoint", on, out, prof))
 
-    def oar(t: str, variant: str, flags: list[str], steps: int | None) -> None:
-        trained = base(t, "full")
-        run = Path("runs/residual") / f"{t}__{variant}__s0"
+    def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
+        trained = base(t, "full", seed)
+        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__s0"
         extra = ["--total-steps", str(steps)] if steps else []
-        add(Stage(f"train-residual/{t}/{variant}",
-                  ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s42" / "checkpoint"), "--task", t,
-                   "--budget", prof.rl_budget, "--out", str(run), "--no-progress", *extra, *flags],
+        add(Stage(f"train-residual/{t}/{variant}/b{seed}",
+                  ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s{seed}" / "checkpoint"), "--task",
+                   t, "--budget", prof.rl_budget, "--out", str(run), "--no-progress", *extra, *flags],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False))
-        add(_eval(f"eval-residual/{t}/{variant}", f"train-residual/{t}/{variant}", run / "checkpoint", t,
-                  res_oar / f"{t}__{variant}.json", prof))
+        add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
+                  t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof))
 
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]
@@ -146,17 +150,20 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
         for t in tasks:
-            if group == "table1":
-                eval_base(t, "no_both")
-                eval_base(t, "full")
-                oar(t, "full", [], None)
+            if group == "table1":  # every base seed first (the headline rows), then OAR on its bases
+                for seed in prof.seeds:
+                    eval_base(t, "no_both", seed=seed)
+                    eval_base(t, "full", seed=seed)
+                for seed in prof.oar_base_seeds:
+                    oar(t, "full", [], None, seed)
             elif group == "fig6" and t in FIG6_TASKS:
                 oar(t, "full", [], None)
                 for variant, flags in FIG6_VARIANTS.items():
                     oar(t, variant, flags, prof.fig6_steps)
             elif group == "table3":
-                eval_base(t, "no_ds")
-                eval_base(t, "no_progress")
+                for seed in prof.seeds:
+                    eval_base(t, "no_ds", seed=seed)
+                    eval_base(t, "no_progress", seed=seed)
             elif group == "baselines":
                 baseline(t, "diffusion")
                 baseline(t, "act")
@@ -185,15 +192,32 @@ def _strip(argv: list[str]) -> list[str]:
     return out
 
 
+def current_demo_hash(tasks: list[str]) -> str | None:
+    """The demo hash a checkpoint trained now on `tasks` would record (None: a demo set is not made yet)."""
+    hashes = []
+    for t in tasks:
+        try:
+            hashes.append(json.loads((Path("data/demos") / t / "manifest.json").read_text()).get("demo_hash"))
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            return None
+    return "+".join(hashes) if hashes and all(hashes) else None
+
+
 def adopt_existing(s: Stage) -> bool:
-    """An evaluation JSON made earlier by the same command (up to workers / progress) counts as done."""
+    """An evaluation JSON counts as done if the same command made it (up to workers / progress) from a policy
+    trained on today's demo sets (its recorded demo hash equals theirs): rows on other draws are re-run."""
     if s.argv[0] != "eval" or not s.outputs[0].exists():
         return False
     try:
-        recorded = shlex.split(json.loads(s.outputs[0].read_text()).get("command", ""))
-    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        result = json.loads(s.outputs[0].read_text())
+        recorded = shlex.split(result.get("command", ""))
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, AttributeError):
         return False
-    return _strip(recorded[1:]) == _strip(s.argv)
+    if _strip(recorded[1:]) != _strip(s.argv):
+        return False
+    policy = result.get("policy") or {}
+    expected = current_demo_hash(policy.get("tasks") or [result.get("task")])
+    return expected is not None and policy.get("demo_hash") == expected
 
 
 def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:

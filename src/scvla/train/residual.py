@@ -54,6 +54,7 @@ from scvla.data.dataset import Normalizer
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward,
                       get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
 from scvla.rl.config import PAPER_TASKS
+from scvla.rl.variants import file_name, reward_variant
 from scvla.rl.sac import imagination_obs_stats
 
 Budget = Literal["paper", "cpu", "tiny"]
@@ -163,15 +164,12 @@ class TrainResidualConfig:
 
     @property
     def variant(self) -> str:
-        parts = ["no_guide"] if not self.use_guidance else ([f"eta_{self.eta}"] if self.eta != "reference" else [])
-        if self.r_env != "normalized_dense":
-            parts.append(self.r_env)
-        return "+".join(parts) or "oar"
+        return reward_variant(self.use_guidance, self.eta, self.r_env)
 
     def run_dir(self) -> Path:
         if self.out is not None:
             return self.out
-        return Path("runs/residual") / f"{self.task}__{self.variant}__s{self.seed}"
+        return Path("runs/residual") / f"{self.task}__{file_name(self.variant)}__s{self.seed}"
 
     def sac_config(self, action_std=None) -> SACConfig:
         """The budget's SACConfig with this config's overrides, seed and reward settings.

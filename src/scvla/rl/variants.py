@@ -1,0 +1,29 @@
+"""The names of Stage II's reward variants, defined once (run folders, result files, report rows, Fig. 6).
+
+    full                  the paper's reward: eta(p_hat) w_guide r_guide + r_env - c
+    no_guidance           r_env - c (Fig. 6: "w/o guidance reward")
+    constant_eta          eta = 1 (Fig. 6: "constant guidance weight")
+    ...+sparse            with ManiSkill's sparse r_env instead of normalized_dense
+"""
+
+from __future__ import annotations
+
+FULL, NO_GUIDANCE, CONSTANT_ETA = "full", "no_guidance", "constant_eta"
+# Fig. 6's two ablations as train-residual flags (the paper's "w/o guidance" uses the sparse env reward).
+FIG6_VARIANTS: dict[str, list[str]] = {
+    f"{NO_GUIDANCE}+sparse": ["--no-use-guidance", "--r-env", "sparse"],
+    CONSTANT_ETA: ["--eta", "constant"],
+}
+LABELS = {FULL: "SC-VLA (OAR)", f"{NO_GUIDANCE}+sparse": "w/o guidance reward (sparse r_env)",
+          NO_GUIDANCE: "w/o guidance reward", CONSTANT_ETA: "constant guidance weight"}
+
+
+def reward_variant(use_guidance: bool = True, eta: str = "reference", r_env: str = "normalized_dense") -> str:
+    name = NO_GUIDANCE if not use_guidance else (CONSTANT_ETA if eta == "constant" else
+                                                 FULL if eta == "reference" else f"eta_{eta}")
+    return name + (f"+{r_env}" if r_env != "normalized_dense" else "")
+
+
+def file_name(variant: str) -> str:
+    """The variant as it appears in file and folder names (no '+')."""
+    return variant.replace("+", "_")
