@@ -141,8 +141,21 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
         tags |= set(acc.Tags()["scalars"])
     for tag in ("losses/qf_loss", "losses/actor_loss", "losses/alpha", "charts/reward_guide", "charts/reward_env",
                 "charts/reward_penalty", "charts/reward_total", "charts/reward_eta", "charts/lambda", "charts/sps",
-                "charts/episode_return", "eval/success_rate", "eval/mean_length"):
+                "charts/episode_return", "eval/success_rate", "eval/mean_length", "diagnostics/qf_loss",
+                "diagnostics/q_mean", "diagnostics/alpha", "diagnostics/a_res_abs_mean", "diagnostics/a_res_abs_max",
+                "diagnostics/guide", "diagnostics/env", "diagnostics/ds_align_err_m", "diagnostics/lam"):
         assert tag in tags, (tag, sorted(tags))
+
+    # diagnostics.csv: one row per 16 steps (training_freq), resumed without gaps or duplicates, and its plot.
+    diag = _rows(out / "diagnostics.csv")
+    assert [int(r["env_step"]) for r in diag] == list(range(16, 321, 16))
+    upd = [r for r in diag if r["qf_loss"]]  # rows with gradient updates: from step 80 on
+    assert int(upd[0]["env_step"]) == 80 and all(float(r["qf_loss"]) >= 0 for r in upd)
+    for r in diag:
+        assert float(r["a_res_abs_max"]) >= float(r["a_res_abs_mean"]) >= 0
+        assert 0 <= float(r["lam"]) <= 0.01 + 1e-12 and float(r["ds_align_err_m"]) >= 0
+    assert float(diag[0]["lam"]) == 0.0  # warm-up: the residual is not executed yet
+    assert (out / "diagnostics.png").stat().st_size > 10_000
 
     # A finished run is not re-run; another config in the same folder is refused.
     mtime = (ckpt / WEIGHTS).stat().st_mtime_ns

@@ -55,6 +55,9 @@ from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combi
                       get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
 from scvla.rl.config import PAPER_TASKS
 from scvla.rl.variants import file_name, reward_variant
+from scvla.train.diagnostics import FIELDS as DIAG_FIELDS
+from scvla.train.diagnostics import FILE as DIAG_FILE
+from scvla.train.diagnostics import Diagnostics, plot_diagnostics
 from scvla.rl.sac import imagination_obs_stats
 
 Budget = Literal["paper", "cpu", "tiny"]
@@ -385,6 +388,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.obs_norm}, critic sees {sac.critic_input}")
     ep_log = CsvLog(run / "episodes.csv", EPISODE_FIELDS, start if state else None)
     eval_log = CsvLog(run / "eval.csv", EVAL_FIELDS, start if state else None)
+    diag, diag_log = Diagnostics(), CsvLog(run / DIAG_FILE, DIAG_FIELDS, start if state else None)
     env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
                         reward_mode=cfg.r_env)
     venv = VectorEnv(env_cfg, n_envs)
@@ -458,6 +462,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             pos_t = np.stack([o["tcp_pose"][:3] for o in obs]).astype(np.float64)  # (N, 3)
             a_base = np.stack([p.actions.pop(0) for p in plans])  # (N, 7)
             a_res = agent.act(o_w)  # (N, 7), stochastic
+            diag.add("a_res_abs_mean", np.abs(a_res))
+            diag.add("a_res_abs_max", np.abs(a_res))
             action = combine_action(a_base, a_res, lam, sac.action_low, sac.action_high)
             reset_seeds = [seed_of(i, ep_index[i] + 1) for i in range(n_envs)]
             next_obs, r_env, term, trunc, infos = venv.step(action, reset_seeds)
@@ -474,6 +480,10 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                                  time_penalty=sac.time_penalty, eta=sac.eta_schedule, use_guidance=sac.use_guidance)
             for k, v in terms.as_dict().items():
                 terms_acc.setdefault(k, []).append(float(v.mean()))
+                diag.add(k, v)
+            done_chunks = [i for i in range(n_envs) if not plans[i].actions]  # imagination vs what happened
+            if done_chunks:
+                diag.add("ds_align_err_m", [float(np.linalg.norm(pos_next[i] - plans[i].goal)) for i in done_chunks])
             ep_ret += terms.total
             ep_env += terms.env
             ep_guide += terms.guide_term
@@ -511,6 +521,9 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                         updates += 1
                     for k, v in round_stats.items():
                         writer.add_scalar(k, float(np.mean(v)), step)
+                    for name, key in (("qf_loss", "losses/qf_loss"), ("q_mean", "losses/qf1_values"),
+                                      ("alpha", "losses/alpha")):
+                        diag.add(name, round_stats[key])
 
             # Logging: reward terms, schedule and speed (steps/s without evaluation time).
             sps = (step - start) / max(time.time() - t0 - eval_seconds, 1e-9)
@@ -522,6 +535,12 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                 for k, v in {"lambda": lam, "phase": int(schedule.phase(step)), "sps": sps, "buffer_size": len(rb),
                              "updates": updates}.items():
                     writer.add_scalar(f"charts/{k}", v, step)
+                row = diag.row(step, lam=lam, train_success=np.mean([x for x, _ in recent]) if recent else "",
+                               train_length=np.mean([n for _, n in recent]) if recent else "")
+                diag_log.write(row)
+                for k, v in row.items():
+                    if k != "env_step" and v != "":
+                        writer.add_scalar(f"diagnostics/{k}", float(v), step)
             bar.update(n_envs)
             post = dict(sps=f"{sps:.0f}", lam=f"{lam:.4f}", phase=schedule.phase(step).name.lower())
             if recent:  # the latest 20 training episodes
@@ -534,7 +553,9 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             eval_env.close()
         ep_log.close()
         eval_log.close()
+        diag_log.close()
     save(done=True)
+    plot_diagnostics(run, title=f"{cfg.task} Stage II ({cfg.variant}, recipe {cfg.recipe})")
     seconds = time.time() - t0
     summary = dict(steps=step, resumed_from=start, updates=updates, episodes=ep_done, seconds=round(seconds, 1),
                    eval_seconds=round(eval_seconds, 1), env_steps_per_s=round(sps, 1), eval=last_eval)
