@@ -227,8 +227,13 @@ def _run_seed(seed: int) -> dict:
     settings) only: not on what ran before, how the seeds were split over workers or runs,
     or where a run was interrupted. (Measured: ~0.6 s per seed, against ~3.3 s to rebuild the
     three simulators in a new process.)
+    Camera rendering (rgb mode) needs the renderer's worker threads, which a fork does not inherit (the
+    child would wait for a render forever), so rgb demos get a new worker process per seed instead: the
+    same purity, at ~5 s more per seed.
     """
     assert _WORKER is not None
+    if not _fork_per_seed(_WORKER.cfg):
+        return _WORKER.run(seed)  # this worker process was started for this one seed
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: one attempt, its record through the pipe, then exit without cleanup
@@ -252,6 +257,10 @@ def _run_seed(seed: int) -> dict:
         # A crash inside the planner or simulator (a segfault in the child) is a failed seed, not a failed run.
         return dict(seed=seed, planned=False, replayed=False, length=0, crashed=True)
     return json.loads(data)
+
+
+def _fork_per_seed(cfg: DemoConfig) -> bool:
+    return cfg.obs == "state"
 
 
 # -- the driver --------------------------------------------------------------------------
@@ -314,7 +323,8 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
                    disable=not progress, dynamic_ncols=True)
         todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
         ctx = mp.get_context("spawn")
-        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+        per_seed_process = None if _fork_per_seed(cfg) else 1  # see _run_seed
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,), maxtasksperchild=per_seed_process) as pool:
             pending: list = []
 
             def submit() -> bool:
