@@ -65,6 +65,7 @@ Budget = Literal["paper", "cpu", "tiny"]
 EVAL_DEFAULTS: dict[str, tuple[int, int]] = {"paper": (50_000, 50), "cpu": (5_000, 10), "tiny": (160, 1)}
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
+PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
 TRAIN_SEED_START = RL_TRAIN_SEED_START  # training episodes never overlap demo, test or development seeds
 EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "return", "env_return",
                   "guide_return", "lam", "phase")
@@ -162,7 +163,9 @@ class TrainResidualConfig:
         except KeyError as e:
             raise ScvlaError(f"--eta {self.eta!r}: {e.args[0]}") from None
         get_task(self.task)  # an unknown task fails here, in one line
-        self.sac_config()  # every override and their combination, checked now rather than at the first update
+        # Every override and their combination, checked now rather than at the first update; the base's action
+        # spread (for derived residual scales) is not read yet, a stand-in of the right shape takes its place.
+        self.sac_config(action_std=PARSE_TIME_ACTION_STD)
         checks.output_path("--out", self.run_dir(), "dir")
 
     @property
