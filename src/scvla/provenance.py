@@ -15,8 +15,9 @@ def code_version() -> dict:
     try:
         out["commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                        timeout=5, check=True).stdout.strip()
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                                capture_output=True, text=True, timeout=5, check=True).stdout
+        # Only the code counts: results and docs written while a run goes on do not make its code "dirty".
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "src", "pyproject.toml"],
+                                cwd=root, capture_output=True, text=True, timeout=5, check=True).stdout
         out["dirty"] = bool(status.strip())
     except Exception:
         pass
