@@ -227,3 +227,12 @@ def test_learning_curve_from_snapshots(place_sphere_demos, tmp_path):
     assert (out / data["points"][0]["source"]).stat().st_mtime_ns == first
     with pytest.raises(ScvlaError, match="development seeds"):
         CurveConfig(run=ckpt.parent, seed=1_000_000)
+
+
+def test_the_budget_names_the_model(place_sphere_demos, tmp_path):
+    """Without --policy.dit-preset the budget picks the DiT: tiny -> tiny (and paper -> the paper's 1536 x 16)."""
+    ckpt = train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=place_sphere_demos.parent, out=tmp_path / "r",
+                                      budget="tiny", steps=1, progress=False))
+    meta = json.loads((ckpt / "config.json").read_text())
+    assert meta["policy"]["dit_preset"] == "tiny" and meta["num_parameters"] < 200_000
+    assert PolicyConfig().dit_config().width == 128  # outside training: the cpu preset

@@ -34,8 +34,9 @@ ABLATIONS: dict[str, tuple[bool, bool]] = {  # (use_progress, use_delta_state)
 class PolicyConfig:
     """The base policy's architecture (the DiT part is a named preset plus overrides)."""
 
-    dit_preset: str = "cpu"
-    """DiT size: 'tiny' (tests), 'cpu' (default), 'paper' (1536 x 16, for GPUs)."""
+    dit_preset: str | None = None
+    """DiT size: 'tiny' (tests), 'cpu', 'paper' (1536 x 16, for GPUs); default: the one named like train-base's
+    --budget (so `--budget paper` trains the paper's DiT), 'cpu' outside training."""
     ablation: Ablation = "full"
     """SPI queries: 'full' (progress + delta-state), 'no_ds', 'no_progress', 'no_both'."""
     spi_mode: Literal["regression", "flow"] = "regression"
@@ -57,7 +58,7 @@ class PolicyConfig:
         from scvla.errors import ScvlaError
         from scvla.models.dit import DIT_PRESETS
 
-        if self.dit_preset not in DIT_PRESETS:
+        if self.dit_preset is not None and self.dit_preset not in DIT_PRESETS:
             raise ScvlaError(f"--policy.dit-preset {self.dit_preset!r} is unknown: use one of {sorted(DIT_PRESETS)}")
         checks.one_of("--policy.ablation", self.ablation, list(ABLATIONS))
         checks.one_of("--policy.spi-mode", self.spi_mode, ["regression", "flow"])
@@ -82,7 +83,7 @@ class PolicyConfig:
         if "width" in over:
             over["obs_token_dim"] = over["width"]
         use_p, use_ds = ABLATIONS[self.ablation]
-        return DiTConfig.preset(self.dit_preset, use_progress=use_p, use_delta_state=use_ds, spi_mode=self.spi_mode,
+        return DiTConfig.preset(self.dit_preset or "cpu", use_progress=use_p, use_delta_state=use_ds, spi_mode=self.spi_mode,
                                 state_dim=state_dim, lambda_prog=self.lambda_prog, lambda_ds=self.lambda_ds, **over)
 
 

@@ -217,6 +217,8 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     folders = [cfg.data_root / t for t in tasks]
     data_cfg = dataclasses.replace(cfg.data, use_rgb="rgb" in cfg.policy.obs_encoders)
     policy_cfg = cfg.policy
+    if policy_cfg.dit_preset is None:  # the budget names the model too: `--budget paper` trains the paper's DiT
+        policy_cfg = dataclasses.replace(policy_cfg, dit_preset=cfg.budget)
     if len(tasks) > 1 and "language" not in policy_cfg.obs_encoders:
         policy_cfg = dataclasses.replace(policy_cfg, obs_encoders=(*policy_cfg.obs_encoders, "language"))
     config_record = dict(cfg=json.loads(json.dumps(dataclass_dict(cfg), default=str)), budget=budget, tasks=tasks)
