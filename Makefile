@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.setup-stamp
 
-.PHONY: setup demo test bench clean lerobot-env test-baselines
+.PHONY: setup demo test test-unit bench clean lerobot-env test-baselines
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The fast loop while editing: no simulator, no training (under a minute). Tiers: unit, sim, e2e (pyproject.toml).
+test-unit: setup
+	$(BIN)/python -m pytest -q -m unit
 
 # LeRobot baselines live in their own venv (LeRobot 0.4.4 pins torch < 2.11; scvla pins 2.13.0).
 lerobot-env:
