@@ -113,6 +113,7 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     out, ckpt, first = residual_run["out"], residual_run["ckpt"], residual_run["first"]
     # First part: 64 warm-up transitions, updates every 16 from step 80 to 192: 8 rounds of 8.
     assert first["meta"]["step"] == 192 and first["meta"]["updates"] == 64 and first["meta"]["kind"] == "sac_residual"
+    assert first["meta"]["ds_horizon"] == 5  # the base's, read back by evaluation and the server
     assert first["state"]["buffer"]["size"] == 192  # every transition, the last ones included
     assert first["weights"]["mean.weight"].abs().max() > 0  # the zero-initialised mean head has learned
     assert [int(r["env_step"]) for r in first["eval"]] == [0, 160, 192]

@@ -308,7 +308,7 @@ def run_eval(cfg: EvalConfig) -> dict:
                              residual_scale_eval=meta.get("sac", {}).get("residual_scale_eval"),
                              train_code=meta.get("code"), tasks=meta.get("tasks"),
                              curves=training_curves(Path(cfg.checkpoint).parent))
-        ds_horizon = 5
+        ds_horizon = meta.get("ds_horizon", 5)  # the base's delta-state horizon (5 before it was recorded)
     else:
         spec = PolicySpec("spi", str(cfg.checkpoint))
         train_seed, demo_hash = demo_provenance(meta)

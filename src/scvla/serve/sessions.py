@@ -159,7 +159,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     train_cfg = meta.get("train_config", {}).get("cfg", {})
     record = dict(kind="residual", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
                   obs_mode=meta["obs_mode"], variant=residual_variant(train_cfg), budget=train_cfg.get("budget"),
-                  residual_scale=scale, execute=meta["execute"], ds_horizon=5, train_code=meta.get("code"),
+                  residual_scale=scale, execute=meta["execute"], ds_horizon=meta.get("ds_horizon", 5), train_code=meta.get("code"),
                   rl_seed=train_cfg.get("seed"), train_seed=record["train_seed"], demo_hash=record["demo_hash"],
                   base=record)
 

@@ -366,7 +366,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     meta_base = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
                      obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
                      train_config=record, num_parameters=agent.num_params(), code=code_version(),
-                     residual_scale_check=scale_note)
+                     residual_scale_check=scale_note, ds_horizon=ds_horizon)
 
     def save(done: bool) -> None:
         train_state = dict(step=step, updates=updates, episodes=ep_done, next_train=next_train, next_eval=next_eval,
