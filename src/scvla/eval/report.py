@@ -17,6 +17,7 @@ from scvla import checks
 from scvla.eval.compare import SeedResult, paired_comparison, row_stats
 from scvla.io import atomic_path
 from scvla.rl.variants import LABELS as VARIANT_LABELS
+from scvla.seeds import TEST_SEED_START, seed_range
 from scvla.rl.config import CPU_TOTAL_STEPS as CPU_RL_STEPS
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
@@ -165,7 +166,7 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
     """(kind, variant, scope) -> task -> Row; test-seed results only (development seeds choose, they don't report)."""
     rows: dict[tuple, dict[str, Row]] = defaultdict(dict)
     for r in results:
-        if r.get("config", {}).get("seed", 1_000_000) >= 2_000_000:
+        if not is_final(r):
             continue
         key = _row_key(r)
         row = rows[key].setdefault(r["task"], Row(*key, task=r["task"], results=[]))
@@ -244,7 +245,13 @@ def summary(results: list[dict]) -> dict:
     return dict(rows=out_rows, comparisons=comps, refused=refused)
 
 
+def is_final(r: dict) -> bool:
+    """Evaluated on test seeds (a final row), not on development seeds (a recipe choice)."""
+    return seed_range(r.get("config", {}).get("seed", TEST_SEED_START)) == "test"
+
+
 def build_tables(results: list[dict]) -> str:
+    results = [r for r in results if is_final(r)]
     rows = collect_rows(results)
     lines = ["## Table 1: success rate (50 episodes, 95% Wilson interval)", "",
              "| method | " + " | ".join(SHORT[t] for t in TASKS) + " | avg |", "|---" * (len(TASKS) + 2) + "|"]
@@ -372,6 +379,28 @@ def write_figures(results: list[dict], root: Path) -> list[Path]:
     return out
 
 
+def dev_section(root: Path) -> list[str]:
+    """The development-seed learning curves (`scvla curve`) under <results>/dev: they chose recipes, they are
+    not results; listed so a reader sees what training compute bought."""
+    curves = sorted((root / "dev").glob("*/curve.json")) if (root / "dev").is_dir() else []
+    if not curves:
+        return []
+    lines = ["", "## Development seeds: what training compute buys (`scvla curve`, not final rows)", "",
+             "| run | task | eval seeds | training samples -> success (95% interval) | table | plot |",
+             "|---|---|---|---|---|---|"]
+    for path in curves:
+        try:
+            c = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        pts = ", ".join(f"{p['samples'] / 1e3:.0f}k: {p['success']:.2f} [{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}]"
+                        for p in sorted(c["points"], key=lambda p: p["samples"]))
+        rel = path.parent.relative_to(root)
+        lines.append(f"| {c['run']} | {c['task']} | {c['seeds'][0]}..{c['seeds'][1]} | {pts} | "
+                     f"[curve.md]({rel}/curve.md) | ![]({rel}/curve.png) |")
+    return lines + [""]
+
+
 def write_report(cfg: ReportConfig) -> Path:
     results = load_results(cfg.results)
     out = cfg.out_path()
@@ -391,7 +420,7 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        tmp.write_text(head + build_tables(results))
+        tmp.write_text(head + build_tables(results) + "\n".join(dev_section(cfg.results)))
     with atomic_path(out.parent / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary(results), indent=2) + "\n")
     print(f"[report] {len(results)} result files, {len(figures)} figures -> {out} (+ summary.json)")
