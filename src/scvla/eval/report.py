@@ -202,7 +202,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
     by_kv = defaultdict(dict)
     for (kind, variant, scope), by_task in rows.items():
         if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope:
-            by_kv[(kind, variant, scope.split(", ")[1])].update(by_task)
+            by_kv[(kind, variant, scope.split(", ")[1].removesuffix(" budget"))].update(by_task)
     for (a, b, claim) in COMPARISONS:
         for (kind, variant, profile), by_task in sorted(by_kv.items()):
             if (kind, variant) != a:
@@ -212,7 +212,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                 ra, rb = by_task.get(task), other.get(task)
                 if ra is None or rb is None:
                     continue
-                label = f"{_name_of(*a)} vs {_name_of(*b)} on {SHORT[task]} ({profile})"
+                label = f"{_name_of(*a)} vs {_name_of(*b)} on {SHORT[task]} ({profile} profile)"
                 if ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
                     refused.append(f"{label}: demo sets differ or are unrecorded "
                                    f"({sorted(map(str, ra.demo_hashes))} vs {sorted(map(str, rb.demo_hashes))})")
