@@ -44,3 +44,15 @@ def demo_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def place_sphere_demos(demo_root) -> Path:
     return demo_root / "PlaceSphere-v1"
+
+
+@pytest.fixture(scope="session")
+def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
+    """A real tiny SPI base checkpoint on the PlaceSphere demos (Stage II and the server build on it; read only)."""
+    from scvla.policies.spi import PolicyConfig
+    from scvla.train.base import TrainBaseConfig, train_base
+
+    out = tmp_path_factory.mktemp("tiny_base") / "base"
+    return train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=place_sphere_demos.parent, out=out,
+                                      budget="tiny", progress=False,
+                                      policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))

@@ -55,17 +55,22 @@ def test_stored_actions_replay_to_the_same_states(place_sphere_demos):
     env.close()
 
 
-def test_resume_after_kill(tmp_path):
-    """SIGKILL mid-run, then the same command finishes: no lost or duplicated episodes."""
-    out = tmp_path / "StackCube-v1"
-    cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", "3",
+def _demos_killed_after_first_episode(out: Path, num: int) -> None:
+    """`scvla demos` in a subprocess, SIGKILLed as soon as its first episode file exists."""
+    cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", str(num),
            "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 180
     while time.time() < deadline and not list((out / "episodes").glob("*.h5")):
-        time.sleep(0.2)
+        time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+
+
+def test_resume_after_kill(tmp_path):
+    """SIGKILL mid-run, then the same command finishes: no lost or duplicated episodes."""
+    out = tmp_path / "StackCube-v1"
+    _demos_killed_after_first_episode(out, num=3)
     first = sorted((out / "episodes").glob("*.h5"))
     assert first, "the run was killed before any episode was written"
     assert not (out / "manifest.json").exists()
@@ -96,14 +101,7 @@ def _episodes_equal(a, b) -> None:
 def test_killed_and_resumed_demos_equal_an_uninterrupted_run(demo_root, tmp_path):
     """kill -9 after the first episode, resume with another worker count: byte-identical episodes."""
     out = tmp_path / "StackCube-v1"
-    cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", "2",
-           "--out", str(out), "--workers", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 180
-    while time.time() < deadline and not list((out / "episodes").glob("*.h5")):
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _demos_killed_after_first_episode(out, num=2)
     assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
     make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2), progress=False)
     resumed, fresh = load_dataset_episodes(out), load_dataset_episodes(demo_root / "StackCube-v1")

@@ -25,22 +25,13 @@ from scvla.eval.rollout import (EVAL_SEED_START, PolicySpec, build_policy, evalu
 from scvla.policies.base import ChunkedPolicy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
-from scvla.policies.spi import PolicyConfig
 from scvla.rl import ResidualActor
-from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.residual import TrainResidualConfig, train_residual
 
 pytestmark = pytest.mark.sim
 
 TASK = "PlaceSphere-v1"
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("oar") / "base"
-    return train_base(TrainBaseConfig(task=TASK, data_root=place_sphere_demos.parent, out=out, budget="tiny",
-                                      progress=False, policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))
 
 
 def _nonzero_actor(seed: int = 0) -> ResidualActor:

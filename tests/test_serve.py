@@ -30,12 +30,10 @@ from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EVAL_SEED_START, EvalConfig, run_eval
 from scvla.policies.loading import load_policy
-from scvla.policies.spi import PolicyConfig
 from scvla.serve import codec
 from scvla.serve.client import RemotePolicy, RemoteStepPolicy, connect
 from scvla.serve.server import ServeConfig, ServerConfig, ServerThread
 from scvla.serve.sessions import load_served
-from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.residual import TrainResidualConfig, train_residual
 
 TASK = "PlaceSphere-v1"
@@ -43,13 +41,6 @@ KEYS = ("state", "tcp_pose", "gripper")
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(300),  # a hung socket fails the test instead of the whole run
               pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")]  # openpi's
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("serve") / "base"
-    return train_base(TrainBaseConfig(task=TASK, data_root=place_sphere_demos.parent, out=out, budget="tiny",
-                                      progress=False, policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))
 
 
 @pytest.fixture(scope="module")
