@@ -106,8 +106,13 @@ class StageRunner:
                              "every stage (finished work is kept by the stages themselves)") from None
 
     def _record(self, s: Stage, seconds: float) -> None:
-        self.state[s.name] = dict(key=s.key, command=s.command, seconds=round(seconds, 1),
-                                  finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        entry = dict(key=s.key, command=s.command, seconds=round(seconds, 1),
+                     finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        # merge with what is on disk: two runners on different --tasks may share one state file
+        on_disk = self._load()
+        on_disk.update({k: v for k, v in self.state.items() if k not in on_disk})
+        on_disk[s.name] = entry
+        self.state = on_disk
         write_json_atomic(self.state_file, self.state)
 
     def status(self, s: Stage) -> str:
