@@ -126,3 +126,22 @@ def test_three_seed_rows_paired_comparisons_and_summary_json(tmp_path):
     assert c["verdict"] == "reproduced" and c["pairs"] == 60
     assert any("PlaceSphere" in x and "demo sets differ" in x for x in summary["refused"])
     assert "**reproduced**" in text
+
+
+def test_dev_study_options_are_paired_with_their_base(tmp_path):
+    """A results/dev/<study>/ folder with base.json: each other result there is compared with it, paired by seed."""
+    root = tmp_path / "results"
+    base = _result("StackCube-v1", "full", [1, 0, 0, 1, 0, 1], [100, 800, 800, 120, 800, 90])
+    option = _result("StackCube-v1", "full", [1, 1, 0, 1, 1, 1], [90, 200, 800, 100, 300, 80])
+    for r in (base, option):
+        r["policy"]["train_seed"] = 42
+        r["episodes"] = [dict(e, seed=e["seed"] + 2_000_000) for e in r["episodes"]]  # dev seeds 3,000,000..
+    option["policy"]["kind"] = "residual"
+    _write(root, "dev/oar_StackCube_b42/base.json", base)
+    _write(root, "dev/oar_StackCube_b42/critic_x.json", option)
+    text = write_report(ReportConfig(results=root)).read_text()
+    (c,) = json.loads((root / "summary.json").read_text())["dev_comparisons"]
+    assert (c["study"], c["option"], c["seeds"]) == ("oar_StackCube_b42", "critic_x", [3_000_000, 3_000_005])
+    assert abs(c["diff"] - 2 / 6) < 1e-12 and c["pairs"] == 6 and c["discordant"] == 2
+    assert c["success"] == 5 / 6 and c["base_success"] == 3 / 6
+    assert "| oar_StackCube_b42 | critic_x | StackCube-v1 | 3000000..3000005 | 0.83 / 0.50 | +0.33" in text

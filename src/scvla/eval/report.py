@@ -401,6 +401,52 @@ def dev_section(root: Path) -> list[str]:
     return lines + [""]
 
 
+def dev_comparisons(root: Path) -> list[dict]:
+    """Design choices made on development seeds: every result JSON in a <results>/dev/<study>/ folder that holds a
+    `base.json` against that base, paired by evaluation seed (e.g. `scripts/dev_oar.sh`'s Stage II options)."""
+    out = []
+    for base_path in sorted((root / "dev").glob("*/base.json")) if (root / "dev").is_dir() else []:
+        try:
+            base = json.loads(base_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        for path in sorted(base_path.parent.glob("*.json")):
+            if path == base_path:
+                continue
+            try:
+                other = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if other.get("kind") != "eval":
+                continue
+            a, b = seed_result(other), seed_result(base)
+            c = paired_comparison([a], [b])
+            if c is None:
+                continue
+            sa, sb = other["summary"], base["summary"]
+            c = {k: v for k, v in c.items() if k != "seeds"}  # one training seed: the pairs are evaluation seeds
+            out.append(dict(study=base_path.parent.name, option=path.stem, task=other["task"],
+                            seeds=[min(a.success), max(a.success)], success=sa["success_rate"],
+                            base_success=sb["success_rate"], length=sa.get("mean_length_success"),
+                            base_length=sb.get("mean_length_success"), **c))
+    return out
+
+
+def dev_comparison_section(root: Path) -> list[str]:
+    rows = dev_comparisons(root)
+    if not rows:
+        return []
+    fmt = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+    lines = ["", "## Development seeds: design choices against their base (paired by evaluation seed, not final rows)",
+             "", "| study | option | task | eval seeds | success (option / base) | difference [95%] | p | "
+             "length of successes (option / base) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['study']} | {r['option']} | {r['task']} | {r['seeds'][0]}..{r['seeds'][1]} | "
+                     f"{r['success']:.2f} / {r['base_success']:.2f} | {r['diff']:+.2f} [{r['ci95'][0]:+.2f}, "
+                     f"{r['ci95'][1]:+.2f}] | {r['p_value']:.2f} | {fmt(r['length'])} / {fmt(r['base_length'])} |")
+    return lines + [""]
+
+
 def write_report(cfg: ReportConfig) -> Path:
     results = load_results(cfg.results)
     out = cfg.out_path()
@@ -420,8 +466,9 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        tmp.write_text(head + build_tables(results) + "\n".join(dev_section(cfg.results)))
+        tmp.write_text(head + build_tables(results) + "\n".join(dev_section(cfg.results)
+                                                                   + dev_comparison_section(cfg.results)))
     with atomic_path(out.parent / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary(results), indent=2) + "\n")
+        tmp.write_text(json.dumps(summary(results) | {"dev_comparisons": dev_comparisons(cfg.results)}, indent=2) + "\n")
     print(f"[report] {len(results)} result files, {len(figures)} figures -> {out} (+ summary.json)")
     return out
