@@ -223,8 +223,13 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
     for k in ("bare_steps_per_s", "collect_x1_steps_per_s", "train_x2_steps_per_s", "update_ms_batch32",
               "update_ms_batch1024", "collect_scaling"):
         assert res[k] > 0, k
+    from scvla.rl import sac_config_for
+
+    bound = 1 / (1 / res["bare_steps_per_s"] + res["update_ms_batch32"] * sac_config_for(TASK, "tiny").utd / 1e3)
+    assert res["bound_steps_per_s"] == pytest.approx(bound)
+    assert res["bound_over_train"] == pytest.approx(bound / res["train_x2_steps_per_s"])
     text = capsys.readouterr().out
-    assert "ratio to bare" in text and "collection scaling 1 -> 2 workers" in text
+    assert "ratio to bare" in text and "collection scaling 1 -> 2 workers" in text and "target <= 1.5x" in text
     with pytest.raises(ScvlaError, match="no base checkpoint"):
         run_rl_bench(RLBenchConfig(task=TASK, base=tmp_path / "missing"))
 

@@ -9,6 +9,9 @@ on a throwaway run folder), so the ratios can be compared across machines:
     train x2    the same with the budget's SAC updates switched on (batch size, UTD, training frequency)
     update      one `SACAgent.update` at the budget's batch size (and at Table 8's 1024), this process;
                 per env step = update time x UTD
+    bound       1 / (bare step time + update time x UTD): the simulator and the updates back to back, what
+                the loop would reach with a free base policy and no overlap; `bound_over_train` is how far
+                the real loop is from it (target: within 1.5x)
 
 The steps/s of train_residual exclude its evaluation rollouts. A throwaway base checkpoint is the
 given one (default: the Stage I `cpu` run of the task); its weights do not change the cost.
@@ -154,6 +157,13 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
         per_step = ms * sac.utd
         print(f"SAC update, batch {bs}: {ms:.1f} ms  = {per_step:.1f} ms per env step at UTD {sac.utd}  "
               f"(bare simulator step: {1e3 / res['bare_steps_per_s']:.1f} ms, ratio {per_step * res['bare_steps_per_s'] / 1e3:.1f}x)")
+    # The bound the issue sets: one bare simulator step plus the SAC updates it pays for, run back to back.
+    update_per_step_s = res[f"update_ms_batch{sac.batch_size}"] * sac.utd / 1e3
+    res["bound_steps_per_s"] = 1.0 / (1.0 / res["bare_steps_per_s"] + update_per_step_s)
+    res["bound_over_train"] = res["bound_steps_per_s"] / res[f"train_x{w}_steps_per_s"]
+    print(f"bound (bare step + SAC updates at batch {sac.batch_size}, UTD {sac.utd}): {res['bound_steps_per_s']:.1f} "
+          f"steps/s; the training loop runs at {1 / res['bound_over_train']:.2f} of it (bound / loop = "
+          f"{res['bound_over_train']:.2f}x, target <= 1.5x)")
     if cfg.out:
         write_json_atomic(cfg.out, res)
     return res
