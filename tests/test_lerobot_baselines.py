@@ -40,7 +40,8 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
     obs, _ = env.reset(seed=1_000_000)
     planned, actions = [], []
     for _ in range(2 * execute):
-        a, p = pol.act(obs)
+        out = pol.infer(obs)
+        a, p = out["actions"][0], bool(out["planned"])
         planned.append(p)
         actions.append(a)
         obs, *_ = env.step(a)

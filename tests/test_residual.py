@@ -20,13 +20,14 @@ from scvla.checkpoint import WEIGHTS, load_train_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.plots import plot_learning_curves, read_curve
-from scvla.eval.rollout import (EVAL_SEED_START, PolicySpec, build_policy, evaluate, residual_variant, run_episode,
-                                training_curves)
-from scvla.policies.base import ChunkedPolicy
+from scvla.eval.rollout import EVAL_SEED_START, evaluate, residual_variant, run_episode
+from scvla.policies.base import ChunkExecutor
+from scvla.policies.factory import PolicySpec, build_policy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
 from scvla.train.residual import TrainResidualConfig, train_residual
+from scvla.train.runlog import training_curves
 
 pytestmark = pytest.mark.sim
 
@@ -48,21 +49,19 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
         actor = _nonzero_actor()
         res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0)
         res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5)
-        ref = ChunkedPolicy(load_policy(tiny_base, TASK), execute=5)
+        ref = ChunkExecutor(load_policy(tiny_base, TASK), execute=5)
         for p in (res0, res_on, ref):
             p.reset()
-        for p in (res0, res_on, ref.policy):
             p.reseed(7)
         obs, _ = env.reset(seed=7)
         planned_steps = []
         for t in range(30):  # the three see the same observations and the same flow noise
-            a0, planned = res0.act(obs)
-            a_on, _ = res_on.act(obs)
-            a_ref, planned_ref = ref.act(obs)
-            np.testing.assert_array_equal(a0, a_ref)  # bit for bit, although a_res != 0
-            assert a0.dtype == a_ref.dtype and planned == planned_ref
-            assert np.abs(res0.last_residual).max() > 0.1
-            assert np.abs(a_on - a_ref).max() > 1e-3  # lambda > 0 does change the action
+            out, out_on, want = res0.infer_batch([obs]), res_on.infer_batch([obs]), ref.act([obs])
+            a0, planned = out.actions[0, 0], bool(out.planned[0])
+            np.testing.assert_array_equal(a0, want.actions[0])  # bit for bit, although a_res != 0
+            assert a0.dtype == want.actions.dtype and planned == bool(want.planned[0])
+            assert np.abs(out.a_res).max() > 0.1
+            assert np.abs(out_on.actions[0, 0] - want.actions[0]).max() > 1e-3  # lambda > 0 does change the action
             if planned:
                 planned_steps.append(t)
             obs, *_ = env.step(a0)

@@ -31,7 +31,8 @@ from scvla.errors import ScvlaError
 from scvla.eval.rollout import EVAL_SEED_START, EvalConfig, run_eval
 from scvla.policies.loading import load_policy
 from scvla.serve import codec
-from scvla.serve.client import RemotePolicy, RemoteStepPolicy, connect
+from scvla.policies.base import PolicyInfo
+from scvla.serve.client import RemotePolicy, connect
 from scvla.serve.server import ServeConfig, ServerConfig, ServerThread
 from scvla.serve.sessions import load_served
 from scvla.train.residual import TrainResidualConfig, train_residual
@@ -130,7 +131,7 @@ def test_remote_eval_equals_in_process_for_base_plus_residual(tiny_residual, tmp
     local = run_eval(EvalConfig(checkpoint=tiny_residual, out=tmp_path / "local.json", **common))
     with _serve(tiny_residual) as s:
         policy = connect(s.uri)
-        assert isinstance(policy, RemoteStepPolicy) and policy.execute == 5
+        assert policy.info == PolicyInfo(chunk_length=1, execute=5)  # re-plans its base every 5 steps itself
         assert (policy.metadata["chunk_length"], policy.metadata["execute"]) == (1, 1)  # one action per step
         policy.close()
         remote = run_eval(EvalConfig(remote=s.uri, out=tmp_path / "remote.json", **common))

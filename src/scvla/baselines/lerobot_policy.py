@@ -3,7 +3,8 @@
 The policy runs in the isolated LeRobot venv (`lerobot_side/policy_server.py`); this side sends one
 observation per env step and gets one action back. LeRobot keeps its own observation history and action
 queue, so the policy executes exactly as LeRobot's evaluation would (DP 8 of 16, ACT 20 of 50). To the
-harness it is a per-step policy (`act(obs) -> (action, planned)`), like base + residual.
+harness it is a `Policy` of 1-action chunks that keeps its own re-planning period (`info.execute`) and
+marks the steps LeRobot planned a new chunk at, like base + residual. One server is one env.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ import os
 import struct
 import subprocess
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from scvla.baselines.lerobot_env import SIDE, lerobot_python
 from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
+from scvla.policies.base import BatchedPolicy, Chunks, PolicyInfo
 
 PRETRAINED = "pretrained_model"  # LeRobot's own saved policy inside our checkpoint folder
 
@@ -40,7 +43,7 @@ def _recv(stream) -> dict:
         return {k: z[k] for k in z.files}
 
 
-class LeRobotPolicy:
+class LeRobotPolicy(BatchedPolicy):
     """One LeRobot policy server per instance (per eval worker); closed with the instance."""
 
     def __init__(self, checkpoint: str | Path, task: str):
@@ -53,19 +56,25 @@ class LeRobotPolicy:
         self.proc = subprocess.Popen([str(lerobot_python()), str(SIDE / "policy_server.py"), str(pretrained)],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         hello = _recv(self.proc.stdout)
-        self.execute = int(hello["n_action_steps"])
         self.policy_type = str(hello["type"])
-        self.last: dict = {}
+        self.info = PolicyInfo(chunk_length=1, execute=int(hello["n_action_steps"]))
 
-    def reset(self) -> None:
+    def reset(self, envs: Sequence[int] | None = None) -> None:
         _send(self.proc.stdin, cmd=np.array("reset"))
         _recv(self.proc.stdout)
 
-    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, bool]:
-        _send(self.proc.stdin, cmd=np.array("act"), state=obs["state"], tcp_pose=obs["tcp_pose"],
-              gripper=obs["gripper"], task=np.array(self.instruction))
+    def reseed(self, seed: int) -> None:
+        pass  # LeRobot's own sampling noise is left as LeRobot's evaluation leaves it
+
+    def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
+        """The action LeRobot executes now (from its own queue), as a 1-action chunk; `planned`: a new chunk."""
+        if len(obs) != 1:
+            raise ValueError(f"LeRobotPolicy runs one env per policy server, got {len(obs)} observations")
+        o = obs[0]
+        _send(self.proc.stdin, cmd=np.array("act"), state=o["state"], tcp_pose=o["tcp_pose"], gripper=o["gripper"],
+              task=np.array(self.instruction))
         rep = _recv(self.proc.stdout)
-        return rep["action"].astype(np.float32), bool(rep["planned"])
+        return Chunks(actions=rep["action"].astype(np.float32)[None, None], planned=np.array([bool(rep["planned"])]))
 
     def close(self) -> None:
         if self.proc.poll() is None:

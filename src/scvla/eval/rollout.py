@@ -27,9 +27,11 @@ from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
-from scvla.policies.base import ChunkedPolicy
+from scvla.policies.base import ChunkExecutor, Policy
+from scvla.policies.factory import PolicySpec, build_policy
 from scvla.provenance import code_version, demo_provenance, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
+from scvla.train.runlog import training_curves
 
 EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
 # What each checkpoint kind's config.json must hold for `scvla eval` (checked before anything is built).
@@ -40,63 +42,25 @@ REQUIRED_META: dict[str, dict[str, type]] = {
 }
 
 
-@dataclass(frozen=True)
-class PolicySpec:
-    """How a worker builds the policy: picklable, so it crosses process boundaries."""
-
-    kind: str  # "spi", "residual", "lerobot" or "remote"
-    checkpoint: str
-    """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
-    lam: float | None = None
-    """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
-
-
-def build_policy(spec: PolicySpec, task: str, obs_mode: str | None):
-    if spec.kind == "spi":
-        from scvla.policies.loading import load_policy
-
-        return load_policy(spec.checkpoint, task, obs_mode=obs_mode)
-    if spec.kind == "residual":
-        from scvla.policies.residual import load_residual_policy
-
-        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam)
-    if spec.kind == "lerobot":
-        from scvla.baselines.lerobot_policy import LeRobotPolicy
-
-        return LeRobotPolicy(spec.checkpoint, task)
-    if spec.kind == "remote":  # one connection, so one server-side policy state, per worker
-        from scvla.serve.client import connect
-
-        return connect(spec.checkpoint, task=task)
-    raise ScvlaError(f"unknown policy kind {spec.kind!r}")
-
-
-def run_episode(env: ScvlaEnv, policy, seed: int, execute: int, ds_horizon: int = 5,
+def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horizon: int = 5,
                 frames: list | None = None) -> dict:
     """One closed-loop episode; returns its record (and appends rendered frames if asked).
 
-    A policy with its own per-step `act(obs) -> (action, planned)` (base + residual) is driven
-    step by step and keeps its own re-planning period, which must equal `execute`; any other
-    policy is a chunk policy, executed through `ChunkedPolicy`.
+    The policy's chunks are executed by a `ChunkExecutor` (`execute` actions each); a policy that keeps
+    its own re-planning period (base + residual, LeRobot) must be evaluated with that period.
     """
-    if hasattr(policy, "act"):
-        if getattr(policy, "execute", execute) != execute:
-            raise ScvlaError(f"this policy re-plans every {policy.execute} steps, not {execute}: "
-                             f"evaluate it with --execute {policy.execute}")
-        chunked = policy
-    else:
-        chunked = ChunkedPolicy(policy, execute=execute)
+    chunked = ChunkExecutor(policy, execute=execute)
     chunked.reset()
-    if hasattr(policy, "reseed"):
-        policy.reseed(seed)
+    chunked.reseed(seed)
     obs, _ = env.reset(seed=seed)
     tcp, grip, preds = [obs["tcp_pose"]], [obs["gripper"][0]], []
     success, length = False, env.cfg.episode_limit
     for t in range(env.cfg.episode_limit):
-        action, planned = chunked.act(obs)
-        if planned and ("progress" in chunked.last or "delta_state" in chunked.last):
-            preds.append((t, chunked.last.get("progress"), chunked.last.get("delta_state")))
-        obs, _, _, truncated, info = env.step(action)
+        step = chunked.act([obs])
+        if step.planned[0] and (step.progress is not None or step.delta_state is not None):
+            preds.append((t, None if step.progress is None else step.progress[0],
+                          None if step.delta_state is None else step.delta_state[0]))
+        obs, _, _, truncated, info = env.step(step.actions[0])
         tcp.append(obs["tcp_pose"])
         grip.append(obs["gripper"][0])
         if frames is not None:
@@ -242,23 +206,6 @@ def residual_variant(train_cfg: dict) -> str:
 
     return reward_variant(train_cfg.get("use_guidance", True), train_cfg.get("eta", "reference"),
                           train_cfg.get("r_env", "normalized_dense"))
-
-
-def training_curves(run_dir: Path) -> dict | None:
-    """The run's learning curves (episodes.csv and eval.csv rows), embedded in the result JSON so that
-    `scvla report` can redraw the Fig. 6 plots from results/ alone."""
-    import csv
-
-    out = {}
-    for name, cols in (("train", ("env_step", "success", "length")),
-                       ("eval", ("env_step", "success_rate", "mean_length"))):
-        path = run_dir / f"{'episodes' if name == 'train' else 'eval'}.csv"
-        if not path.exists():
-            continue
-        with open(path, newline="") as f:
-            out[name] = dict(columns=list(cols),
-                             rows=[[float(r[c]) for c in cols] for r in csv.DictReader(f) if all(r.get(c) for c in cols)])
-    return out or None
 
 
 def run_eval(cfg: EvalConfig) -> dict:

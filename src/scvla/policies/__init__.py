@@ -1,5 +1,5 @@
-"""Policies: one small interface (`Policy`) that the evaluation harness drives."""
+"""Policies: one batched contract (`Policy`) and one wrapper that executes its chunks (`ChunkExecutor`)."""
 
-from scvla.policies.base import ChunkedPolicy, Policy
+from scvla.policies.base import ChunkExecutor, Chunks, Policy, PolicyInfo
 
-__all__ = ["ChunkedPolicy", "Policy"]
+__all__ = ["ChunkExecutor", "Chunks", "Policy", "PolicyInfo"]

@@ -1,78 +1,134 @@
-"""Base + residual (paper Sec. "Online Action Refinement"), for evaluation: one action per env step.
+"""Base + residual (paper Sec. "Online Action Refinement"), batched over envs: one action per env step.
 
-    a_t = clip(a_base_t + lambda * a_res_t),   a_res_t = tanh(mean of pi_res(o_w_t))
+    a_t = clip(a_base_t + lambda * a_res_t),   a_res_t ~ pi_res(o_w_t)  (deterministic: tanh of its mean)
 
-The frozen SPI base policy is queried with the usual re-planning rule (`ChunkedPolicy`:
-the first `execute` actions of each 16-step chunk, then a new chunk); a_base_t is the
-current element of the chunk, p_hat and ds_hat come from the latest chunk, and
-o_w_t = (tcp_pose, gripper, ds_hat, p_hat) (`scvla.rl.imagination_obs`). The residual acts
-at every step, so this policy has the per-step interface `act(obs) -> (action, planned)`
-(the same as `ChunkedPolicy.act`), which the evaluation harness uses when a policy has it.
-With lambda = 0 the actions are the base policy's, bit for bit.
+The frozen SPI base policy runs under the usual re-planning rule (a `ChunkExecutor`: the first `execute`
+actions of each 16-step chunk, then a new chunk); a_base_t is the current element of the chunk, p_hat and
+ds_hat come from the chunk in force, and o_w_t = (tcp_pose, gripper, ds_hat, p_hat) (`scvla.rl.imagination_obs`).
+As a `Policy` it returns a new 1-action chunk every step, marked `planned` where the base re-planned.
+Two modes: deterministic (evaluation, serving) and stochastic (Stage II collection, sampled with the SAC
+agent's generator). With lambda = 0 the actions are the base policy's, bit for bit.
+
+Stage II also needs what the critic bootstraps from at the end of an episode: `end_episode` +
+`plan` + `next_inputs` give (o_w', a_base') at the true last observation, the base query for it
+batched with the step's other base queries.
 
 A base policy without the progress or delta-state head (an SPI ablation) gives zeros there.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
 
 from scvla.checkpoint import load_weights, read_meta, require
 from scvla.errors import ScvlaError
-from scvla.policies.base import ChunkedPolicy
+from scvla.policies.base import BatchedPolicy, ChunkExecutor, Chunks, Obs, Plan, Policy, PolicyInfo
 from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
 
 KIND = "sac_residual"  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
 
 
-def plan_imagination(plan: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(p_hat (1,), ds_hat (7,)) of a base-policy output; zeros for a head the policy lacks."""
-    p_hat = np.asarray(plan.get("progress", np.zeros(1)), dtype=np.float32).reshape(1)
-    ds_hat = np.asarray(plan.get("delta_state", np.zeros(7)), dtype=np.float32).reshape(7)
+def plan_imagination(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+    """(p_hat (1,), ds_hat (7,)) of a base chunk; zeros for a head the policy lacks."""
+    p_hat = np.asarray(np.zeros(1) if plan.progress is None else plan.progress, dtype=np.float32).reshape(1)
+    ds_hat = np.asarray(np.zeros(7) if plan.delta_state is None else plan.delta_state, dtype=np.float32).reshape(7)
     return p_hat, ds_hat
 
 
-class ResidualPolicy:
-    """A frozen SPI base policy plus a residual SAC actor (deterministic), scaled by `lam`."""
+@dataclass
+class ResidualChunks(Chunks):
+    """`Chunks` (1 action per row) plus what Stage II stores: o_w (B, 16), a_base (B, 7), a_res (B, 7)."""
 
-    def __init__(self, base, actor: ResidualActor, lam: float, execute: int = 5,
-                 action_low: float = -1.0, action_high: float = 1.0):
+    o_w: np.ndarray | None = None
+    a_base: np.ndarray | None = None
+    a_res: np.ndarray | None = None
+
+
+class ResidualPolicy(BatchedPolicy):
+    """A frozen base policy plus a residual SAC actor scaled by `lam`, for `num_envs` envs at once.
+
+    deterministic: a_res = tanh(mean) (evaluation); otherwise sampled with `generator` (training collection).
+    """
+
+    def __init__(self, base: Policy, actor: ResidualActor, lam: float, execute: int = 5,
+                 action_low: float = -1.0, action_high: float = 1.0, num_envs: int = 1,
+                 deterministic: bool = True, generator: torch.Generator | None = None):
         if not lam >= 0:
             raise ValueError(f"ResidualPolicy.lam must be >= 0, got {lam!r}")
-        self.base, self.actor, self.lam, self.execute = base, actor, float(lam), execute
+        self.base = ChunkExecutor(base, execute, num_envs)
+        self.actor, self.lam, self.execute, self.num_envs = actor, float(lam), execute, num_envs
         self.low, self.high = action_low, action_high
-        self.chunked = ChunkedPolicy(base, execute=execute)
-        self.last_residual = np.zeros(7, dtype=np.float32)  # a_res of the last step (for inspection)
+        self.deterministic, self.generator = deterministic, generator
+        self.info = PolicyInfo(chunk_length=1, execute=execute)
+        self.device = next(actor.parameters()).device
+        self._final_obs: dict[int, Obs] = {}  # ended episodes whose chunk was spent: base query due at `plan`
+        self._final_inputs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # env -> (o_w', a_base') there
 
-    @property
-    def last(self) -> dict[str, np.ndarray]:
-        """The latest base chunk (actions, progress, delta_state), as `ChunkedPolicy.last`."""
-        return self.chunked.last
-
-    def reset(self) -> None:
-        self.chunked.reset()
+    def reset(self, envs: Sequence[int] | None = None) -> None:
+        self.base.reset(envs)
 
     def reseed(self, seed: int) -> None:
-        if hasattr(self.base, "reseed"):
-            self.base.reseed(seed)
+        self.base.reseed(seed)
+
+    def imagination(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p_hat (N, 1), ds_hat (N, 7)) of the base chunks in force."""
+        p_hat, ds_hat = zip(*(plan_imagination(p) for p in self.base.plans))
+        return np.stack(p_hat), np.stack(ds_hat)
+
+    @staticmethod
+    def _inputs(obs: Obs, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+        """(o_w (16,), a_base (7,)) at `obs` under `plan`, without executing anything."""
+        p_hat, ds_hat = plan_imagination(plan)
+        o_w = imagination_obs(obs["tcp_pose"][None], obs["gripper"][None], ds_hat[None], p_hat[None])[0]
+        return o_w, plan.actions[0]
+
+    def end_episode(self, env: int, final_obs: Obs) -> None:
+        """The env's episode ended at `final_obs`: keep (o_w', a_base') there (from the chunk in force if it has an
+        action left, else from a base chunk that the next `plan` draws at final_obs) and start the env afresh."""
+        if self.base.remaining(env):
+            self._final_inputs[env] = self._inputs(final_obs, self.base.plans[env])
+        else:
+            self._final_obs[env] = final_obs
+        self.base.drop(env)
+
+    def plan(self, obs: Sequence[Obs]) -> list[int]:
+        """ONE base query: at the final observations `end_episode` left, then for every env whose chunk ran out.
+        -> the envs with a new chunk. (`infer_batch` does this itself; Stage II calls it first, to store and
+        checkpoint between the base query and the residual's sample.)"""
+        finals = list(self._final_obs.items())
+        self._final_obs = {}
+        planned, final_plans = self.base.plan(obs, extra=finals)
+        for (env, o), plan in zip(finals, final_plans):
+            self._final_inputs[env] = self._inputs(o, plan)
+        return planned
+
+    def next_inputs(self, obs: Sequence[Obs]) -> tuple[np.ndarray, np.ndarray]:
+        """(o_w (N, 16), a_base (N, 7)) that each env's next step starts from, without executing it: at the true last
+        observation where an episode just ended, else at `obs` (call after `plan`)."""
+        rows = [self._final_inputs.pop(i) if i in self._final_inputs else self._inputs(obs[i], self.base.plans[i])
+                for i in range(self.num_envs)]
+        return np.stack([o for o, _ in rows]), np.stack([a for _, a in rows])
 
     @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, bool]:
-        """The action to execute now, and whether a new base chunk was planned for it."""
-        a_base, planned = self.chunked.act(obs)  # (7,)
-        p_hat, ds_hat = plan_imagination(self.chunked.last)
-        o_w = imagination_obs(obs["tcp_pose"][None], obs["gripper"][None], ds_hat[None], p_hat[None])  # (1, 16)
-        a_res, _, _ = self.actor(torch.from_numpy(o_w), deterministic=True)  # (1, 7)
-        self.last_residual = a_res[0].numpy()
-        return combine_action(a_base, self.last_residual, self.lam, self.low, self.high), planned
-
-    def infer(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """`Policy` protocol: one step as a 1-action chunk, plus the latest imagination (stateful)."""
-        action, _ = self.act(obs)
-        return dict(self.chunked.last, actions=action[None])
+    def infer_batch(self, obs: Sequence[Obs], envs: Sequence[int] | None = None) -> ResidualChunks:
+        """The actions to execute now for all envs (obs in env order), as 1-action chunks."""
+        if len(obs) != self.num_envs or (envs is not None and list(envs) != list(range(self.num_envs))):
+            raise ValueError(f"ResidualPolicy acts on all its {self.num_envs} envs every step, in env order")
+        step = self.base.act(obs)  # a_base (N, 7) of the chunks in force
+        p_hat, ds_hat = self.imagination()
+        o_w = imagination_obs(np.stack([o["tcp_pose"] for o in obs]), np.stack([o["gripper"] for o in obs]),
+                              ds_hat, p_hat)  # (N, 16)
+        a_res, _, _ = self.actor(torch.as_tensor(o_w, device=self.device), deterministic=self.deterministic,
+                                 generator=self.generator)
+        a_res = a_res.cpu().numpy()  # (N, 7)
+        action = combine_action(step.actions, a_res, self.lam, self.low, self.high)
+        return ResidualChunks(actions=action[:, None], progress=step.progress, delta_state=step.delta_state,
+                              planned=step.planned, o_w=o_w, a_base=step.actions, a_res=a_res)
 
 
 def build_actor(sac: dict) -> ResidualActor:

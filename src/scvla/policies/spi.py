@@ -9,7 +9,7 @@ TCP pose (7) + gripper (1). Normalisation statistics travel inside the checkpoin
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Sequence
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from scvla.data.dataset import Normalizer
 from scvla.models import dit as D
 from scvla.models.dit import DiT, DiTConfig
 from scvla.models.encoders import LanguageEncoder, ObservationEncoder, RGBEncoder, StateEncoder
+from scvla.policies.base import BatchedPolicy, Chunks, PolicyInfo
 
 Ablation = Literal["full", "no_ds", "no_progress", "no_both"]
 ABLATIONS: dict[str, tuple[bool, bool]] = {  # (use_progress, use_delta_state)
@@ -129,8 +130,8 @@ class SPIPolicyModel(nn.Module):
         return self.dit.sample(self.obs_tokens(batch), batch[keys.PROPRIO], noise=noise, generator=generator)
 
 
-class SPIPolicy:
-    """A `Policy`: env observation -> action chunk, progress and delta-state in env units."""
+class SPIPolicy(BatchedPolicy):
+    """A `Policy`: env observations -> action chunks, progress and delta-state in env units."""
 
     def __init__(self, model: SPIPolicyModel, task: str, seed: int = 0):
         if task not in model.normalizer.tasks:
@@ -142,15 +143,13 @@ class SPIPolicy:
         self.task, self.task_index = task, model.normalizer.tasks.index(task)
         self.generator = torch.Generator().manual_seed(seed)
         self.seed = seed
-
-    def reset(self) -> None:
-        pass  # stateless between chunks
+        self.info = PolicyInfo(chunk_length=model.dit_cfg.action_horizon)  # stateless between chunks: no reset
 
     def reseed(self, seed: int) -> None:
         """Fix the flow noise stream (the harness does this per episode seed)."""
         self.generator.manual_seed(seed)
 
-    def batch_from_obs(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
+    def batch_from_obs(self, obs_list: Sequence[dict]) -> dict[str, torch.Tensor]:
         n = self.model.normalizer
         width = len(n.state[self.task].mean)
         if any(o["state"].shape[-1] != width for o in obs_list):
@@ -167,20 +166,11 @@ class SPIPolicy:
             batch[keys.RGB] = torch.from_numpy(np.stack([o["rgb"] for o in obs_list]))
         return batch
 
-    def infer_batch(self, obs_list: list[dict]) -> list[dict[str, np.ndarray]]:
-        """One chunk for each of several observations (one forward pass for all envs)."""
+    def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
+        """One chunk for each observation, one forward pass (and one draw of flow noise) for all."""
         n = self.model.normalizer
-        out = self.model.sample(self.batch_from_obs(obs_list), generator=self.generator)
-        actions = n.action.unnormalize(out["actions"].numpy())
-        results = []
-        for i in range(len(obs_list)):
-            r = {"actions": np.clip(actions[i], -1.0, 1.0)}
-            if out["progress"] is not None:
-                r["progress"] = np.clip(out["progress"][i].numpy(), 0.0, 1.0)
-            if out["delta_state"] is not None:
-                r["delta_state"] = n.delta_state.unnormalize(out["delta_state"][i].numpy())
-            results.append(r)
-        return results
-
-    def infer(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return self.infer_batch([obs])[0]
+        out = self.model.sample(self.batch_from_obs(obs), generator=self.generator)
+        return Chunks(actions=np.clip(n.action.unnormalize(out["actions"].numpy()), -1.0, 1.0),  # (B, H, 7)
+                      progress=None if out["progress"] is None else np.clip(out["progress"].numpy(), 0.0, 1.0),
+                      delta_state=None if out["delta_state"] is None else n.delta_state.unnormalize(
+                          out["delta_state"].numpy()))

@@ -4,19 +4,21 @@
     policy.reset(); policy.reseed(seed)        # per episode (optional for a robot)
     out = policy.infer(obs)                    # {"actions": (16, 7), "progress": (1,), "delta_state": (7,)}
 
-A residual server gives a `RemoteStepPolicy`, a per-step policy like `ResidualPolicy`:
-`act(obs) -> (action, planned)`, with `last` holding the latest base plan's progress and delta-state.
+It is a `Policy` like any other (`infer_batch` on one env's observation): a residual server sends a 1-action
+chunk every step, marked `planned` where its base re-planned, and `info.execute` is its base's period.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Sequence
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidStatus, InvalidURI
 from websockets.sync.client import ClientConnection, connect as ws_connect
 
 from scvla.errors import ScvlaError
+from scvla.policies.base import BatchedPolicy, Chunks, PolicyInfo
 from scvla.serve import codec
 from scvla.serve import protocol as P
 
@@ -48,14 +50,17 @@ def _open(uri: str, api_key: str | None, timeout: float) -> tuple[ClientConnecti
     return ws, metadata
 
 
-class RemotePolicy:
-    """A chunk policy served by `scvla serve` (one websocket connection, one policy state on the server)."""
+class RemotePolicy(BatchedPolicy):
+    """A policy served by `scvla serve` (one websocket connection, one policy state on the server, one env)."""
 
     def __init__(self, uri: str, api_key: str | None = None, timeout: float = 30.0):
         self.uri, self.timeout = uri, timeout
         self.ws, self.metadata = _open(uri, api_key, timeout)
         self.keys = list(self.metadata["observation"])
         self.last_timing: dict = {}
+        per_step = self.metadata["policy_kind"] == "residual"  # re-plans its base chunk server-side
+        self.info = PolicyInfo(chunk_length=int(self.metadata["chunk_length"]),
+                               execute=int(self.metadata["checkpoint"]["execute"]) if per_step else None)
 
     def request(self, msg: dict) -> dict:
         """Send one message, return its reply; a server error becomes an `ScvlaError`."""
@@ -71,28 +76,21 @@ class RemotePolicy:
             raise ScvlaError(f"policy server at {self.uri}: {reply[P.ERROR]}")
         return reply
 
-    def _infer_reply(self, obs: dict[str, np.ndarray]) -> dict:
-        reply = self.request({k: obs[k] for k in self.keys})
-        self.last_timing = reply.get(P.SERVER_TIMING, {})
-        return reply
-
-    @staticmethod
-    def _as_policy_output(reply: dict) -> dict[str, np.ndarray]:
-        out = {"actions": reply[P.ACTIONS]}
-        if P.P_HAT in reply:  # float32 -> float -> float32 is exact
-            out["progress"] = np.array([reply[P.P_HAT]], dtype=np.float32)
-        if P.DS_HAT in reply:
-            out["delta_state"] = np.array(reply[P.DS_HAT], dtype=np.float32)
-        return out
-
-    def reset(self) -> None:
+    def reset(self, envs: Sequence[int] | None = None) -> None:
         self.request({P.CONTROL: P.RESET})
 
     def reseed(self, seed: int) -> None:
         self.request({P.CONTROL: P.RESEED, P.SEED: int(seed)})
 
-    def infer(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return self._as_policy_output(self._infer_reply(obs))
+    def infer_batch(self, obs: Sequence[dict[str, np.ndarray]], envs: Sequence[int] | None = None) -> Chunks:
+        if len(obs) != 1:
+            raise ValueError(f"RemotePolicy serves one env per connection, got {len(obs)} observations")
+        reply = self.request({k: obs[0][k] for k in self.keys})
+        self.last_timing = reply.get(P.SERVER_TIMING, {})
+        return Chunks(actions=reply[P.ACTIONS][None],  # p_hat, ds_hat: float32 -> float -> float32 is exact
+                      progress=np.array([[reply[P.P_HAT]]], dtype=np.float32) if P.P_HAT in reply else None,
+                      delta_state=np.array([reply[P.DS_HAT]], dtype=np.float32) if P.DS_HAT in reply else None,
+                      planned=np.array([bool(reply[P.PLANNED])]) if P.PLANNED in reply else None)
 
     def close(self) -> None:
         self.ws.close()
@@ -104,34 +102,13 @@ class RemotePolicy:
         self.close()
 
 
-class RemoteStepPolicy(RemotePolicy):
-    """A per-step policy (base + residual) served by `scvla serve`: `act(obs) -> (action, planned)`."""
-
-    def __init__(self, uri: str, api_key: str | None = None, timeout: float = 30.0):
-        super().__init__(uri, api_key, timeout)
-        self.execute = int(self.metadata["checkpoint"]["execute"])  # the base chunk's re-planning period
-        self.last: dict[str, np.ndarray] = {}
-
-    def reset(self) -> None:
-        super().reset()
-        self.last = {}
-
-    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, bool]:
-        reply = self._infer_reply(obs)
-        self.last = self._as_policy_output(reply)
-        return reply[P.ACTIONS][0], bool(reply[P.PLANNED])
-
-
 def connect(uri: str, api_key: str | None = None, task: str | None = None, timeout: float = 30.0) -> RemotePolicy:
-    """The policy served at `uri`, as the class its kind needs; `task` (if given) must be the served one."""
+    """The policy served at `uri`; `task` (if given) must be the served one."""
     policy = RemotePolicy(uri, api_key, timeout)
     served = policy.metadata["task"]
     if task is not None and task != served:
         policy.close()
         raise ScvlaError(f"the server at {uri} serves {served!r}, not {task!r}: evaluate with --task {served}")
-    if policy.metadata["policy_kind"] == "residual":
-        policy.close()
-        return RemoteStepPolicy(uri, api_key, timeout)
     return policy
 
 

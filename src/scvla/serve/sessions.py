@@ -5,10 +5,11 @@ policy's state: the flow-noise generator and, for base + residual, the base chun
 Connections therefore never see each other's noise stream or chunk queue. The shared modules are
 only read (`eval()`, no_grad), so concurrent inferences in the server's thread pool are safe.
 
-Served kinds, through the same `Policy` contract the evaluation harness uses:
-  spi       a chunk policy: one observation -> the chunk (16 x 7); execute `execute` actions, then re-plan
-  residual  base + residual, a per-step policy: one observation -> one action (a 1 x 7 chunk); the base
-            chunk is re-planned server-side every `execute` steps, so a client sends every control step
+Served kinds, through the same `Policy` contract the evaluation harness uses (`infer`, one observation):
+  spi       one observation -> the chunk (16 x 7); execute `execute` actions, then re-plan
+  residual  base + residual: one observation -> one action (a 1 x 7 chunk) and whether the base re-planned
+            ("planned"); the base chunk is re-planned server-side every `execute` steps, so a client sends
+            every control step
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from scvla.checkpoint import read_meta
 from scvla.errors import ScvlaError
+from scvla.policies.base import Policy
 from scvla.serve import protocol as P
 
 ACTION_DIM = 7  # pd_ee_delta_pose: 3 position + 3 rotation (axis-angle) deltas + gripper, in [-1, 1]
@@ -30,8 +32,8 @@ CONTROL_MODE = "pd_ee_delta_pose"
 class Session:
     """One connection's policy: `step(obs)` -> the reply's payload (without server_timing)."""
 
-    def __init__(self, policy, per_step: bool):
-        self.policy, self.per_step = policy, per_step
+    def __init__(self, policy: Policy):
+        self.policy = policy
 
     def reset(self) -> None:
         self.policy.reset()
@@ -40,12 +42,10 @@ class Session:
         self.policy.reseed(seed)
 
     def step(self, obs: dict[str, np.ndarray]) -> dict:
-        if self.per_step:
-            action, planned = self.policy.act(obs)
-            out, reply = self.policy.last, {P.ACTIONS: action[None], P.PLANNED: bool(planned)}
-        else:
-            out = self.policy.infer(obs)
-            reply = {P.ACTIONS: out["actions"]}
+        out = self.policy.infer(obs)
+        reply = {P.ACTIONS: out["actions"]}
+        if "planned" in out:  # a policy that re-plans itself (base + residual)
+            reply[P.PLANNED] = bool(out["planned"])
         # plain numbers, not arrays: openpi's ActionChunkBroker slices every array along the chunk axis
         if "progress" in out:
             reply[P.P_HAT] = float(out["progress"][0])
@@ -67,10 +67,10 @@ class ServedPolicy:
     """Actions a client executes from each reply before sending the next observation."""
     record: dict
     """What `scvla eval --remote` records about the served checkpoint (no server paths)."""
-    new_policy: Callable[[], object]
+    new_policy: Callable[[], Policy]
 
     def new_session(self) -> Session:
-        return Session(self.new_policy(), per_step=self.kind == "residual")
+        return Session(self.new_policy())
 
     def metadata(self) -> dict:
         return {

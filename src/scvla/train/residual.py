@@ -1,15 +1,17 @@
 """Stage II: online action refinement (OAR) with residual SAC (`scvla train-residual`), Algorithm 1.
 
-Reads top to bottom: config -> run folder and resume -> envs and frozen base policy -> loop.
-One loop iteration advances all `num_envs` environments by one step (num_envs transitions):
+Reads top to bottom: config -> guidance geometry -> the run's named steps (`OnlineRefinement`) ->
+`train_residual`, which sets the run up (or resumes it) and loops. One iteration advances all `num_envs`
+environments by one step (num_envs transitions), Algorithm 1 line by line:
 
-    1. query the base policy ONCE (one batched `infer_batch`) for every env whose chunk ran out,
-       and for every finished episode whose chunk ran out at its true last observation;
-    2. complete last step's transitions with (o_w', a_base') and add them to the replay buffer;
-    3. evaluate / checkpoint when due (the buffer then holds every transition before `step`);
-    4. a = clip(a_base + lambda(step) * a_res), a_res ~ pi_res(o_w); step the envs;
-    5. r = eta(p_hat) * w_guide * r_guide + r_env - c, every term logged;
-    6. every `training_freq` transitions, once the schedule allows: `updates_per_train` SAC updates.
+    query_base   (a_base, p_hat, ds_hat) ~ pi_base: ONE batched base query for every env whose chunk ran out,
+                 and for every finished episode whose chunk ran out, at its true last observation
+    store        last step's transitions, completed with (o_w', a_base'), into the replay buffer
+    evaluate / checkpoint when due (the buffer then holds every transition before `step`)
+    collect      a = clip(a_base + lambda(step) * a_res), a_res ~ pi_res(o_w) (the `ResidualPolicy` in its
+                 stochastic mode); step the envs; r = eta(p_hat) * w_guide * r_guide + r_env - c
+    update       every `training_freq` transitions, once the schedule allows: `updates_per_train` SAC updates
+    log_period   reward terms, schedule, speed, a diagnostics row (`scvla.train.runlog`)
 
 Guidance (reference code, `guide_origin="step"`): each base chunk fixes a goal point
 P_goal = P_plan + R_plan ds_hat_pos (the local-frame prediction rotated into the world), and
@@ -24,7 +26,6 @@ transitions up to the checkpoint are in the buffer). Pass a larger `total_steps`
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import re
@@ -45,19 +46,18 @@ from scvla.envs.vector import VectorEnv
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import run_episode, summarize
 from scvla.seeds import DEV_SEED_START, RL_SEEDS_PER_RUN, RL_TRAIN_SEED_START
-from scvla.io import atomic_path, write_json_atomic
+from scvla.io import write_json_atomic
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
 from scvla.provenance import code_version
 from scvla.data.dataset import Normalizer
-from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward,
-                      get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
+from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
+                      guidance_reward, rotate_to_world, sac_config_for)
 from scvla.rl.config import PAPER_TASKS
 from scvla.rl.variants import file_name, reward_variant
-from scvla.train.diagnostics import FIELDS as DIAG_FIELDS
-from scvla.train.diagnostics import FILE as DIAG_FILE
 from scvla.train.diagnostics import Diagnostics, plot_diagnostics
+from scvla.train.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
 
 Budget = Literal["paper", "cpu", "tiny"]
@@ -67,9 +67,6 @@ SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residua
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
 PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
 TRAIN_SEED_START = RL_TRAIN_SEED_START  # training episodes never overlap demo, test or development seeds
-EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "return", "env_return",
-                  "guide_return", "lam", "phase")
-EVAL_FIELDS = ("env_step", "episodes", "success_rate", "mean_length", "mean_length_success", "lam")
 # Switches that do not change what a run computes (a resumed run may change them).
 NOT_IDENTITY = ("progress", "resume", "num_threads", "total_steps", "eval_every", "eval_episodes", "ckpt_every",
                 "save_buffer", "out", "base")
@@ -215,71 +212,33 @@ def scale_report(sac: SACConfig, action_std) -> dict:
                 train_over_base_pos_std=sac.residual_scale_train / max(pos_std, 1e-9))
 
 
-# ----------------------------------------------------------------------------- per-env bookkeeping
+# ----------------------------------------------------------------------------- guidance geometry
 
 
 @dataclass
-class Plan:
-    """The base chunk in force for one env."""
+class Goal:
+    """Where a base chunk's imagination says the TCP goes, fixed when the chunk is planned (guidance reward)."""
 
-    actions: list[np.ndarray]  # base actions still to execute, each (7,)
-    p_hat: np.ndarray  # (1,)
-    ds_hat: np.ndarray  # (7,)
     origin: np.ndarray  # (3,) TCP position when the chunk was planned
-    goal: np.ndarray  # (3,) P_goal = origin + R ds_hat_pos (world frame)
+    point: np.ndarray  # (3,) P_goal = origin + R ds_hat_pos (world frame)
 
 
-def make_plan(out: dict, obs: dict, execute: int, local_frame: bool) -> Plan:
-    p_hat, ds_hat = plan_imagination(out)
+def chunk_goal(obs: dict, ds_hat: np.ndarray, local_frame: bool) -> Goal:
     pos, quat = obs["tcp_pose"][:3].astype(np.float64), obs["tcp_pose"][3:]
     offset = rotate_to_world(quat, ds_hat[:3]) if local_frame else ds_hat[:3].astype(np.float64)
-    return Plan(list(out["actions"][:execute]), p_hat, ds_hat, pos, pos + offset)
+    return Goal(pos, pos + offset)
 
 
 @dataclass
-class Pending:
-    """A transition waiting for (o_w', a_base'), known only after the next base query."""
+class Transition:
+    """Last step's transitions of all envs, waiting for (o_w', a_base'): known after the next base query."""
 
-    o_w: np.ndarray
-    a_base: np.ndarray
-    a_res: np.ndarray
+    o_w: np.ndarray  # (N, 16)
+    a_base: np.ndarray  # (N, 7)
+    a_res: np.ndarray  # (N, 7)
     lam: float
-    reward: float
-    terminated: bool
-    final_obs: dict | None = None  # the episode ended here: its true last observation
-    final_plan: Plan | None = None  # ... and the chunk in force there, if it had actions left
-
-
-def o_w_of(obs_list: list[dict], plans: list[Plan]) -> np.ndarray:
-    return imagination_obs(np.stack([o["tcp_pose"] for o in obs_list]), np.stack([o["gripper"] for o in obs_list]),
-                           np.stack([p.ds_hat for p in plans]), np.stack([p.p_hat for p in plans]))  # (N, 16)
-
-
-class CsvLog:
-    """Append-only CSV, flushed per row; on resume, rows after the resumed step are dropped."""
-
-    def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None):
-        self.path, self.fields = path, fields
-        if resume_step is not None and path.exists():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["env_step"]) <= resume_step]
-            with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fields)
-                w.writeheader()
-                w.writerows(rows)
-        new = not path.exists()
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fields)
-        if new:
-            self.writer.writeheader()
-            self.file.flush()
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
+    reward: np.ndarray  # (N,)
+    terminated: np.ndarray  # (N,) bool
 
 
 def _comparable(record: dict) -> dict:
@@ -293,6 +252,212 @@ def evaluate_live(env: ScvlaEnv, policy: ResidualPolicy, episodes: int, execute:
     # Development seeds: the periodic evaluation steers nothing, but test seeds are kept for final rows only.
     records = [run_episode(env, policy, DEV_SEED_START + k, execute, ds_horizon) for k in range(episodes)]
     return dict(summarize(records), mean_length=float(np.mean([r["length"] for r in records])))
+
+
+class OnlineRefinement:
+    """One Stage II run: its state and the named steps of Algorithm 1 (module docstring), which `train_residual`
+    calls in order. The store and checkpoint sit between the base query and the residual's sample, so that a
+    checkpoint holds the transitions of every step before it, completed by that step's base query.
+    """
+
+    def __init__(self, cfg: TrainResidualConfig, sac: SACConfig, schedule: ResidualSchedule, base: SPIPolicy,
+                 agent: SACAgent, rb: ReplayBuffer, env_cfg: EnvConfig, ckpt: Path, meta: dict, ds_horizon: int):
+        self.cfg, self.sac, self.schedule, self.base, self.agent, self.rb = cfg, sac, schedule, base, agent, rb
+        self.env_cfg, self.ckpt, self.meta, self.ds_horizon = env_cfg, ckpt, meta, ds_horizon
+        self.n = n = cfg.num_envs
+        self.eval_every, self.eval_episodes, self.ckpt_every = cfg.cadence()
+        self.step, self.updates, self.episodes = 0, 0, 0
+        self.next_train, self.next_eval, self.next_ckpt = sac.learning_starts + sac.training_freq, 0, self.ckpt_every
+        self.ep_index = [0] * n  # index of the episode running in each env (its seed follows from it)
+        # Training collection: the residual sampled with the agent's generator, lambda set per step.
+        self.policy = ResidualPolicy(base, agent.actor, 0.0, cfg.execute, sac.action_low, sac.action_high,
+                                     num_envs=n, deterministic=False, generator=agent.generator)
+        self.eval_policy = ResidualPolicy(SPIPolicy(base.model, cfg.task), agent.actor, schedule.lam_eval(),
+                                          cfg.execute, sac.action_low, sac.action_high)
+        self.goals: list[Goal | None] = [None] * n
+        self.pending: Transition | None = None
+        self.lam = 0.0
+        self.recent = deque(maxlen=20)  # (success, length) of the latest training episodes
+        self.ep_ret, self.ep_env, self.ep_guide, self.ep_len = (np.zeros(n) for _ in range(4))
+        self.terms_acc: dict[str, list[float]] = {}
+        self.diag = Diagnostics()
+        self.eval_env: ScvlaEnv | None = None
+        self.last_eval: dict | None = None
+        self.start = 0
+
+    def restore(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.base.generator.set_state(state["base_generator"])
+        torch.set_rng_state(state["torch_rng"])
+        if state["buffer"] is not None:
+            self.rb.load_state_dict(state["buffer"])
+        self.rb.rng.bit_generator.state = state["buffer_rng"]
+        self.step, self.updates, self.episodes = state["step"], state["updates"], state["episodes"]
+        self.next_train, self.next_eval, self.next_ckpt = state["next_train"], state["next_eval"], state["next_ckpt"]
+        self.ep_index = [k + 1 for k in state["ep_index"]]  # episodes in flight are dropped
+
+    def open_logs(self, resumed: bool) -> None:
+        from tqdm import tqdm
+
+        self.start = self.step
+        self.log = RunLog(self.cfg.run_dir(), self.start, resumed)
+        self.venv = VectorEnv(self.env_cfg, self.n)
+        self.bar = tqdm(total=self.sac.total_steps, initial=self.start, desc="train-residual",
+                        disable=not self.cfg.progress, dynamic_ncols=True)
+        self.next_log = self.step + self.sac.training_freq
+        self.t0, self.eval_seconds, self.sps = time.time(), 0.0, 0.0
+
+    def seed_of(self, env: int, k: int) -> int:
+        return TRAIN_SEED_START + RL_SEEDS_PER_RUN * self.cfg.seed + k * self.n + env
+
+    def reset_envs(self) -> None:
+        self.obs = self.venv.reset([self.seed_of(i, self.ep_index[i]) for i in range(self.n)])
+
+    def query_base(self) -> None:
+        for i in self.policy.plan(self.obs):  # each new chunk fixes a goal point
+            _, ds_hat = plan_imagination(self.policy.base.plans[i])
+            self.goals[i] = chunk_goal(self.obs[i], ds_hat, self.sac.guide_local_frame)
+
+    def store(self) -> None:
+        if self.pending is None:
+            return
+        p = self.pending
+        o_w_next, a_base_next = self.policy.next_inputs(self.obs)
+        self.rb.add(p.o_w, p.a_base, p.a_res, p.reward, o_w_next, a_base_next, p.terminated.astype(np.float32),
+                    lam=np.full(self.n, p.lam))
+        self.pending = None
+
+    def evaluate(self) -> None:
+        t_eval = time.time()
+        if self.eval_env is None:
+            self.eval_env = ScvlaEnv(self.env_cfg)
+        self.last_eval = evaluate_live(self.eval_env, self.eval_policy, self.eval_episodes, self.cfg.execute,
+                                       self.ds_horizon)
+        self.log.evaluation(self.step, self.last_eval, self.schedule.lam_eval())
+        while self.next_eval <= self.step:
+            self.next_eval += self.eval_every
+        self.eval_seconds += time.time() - t_eval
+
+    def checkpoint(self, done: bool = False) -> None:
+        if not done:
+            while self.next_ckpt <= self.step:
+                self.next_ckpt += self.ckpt_every
+        train_state = dict(step=self.step, updates=self.updates, episodes=self.episodes, next_train=self.next_train,
+                           next_eval=self.next_eval, next_ckpt=self.next_ckpt, ep_index=self.ep_index,
+                           agent=self.agent.state_dict(), base_generator=self.base.generator.get_state(),
+                           torch_rng=torch.get_rng_state(),
+                           buffer=self.rb.state_dict() if self.cfg.save_buffer else None,
+                           buffer_rng=self.rb.rng.bit_generator.state)
+        save_checkpoint(self.ckpt, self.agent.actor, dict(self.meta, step=self.step, updates=self.updates, done=done),
+                        train_state)
+
+    def collect(self) -> None:
+        sac, n = self.sac, self.n
+        self.lam = self.policy.lam = self.schedule.lam(self.step)
+        pos_t = np.stack([o["tcp_pose"][:3] for o in self.obs]).astype(np.float64)  # (N, 3)
+        p_hat, _ = self.policy.imagination()  # (N, 1), of the chunks in force at t
+        out = self.policy.infer_batch(self.obs)  # base action of the chunk in force + sampled scaled residual
+        self.diag.add("a_res_abs_mean", np.abs(out.a_res))
+        self.diag.add("a_res_abs_max", np.abs(out.a_res))
+        reset_seeds = [self.seed_of(i, self.ep_index[i] + 1) for i in range(n)]
+        next_obs, r_env, term, trunc, infos = self.venv.step(out.actions[:, 0], reset_seeds)
+        self.step += n
+
+        # r = eta(p_hat) * w_guide * r_guide + r_env - c (p_hat, P_goal of the chunk in force at t).
+        last_obs = [info["final_obs"] if (term[i] or trunc[i]) else next_obs[i] for i, info in enumerate(infos)]
+        pos_next = np.stack([o["tcp_pose"][:3] for o in last_obs]).astype(np.float64)
+        origin = pos_t if self.cfg.guide_origin == "step" else np.stack([g.origin for g in self.goals])
+        goal = np.stack([g.point for g in self.goals])
+        r_guide = guidance_reward(origin, pos_next, np.zeros((n, 4)), goal - origin,
+                                  min_norm=sac.guide_min_norm, local_frame=False)
+        terms = final_reward(r_guide, p_hat, r_env, w_guide=sac.w_guide, time_penalty=sac.time_penalty,
+                             eta=sac.eta_schedule, use_guidance=sac.use_guidance)
+        for k, v in terms.as_dict().items():
+            self.terms_acc.setdefault(k, []).append(float(v.mean()))
+            self.diag.add(k, v)
+        done_chunks = [i for i in range(n) if not self.policy.base.remaining(i)]  # imagination vs what happened
+        if done_chunks:
+            self.diag.add("ds_align_err_m", [float(np.linalg.norm(pos_next[i] - self.goals[i].point))
+                                             for i in done_chunks])
+        self.ep_ret += terms.total
+        self.ep_env += terms.env
+        self.ep_guide += terms.guide_term
+        self.ep_len += 1
+        self.pending = Transition(out.o_w, out.a_base, out.a_res, self.lam,
+                                  np.array([float(x) for x in terms.total]), np.array([bool(x) for x in term]))
+        for i in range(n):
+            if term[i] or trunc[i]:
+                self.policy.end_episode(i, infos[i]["final_obs"])
+                self.end_episode(i, bool(infos[i]["success"]))
+        self.obs = next_obs
+
+    def end_episode(self, i: int, success: bool) -> None:
+        self.episodes += 1
+        self.recent.append((success, int(self.ep_len[i])))
+        self.log.episode(dict(env_step=self.step, episode=self.episodes, env=i, seed=self.seed_of(i, self.ep_index[i]),
+                              success=int(success), length=int(self.ep_len[i]), **{"return": float(self.ep_ret[i])},
+                              env_return=float(self.ep_env[i]), guide_return=float(self.ep_guide[i]), lam=self.lam,
+                              phase=self.schedule.phase(self.step - self.n).name.lower()))
+        self.ep_index[i] += 1
+        self.ep_ret[i] = self.ep_env[i] = self.ep_guide[i] = self.ep_len[i] = 0.0
+
+    def update(self) -> None:
+        sac = self.sac
+        if not self.schedule.updates_allowed(self.step):
+            return
+        while self.step >= self.next_train:
+            self.next_train += sac.training_freq
+            if len(self.rb) < sac.batch_size:
+                continue  # resumed without the buffer: refill first
+            round_stats: dict[str, list[float]] = {}
+            for _ in range(sac.updates_per_train):
+                for k, v in self.agent.update(self.rb.sample(sac.batch_size), lam=self.schedule.lam(self.step)).items():
+                    round_stats.setdefault(k, []).append(v)
+                self.updates += 1
+            self.log.scalars({k: float(np.mean(v)) for k, v in round_stats.items()}, self.step)
+            for name, key in (("qf_loss", "losses/qf_loss"), ("q_mean", "losses/qf1_values"), ("alpha", "losses/alpha")):
+                self.diag.add(name, round_stats[key])
+
+    def log_period(self) -> None:
+        """Reward terms, schedule and speed (steps/s without evaluation time); the progress bar."""
+        step, lam, recent = self.step, self.lam, self.recent
+        self.sps = (step - self.start) / max(time.time() - self.t0 - self.eval_seconds, 1e-9)
+        if step >= self.next_log:
+            self.next_log += self.sac.training_freq
+            self.log.scalars({k: float(np.mean(v)) for k, v in self.terms_acc.items()}, step, "charts/reward_")
+            self.terms_acc = {}
+            self.log.scalars({"lambda": lam, "phase": int(self.schedule.phase(step)), "sps": self.sps,
+                              "buffer_size": len(self.rb), "updates": self.updates}, step, "charts/")
+            self.log.diagnostics_row(self.diag.row(
+                step, lam=lam, train_success=np.mean([x for x, _ in recent]) if recent else "",
+                train_length=np.mean([n for _, n in recent]) if recent else ""))
+        self.bar.update(self.n)
+        post = dict(sps=f"{self.sps:.0f}", lam=f"{lam:.4f}", phase=self.schedule.phase(step).name.lower())
+        if recent:  # the latest 20 training episodes
+            post.update(succ=f"{np.mean([s for s, _ in recent]):.2f}", len=f"{np.mean([n for _, n in recent]):.0f}")
+        self.bar.set_postfix(post, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.venv.close()
+        if self.eval_env is not None:
+            self.eval_env.close()
+        self.log.close()
+
+    def finish(self) -> Path:
+        """The diagnostics plot, train_summary.json and the closing line (after the last checkpoint)."""
+        cfg, run = self.cfg, self.cfg.run_dir()
+        plot_diagnostics(run, title=f"{cfg.task} Stage II ({cfg.variant}, recipe {cfg.recipe})")
+        seconds = time.time() - self.t0
+        summary = dict(steps=self.step, resumed_from=self.start, updates=self.updates, episodes=self.episodes,
+                       seconds=round(seconds, 1), eval_seconds=round(self.eval_seconds, 1),
+                       env_steps_per_s=round(self.sps, 1), eval=self.last_eval)
+        write_json_atomic(run / "train_summary.json", summary)
+        self.log.close_tb()
+        ev = self.last_eval
+        print(f"[train-residual] done: {self.ckpt}  {self.step} steps, {self.updates} updates, {self.sps:.0f} env "
+              f"steps/s; eval success {ev['successes']}/{ev['episodes']}")
+        return self.ckpt
 
 
 # ----------------------------------------------------------------------------- training
@@ -344,226 +509,42 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     ds_horizon = base_meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5)
     agent = SACAgent(sac, obs_stats=obs_stats)
     rb = ReplayBuffer(sac.buffer_size, seed=sac.seed)
-    step, updates, ep_done = 0, 0, 0
-    next_train, next_eval, next_ckpt = sac.learning_starts + sac.training_freq, 0, ckpt_every
-    ep_index = [0] * n_envs  # index of the episode running in each env (its seed follows from it)
+    meta = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
+                obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
+                train_config=record, num_parameters=agent.num_params(), code=code_version(),
+                residual_scale_check=scale_note, ds_horizon=ds_horizon)
+    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
+                        reward_mode=cfg.r_env)
+    oar = OnlineRefinement(cfg, sac, schedule, base, agent, rb, env_cfg, ckpt, meta, ds_horizon)
     if state is not None:
-        agent.load_state_dict(state["agent"])
-        base.generator.set_state(state["base_generator"])
-        torch.set_rng_state(state["torch_rng"])
-        if state["buffer"] is not None:
-            rb.load_state_dict(state["buffer"])
-        rb.rng.bit_generator.state = state["buffer_rng"]
-        step, updates, ep_done = state["step"], state["updates"], state["episodes"]
-        next_train, next_eval, next_ckpt = state["next_train"], state["next_eval"], state["next_ckpt"]
-        ep_index = [k + 1 for k in state["ep_index"]]  # episodes in flight are dropped
+        oar.restore(state)
     run.mkdir(parents=True, exist_ok=True)
-    start = step
-
-    def seed_of(env: int, k: int) -> int:
-        return TRAIN_SEED_START + RL_SEEDS_PER_RUN * cfg.seed + k * n_envs + env
-
-    meta_base = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
-                     obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
-                     train_config=record, num_parameters=agent.num_params(), code=code_version(),
-                     residual_scale_check=scale_note, ds_horizon=ds_horizon)
-
-    def save(done: bool) -> None:
-        train_state = dict(step=step, updates=updates, episodes=ep_done, next_train=next_train, next_eval=next_eval,
-                           next_ckpt=next_ckpt, ep_index=ep_index, agent=agent.state_dict(),
-                           base_generator=base.generator.get_state(), torch_rng=torch.get_rng_state(),
-                           buffer=rb.state_dict() if cfg.save_buffer else None, buffer_rng=rb.rng.bit_generator.state)
-        save_checkpoint(ckpt, agent.actor, dict(meta_base, step=step, updates=updates, done=done), train_state)
-
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
-    # Everything logged at step <= start came before that checkpoint: purge only what came after it.
-    writer = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
-    if start == 0:
-        rows = {**{f"cfg.{k}": v for k, v in record["cfg"].items()},
-                **{f"sac.{k}": v for k, v in record["sac"].items()}}
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in rows.items()))
+    oar.open_logs(resumed=state is not None)
+    if oar.start == 0:
+        oar.log.hyperparameters(record)
         print(f"[train-residual] {cfg.task} ({cfg.variant}, recipe {cfg.recipe}): {sac.total_steps} steps, "
               f"{n_envs} envs, {agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
         print(f"[train-residual] residual scale: train {sac.residual_scale_train}, eval {sac.residual_scale_eval} "
               f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.obs_norm}, critic sees {sac.critic_input}")
-    ep_log = CsvLog(run / "episodes.csv", EPISODE_FIELDS, start if state else None)
-    eval_log = CsvLog(run / "eval.csv", EVAL_FIELDS, start if state else None)
-    diag, diag_log = Diagnostics(), CsvLog(run / DIAG_FILE, DIAG_FIELDS, start if state else None)
-    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
-                        reward_mode=cfg.r_env)
-    venv = VectorEnv(env_cfg, n_envs)
-    eval_env = None
-    eval_policy = ResidualPolicy(SPIPolicy(base.model, cfg.task), agent.actor, schedule.lam_eval(), cfg.execute,
-                                 sac.action_low, sac.action_high)
-    bar = tqdm(total=sac.total_steps, initial=start, desc="train-residual", disable=not cfg.progress,
-               dynamic_ncols=True)
-    recent = deque(maxlen=20)  # (success, length) of the latest training episodes
-    ep_ret, ep_env, ep_guide, ep_len = (np.zeros(n_envs) for _ in range(4))
-    terms_acc: dict[str, list[float]] = {}
-    next_log = step + sac.training_freq
-    t0, eval_seconds, last_eval, sps = time.time(), 0.0, None, 0.0
+
+    # Algorithm 1, one iteration = one step of every env (num_envs transitions).
     try:
-        obs = venv.reset([seed_of(i, ep_index[i]) for i in range(n_envs)])
-        plans: list[Plan | None] = [None] * n_envs
-        pending: list[Pending | None] = [None] * n_envs
+        oar.reset_envs()
         while True:
-            # 1. One batched base query: finished episodes whose chunk ran out, envs that need a new chunk.
-            asks = [(i, pending[i].final_obs, True) for i in range(n_envs)
-                    if pending[i] is not None and pending[i].final_obs is not None and pending[i].final_plan is None]
-            asks += [(i, obs[i], False) for i in range(n_envs) if plans[i] is None or not plans[i].actions]
-            if asks:
-                outs = base.infer_batch([o for _, o, _ in asks])
-                for (i, o, final), out in zip(asks, outs):
-                    plan = make_plan(out, o, cfg.execute, sac.guide_local_frame)
-                    if final:
-                        pending[i].final_plan = plan
-                    else:
-                        plans[i] = plan
-
-            # 2. Complete last step's transitions: o_w' and a_base' at the next (or true last) observation.
-            if pending[0] is not None:
-                nxt = [(p.final_obs, p.final_plan) if p.final_obs is not None else (obs[i], plans[i])
-                       for i, p in enumerate(pending)]
-                rb.add(np.stack([p.o_w for p in pending]), np.stack([p.a_base for p in pending]),
-                       np.stack([p.a_res for p in pending]), np.array([p.reward for p in pending]),
-                       o_w_of([o for o, _ in nxt], [pl for _, pl in nxt]), np.stack([pl.actions[0] for _, pl in nxt]),
-                       np.array([p.terminated for p in pending], dtype=np.float32),
-                       lam=np.array([p.lam for p in pending]))
-                pending = [None] * n_envs
-
-            # 3. Evaluate (deterministic residual at the eval scale), checkpoint, stop.
-            finished = step >= sac.total_steps
-            if step >= next_eval or finished:
-                t_eval = time.time()
-                if eval_env is None:
-                    eval_env = ScvlaEnv(env_cfg)
-                last_eval = evaluate_live(eval_env, eval_policy, eval_episodes, cfg.execute, ds_horizon)
-                mls = last_eval["mean_length_success"]
-                eval_log.write(dict(env_step=step, episodes=last_eval["episodes"],
-                                    success_rate=last_eval["success_rate"], mean_length=last_eval["mean_length"],
-                                    mean_length_success="" if mls is None else mls, lam=schedule.lam_eval()))
-                writer.add_scalar("eval/success_rate", last_eval["success_rate"], step)
-                writer.add_scalar("eval/mean_length", last_eval["mean_length"], step)
-                if mls is not None:
-                    writer.add_scalar("eval/mean_length_success", mls, step)
-                while next_eval <= step:
-                    next_eval += eval_every
-                eval_seconds += time.time() - t_eval
+            oar.query_base()
+            oar.store()
+            finished = oar.step >= sac.total_steps
+            if oar.step >= oar.next_eval or finished:
+                oar.evaluate()
             if finished:
                 break
-            if step >= next_ckpt:
-                while next_ckpt <= step:
-                    next_ckpt += ckpt_every
-                save(done=False)
-
-            # 4. Act: base action of the chunk in force + scaled residual sampled from the actor.
-            lam = schedule.lam(step)
-            o_w = o_w_of(obs, plans)  # (N, 16)
-            pos_t = np.stack([o["tcp_pose"][:3] for o in obs]).astype(np.float64)  # (N, 3)
-            a_base = np.stack([p.actions.pop(0) for p in plans])  # (N, 7)
-            a_res = agent.act(o_w)  # (N, 7), stochastic
-            diag.add("a_res_abs_mean", np.abs(a_res))
-            diag.add("a_res_abs_max", np.abs(a_res))
-            action = combine_action(a_base, a_res, lam, sac.action_low, sac.action_high)
-            reset_seeds = [seed_of(i, ep_index[i] + 1) for i in range(n_envs)]
-            next_obs, r_env, term, trunc, infos = venv.step(action, reset_seeds)
-            step += n_envs
-
-            # 5. Reward: r = eta(p_hat) * w_guide * r_guide + r_env - c (p_hat, P_goal of the chunk in force at t).
-            last_obs = [info["final_obs"] if (term[i] or trunc[i]) else next_obs[i] for i, info in enumerate(infos)]
-            pos_next = np.stack([o["tcp_pose"][:3] for o in last_obs]).astype(np.float64)
-            origin = pos_t if cfg.guide_origin == "step" else np.stack([p.origin for p in plans])
-            goal = np.stack([p.goal for p in plans])
-            r_guide = guidance_reward(origin, pos_next, np.zeros((n_envs, 4)), goal - origin,
-                                      min_norm=sac.guide_min_norm, local_frame=False)
-            terms = final_reward(r_guide, np.stack([p.p_hat for p in plans]), r_env, w_guide=sac.w_guide,
-                                 time_penalty=sac.time_penalty, eta=sac.eta_schedule, use_guidance=sac.use_guidance)
-            for k, v in terms.as_dict().items():
-                terms_acc.setdefault(k, []).append(float(v.mean()))
-                diag.add(k, v)
-            done_chunks = [i for i in range(n_envs) if not plans[i].actions]  # imagination vs what happened
-            if done_chunks:
-                diag.add("ds_align_err_m", [float(np.linalg.norm(pos_next[i] - plans[i].goal)) for i in done_chunks])
-            ep_ret += terms.total
-            ep_env += terms.env
-            ep_guide += terms.guide_term
-            ep_len += 1
-            for i in range(n_envs):
-                pending[i] = Pending(o_w[i], a_base[i], a_res[i], lam, float(terms.total[i]), bool(term[i]))
-                if term[i] or trunc[i]:
-                    pending[i].final_obs = infos[i]["final_obs"]
-                    pending[i].final_plan = plans[i] if plans[i].actions else None
-                    plans[i] = None
-                    ep_done += 1
-                    success = bool(infos[i]["success"])
-                    recent.append((success, int(ep_len[i])))
-                    ep_log.write(dict(env_step=step, episode=ep_done, env=i, seed=seed_of(i, ep_index[i]),
-                                      success=int(success), length=int(ep_len[i]), **{"return": float(ep_ret[i])},
-                                      env_return=float(ep_env[i]), guide_return=float(ep_guide[i]), lam=lam,
-                                      phase=schedule.phase(step - n_envs).name.lower()))
-                    writer.add_scalar("charts/episode_return", ep_ret[i], step)
-                    writer.add_scalar("charts/episode_length", ep_len[i], step)
-                    writer.add_scalar("charts/success", float(success), step)
-                    ep_index[i] += 1
-                    ep_ret[i] = ep_env[i] = ep_guide[i] = ep_len[i] = 0.0
-            obs = next_obs
-
-            # 6. SAC updates every `training_freq` transitions once phase 2 has begun.
-            if schedule.updates_allowed(step):
-                while step >= next_train:
-                    next_train += sac.training_freq
-                    if len(rb) < sac.batch_size:
-                        continue  # resumed without the buffer: refill first
-                    round_stats: dict[str, list[float]] = {}
-                    for _ in range(sac.updates_per_train):
-                        for k, v in agent.update(rb.sample(sac.batch_size), lam=schedule.lam(step)).items():
-                            round_stats.setdefault(k, []).append(v)
-                        updates += 1
-                    for k, v in round_stats.items():
-                        writer.add_scalar(k, float(np.mean(v)), step)
-                    for name, key in (("qf_loss", "losses/qf_loss"), ("q_mean", "losses/qf1_values"),
-                                      ("alpha", "losses/alpha")):
-                        diag.add(name, round_stats[key])
-
-            # Logging: reward terms, schedule and speed (steps/s without evaluation time).
-            sps = (step - start) / max(time.time() - t0 - eval_seconds, 1e-9)
-            if step >= next_log:
-                next_log += sac.training_freq
-                for k, v in terms_acc.items():
-                    writer.add_scalar(f"charts/reward_{k}", float(np.mean(v)), step)
-                terms_acc = {}
-                for k, v in {"lambda": lam, "phase": int(schedule.phase(step)), "sps": sps, "buffer_size": len(rb),
-                             "updates": updates}.items():
-                    writer.add_scalar(f"charts/{k}", v, step)
-                row = diag.row(step, lam=lam, train_success=np.mean([x for x, _ in recent]) if recent else "",
-                               train_length=np.mean([n for _, n in recent]) if recent else "")
-                diag_log.write(row)
-                for k, v in row.items():
-                    if k != "env_step" and v != "":
-                        writer.add_scalar(f"diagnostics/{k}", float(v), step)
-            bar.update(n_envs)
-            post = dict(sps=f"{sps:.0f}", lam=f"{lam:.4f}", phase=schedule.phase(step).name.lower())
-            if recent:  # the latest 20 training episodes
-                post.update(succ=f"{np.mean([s for s, _ in recent]):.2f}", len=f"{np.mean([n for _, n in recent]):.0f}")
-            bar.set_postfix(post, refresh=False)
+            if oar.step >= oar.next_ckpt:
+                oar.checkpoint()
+            oar.collect()
+            oar.update()
+            oar.log_period()
     finally:
-        bar.close()
-        venv.close()
-        if eval_env is not None:
-            eval_env.close()
-        ep_log.close()
-        eval_log.close()
-        diag_log.close()
-    save(done=True)
-    plot_diagnostics(run, title=f"{cfg.task} Stage II ({cfg.variant}, recipe {cfg.recipe})")
-    seconds = time.time() - t0
-    summary = dict(steps=step, resumed_from=start, updates=updates, episodes=ep_done, seconds=round(seconds, 1),
-                   eval_seconds=round(eval_seconds, 1), env_steps_per_s=round(sps, 1), eval=last_eval)
-    write_json_atomic(run / "train_summary.json", summary)
-    writer.close()
-    print(f"[train-residual] done: {ckpt}  {step} steps, {updates} updates, {sps:.0f} env steps/s; eval success "
-          f"{last_eval['successes']}/{last_eval['episodes']}")
-    return ckpt
+        oar.close()
+    oar.checkpoint(done=True)
+    return oar.finish()

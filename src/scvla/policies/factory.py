@@ -1,0 +1,39 @@
+"""Build a `Policy` from a picklable description (evaluation workers, `scvla eval --video`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from scvla.errors import ScvlaError
+from scvla.policies.base import Policy
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """How a worker builds the policy: picklable, so it crosses process boundaries."""
+
+    kind: str  # "spi", "residual", "lerobot" or "remote"
+    checkpoint: str
+    """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
+    lam: float | None = None
+    """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
+
+
+def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
+    if spec.kind == "spi":
+        from scvla.policies.loading import load_policy
+
+        return load_policy(spec.checkpoint, task, obs_mode=obs_mode)
+    if spec.kind == "residual":
+        from scvla.policies.residual import load_residual_policy
+
+        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam)
+    if spec.kind == "lerobot":
+        from scvla.baselines.lerobot_policy import LeRobotPolicy
+
+        return LeRobotPolicy(spec.checkpoint, task)
+    if spec.kind == "remote":  # one connection, so one server-side policy state, per worker
+        from scvla.serve.client import connect
+
+        return connect(spec.checkpoint, task=task)
+    raise ScvlaError(f"unknown policy kind {spec.kind!r}")

@@ -1,0 +1,112 @@
+"""What a Stage II run writes besides its checkpoints, and reading it back.
+
+    <run>/episodes.csv      one row per finished training episode
+    <run>/eval.csv          one row per periodic evaluation (deterministic residual, development seeds)
+    <run>/diagnostics.csv   one row per logging period (`scvla.train.diagnostics`)
+    <run>/tb/               TensorBoard: losses/..., charts/..., eval/..., diagnostics/..., hyperparameters
+
+Every CSV is append-only and flushed per row; a resumed run cuts each back to the resumed step and
+TensorBoard purges what came after it, so a resumed run's logs read as one run's.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from scvla.io import atomic_path
+from scvla.train.diagnostics import FIELDS as DIAG_FIELDS
+from scvla.train.diagnostics import FILE as DIAG_FILE
+
+EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "return", "env_return",
+                  "guide_return", "lam", "phase")
+EVAL_FIELDS = ("env_step", "episodes", "success_rate", "mean_length", "mean_length_success", "lam")
+
+
+class CsvLog:
+    """Append-only CSV, flushed per row; on resume, rows after the resumed step are dropped."""
+
+    def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None):
+        self.path, self.fields = path, fields
+        if resume_step is not None and path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["env_step"]) <= resume_step]
+            with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+                w = csv.DictWriter(f, fields)
+                w.writeheader()
+                w.writerows(rows)
+        new = not path.exists()
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fields)
+        if new:
+            self.writer.writeheader()
+            self.file.flush()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class RunLog:
+    """The three CSV logs and the TensorBoard writer of one run; `start` > 0: resumed at that step."""
+
+    def __init__(self, run: Path, start: int, resumed: bool):
+        from torch.utils.tensorboard import SummaryWriter
+
+        # Everything logged at step <= start came before that checkpoint: purge only what came after it.
+        self.tb = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
+        cut = start if resumed else None
+        self.episodes = CsvLog(run / "episodes.csv", EPISODE_FIELDS, cut)
+        self.evals = CsvLog(run / "eval.csv", EVAL_FIELDS, cut)
+        self.diagnostics = CsvLog(run / DIAG_FILE, DIAG_FIELDS, cut)
+
+    def hyperparameters(self, record: dict) -> None:
+        rows = {**{f"cfg.{k}": v for k, v in record["cfg"].items()}, **{f"sac.{k}": v for k, v in record["sac"].items()}}
+        self.tb.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in rows.items()))
+
+    def scalars(self, values: dict, step: int, prefix: str = "") -> None:
+        for k, v in values.items():
+            self.tb.add_scalar(prefix + k, v, step)
+
+    def episode(self, row: dict) -> None:
+        self.episodes.write(row)
+        self.scalars({"charts/episode_return": row["return"], "charts/episode_length": row["length"],
+                      "charts/success": float(row["success"])}, row["env_step"])
+
+    def evaluation(self, step: int, result: dict, lam: float) -> None:
+        mls = result["mean_length_success"]
+        self.evals.write(dict(env_step=step, episodes=result["episodes"], success_rate=result["success_rate"],
+                              mean_length=result["mean_length"], mean_length_success="" if mls is None else mls, lam=lam))
+        self.scalars({"eval/success_rate": result["success_rate"], "eval/mean_length": result["mean_length"]}, step)
+        if mls is not None:
+            self.tb.add_scalar("eval/mean_length_success", mls, step)
+
+    def diagnostics_row(self, row: dict) -> None:
+        self.diagnostics.write(row)
+        self.scalars({k: float(v) for k, v in row.items() if k != "env_step" and v != ""}, row["env_step"],
+                     "diagnostics/")
+
+    def close(self) -> None:
+        for log in (self.episodes, self.evals, self.diagnostics):
+            log.close()
+
+    def close_tb(self) -> None:
+        self.tb.close()
+
+
+def training_curves(run_dir: Path) -> dict | None:
+    """A run's learning curves (episodes.csv and eval.csv rows), embedded in the result JSON so that
+    `scvla report` can redraw the Fig. 6 plots from results/ alone."""
+    out = {}
+    for name, cols in (("train", ("env_step", "success", "length")),
+                       ("eval", ("env_step", "success_rate", "mean_length"))):
+        path = run_dir / f"{'episodes' if name == 'train' else 'eval'}.csv"
+        if not path.exists():
+            continue
+        with open(path, newline="") as f:
+            out[name] = dict(columns=list(cols),
+                             rows=[[float(r[c]) for c in cols] for r in csv.DictReader(f) if all(r.get(c) for c in cols)])
+    return out or None
