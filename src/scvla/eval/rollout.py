@@ -12,10 +12,12 @@ against the TCP motion that actually followed.
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -89,19 +91,50 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
     return rec
 
 
-_STATE: dict = {}  # per worker process: its env and policy, built once by the initializer
-
-
-def _init_worker(spec: PolicySpec, env_cfg: EnvConfig, execute: int, ds_horizon: int) -> None:
+def _episodes(spec: PolicySpec, env_cfg: EnvConfig, execute: int, ds_horizon: int, seeds) -> Iterator[dict]:
+    """One process's share: its own env and policy, built once, then one record per seed it is given."""
     import torch
 
     torch.set_num_threads(1)
-    _STATE.update(env=ScvlaEnv(env_cfg), policy=build_policy(spec, env_cfg.task, env_cfg.obs_mode),
-                  execute=execute, ds_horizon=ds_horizon)
+    env, policy = ScvlaEnv(env_cfg), build_policy(spec, env_cfg.task, env_cfg.obs_mode)
+    for seed in seeds:
+        yield run_episode(env, policy, seed, execute, ds_horizon)
 
 
-def _run_seed(seed: int) -> dict:
-    return run_episode(_STATE["env"], _STATE["policy"], seed, _STATE["execute"], _STATE["ds_horizon"])
+def _worker(args: tuple, todo, done) -> None:
+    """An evaluation process: episodes for the seeds it takes from `todo` (until None); records (or the error
+    that stopped it) into `done`."""
+    try:
+        for rec in _episodes(*args, iter(todo.get, None)):
+            done.put(rec)
+    except BaseException as e:  # noqa: BLE001 - the parent re-raises it
+        done.put(e if isinstance(e, ScvlaError) else ScvlaError(f"evaluation worker: {type(e).__name__}: {e}"))
+
+
+def _from_workers(args: tuple, seeds: list[int], workers: int) -> Iterator[dict]:
+    """Records as `workers` spawned processes finish them (any order)."""
+    ctx = mp.get_context("spawn")
+    todo, done = ctx.Queue(), ctx.Queue()
+    for s in [*seeds, *[None] * workers]:
+        todo.put(s)
+    procs = [ctx.Process(target=_worker, args=(args, todo, done), daemon=True) for _ in range(workers)]
+    for p in procs:
+        p.start()
+    try:
+        for _ in seeds:
+            while True:
+                try:
+                    rec = done.get(timeout=5)
+                    break
+                except queue.Empty:
+                    if not any(p.is_alive() for p in procs):
+                        raise ScvlaError("every evaluation worker exited before the episodes were done") from None
+            if isinstance(rec, BaseException):
+                raise rec
+            yield rec
+    finally:
+        for p in procs:
+            p.terminate()
 
 
 def summarize(records: list[dict]) -> dict:
@@ -126,14 +159,8 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
     seeds = list(range(seed, seed + episodes))
     records: list[dict] = []
     bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not progress, dynamic_ncols=True)
-    if workers <= 1:
-        _init_worker(spec, env_cfg, execute, ds_horizon)
-        results = map(_run_seed, seeds)
-        pool = None
-    else:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                            initargs=(spec, env_cfg, execute, ds_horizon))
-        results = pool.imap_unordered(_run_seed, seeds)
+    args = (spec, env_cfg, execute, ds_horizon)
+    results = _episodes(*args, seeds) if workers <= 1 else _from_workers(args, seeds, workers)
     try:
         for rec in results:
             records.append(rec)
@@ -142,8 +169,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
             bar.set_postfix(success=f"{ok}/{len(records)}")
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
+        results.close()  # stops the worker processes
     records.sort(key=lambda r: r["seed"])
     return summarize(records), records
 
