@@ -261,11 +261,12 @@ class OnlineRefinement:
     """
 
     def __init__(self, cfg: TrainResidualConfig, sac: SACConfig, schedule: ResidualSchedule, base: SPIPolicy,
-                 agent: SACAgent, rb: ReplayBuffer, env_cfg: EnvConfig, ckpt: Path, meta: dict, ds_horizon: int):
+                 agent: SACAgent, rb: ReplayBuffer, env_cfg: EnvConfig, ckpt: Path, meta: dict, ds_horizon: int,
+                 cadence: tuple[int, int, int]):
         self.cfg, self.sac, self.schedule, self.base, self.agent, self.rb = cfg, sac, schedule, base, agent, rb
         self.env_cfg, self.ckpt, self.meta, self.ds_horizon = env_cfg, ckpt, meta, ds_horizon
         self.n = n = cfg.num_envs
-        self.eval_every, self.eval_episodes, self.ckpt_every = cfg.cadence()
+        self.eval_every, self.eval_episodes, self.ckpt_every = cadence  # env steps, episodes, env steps
         self.step, self.updates, self.episodes = 0, 0, 0
         self.next_train, self.next_eval, self.next_ckpt = sac.learning_starts + sac.training_freq, 0, self.ckpt_every
         self.ep_index = [0] * n  # index of the episode running in each env (its seed follows from it)
@@ -515,7 +516,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                 residual_scale_check=scale_note, ds_horizon=ds_horizon)
     env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
                         reward_mode=cfg.r_env)
-    oar = OnlineRefinement(cfg, sac, schedule, base, agent, rb, env_cfg, ckpt, meta, ds_horizon)
+    oar = OnlineRefinement(cfg, sac, schedule, base, agent, rb, env_cfg, ckpt, meta, ds_horizon,
+                           (eval_every, eval_episodes, ckpt_every))
     if state is not None:
         oar.restore(state)
     run.mkdir(parents=True, exist_ok=True)
