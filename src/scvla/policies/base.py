@@ -23,6 +23,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from scvla.errors import ScvlaError
+
 Obs = dict[str, np.ndarray]  # one env's observation (see ScvlaEnv)
 
 
@@ -123,8 +125,6 @@ class ChunkExecutor:
             raise ValueError(f"execute={self.execute}: must be >= 1")
         own = self.policy.info.execute
         if own is not None and own != self.execute:
-            from scvla.errors import ScvlaError
-
             raise ScvlaError(f"this policy re-plans every {own} steps, not {self.execute}: evaluate it with "
                              f"--execute {own}")
         self.plans = [None] * self.num_envs

@@ -71,6 +71,9 @@ class ResidualPolicy(BatchedPolicy):
 
     def reset(self, envs: Sequence[int] | None = None) -> None:
         self.base.reset(envs)
+        for i in range(self.num_envs) if envs is None else envs:
+            self._final_obs.pop(i, None)
+            self._final_inputs.pop(i, None)
 
     def reseed(self, seed: int) -> None:
         self.base.reseed(seed)
