@@ -169,14 +169,14 @@ def test_multitask_language_policy(demo_root, tmp_path):
     cfg = TrainBaseConfig(task="PlaceSphere-v1,StackCube-v1", data_root=demo_root, out=tmp_path / "mt",
                           budget="tiny", steps=4, progress=False, policy=PolicyConfig(dit_preset="tiny"))
     ckpt = train_base(cfg)
-    model, meta = load_model(ckpt)
-    assert meta["tasks"] == ["PlaceSphere-v1", "StackCube-v1"]
-    assert "language" in meta["policy"]["obs_encoders"]
+    model, info = load_model(ckpt)
+    assert info.tasks == ["PlaceSphere-v1", "StackCube-v1"]
+    assert "language" in info.spi.policy.obs_encoders
     ds = DemoDataset([demo_root / "PlaceSphere-v1", demo_root / "StackCube-v1"])
     batch = _collate(ds, [0, len(ds) - 1])  # one frame of each task
     tokens = model.obs_tokens(batch)
     assert not torch.allclose(tokens[0, -1], tokens[1, -1]), "the instruction token differs between tasks"
-    for task in meta["tasks"]:
+    for task in info.tasks:
         ep = ds.episodes[ds.tasks.index(task) * len(ds.episodes) // 2]
         out = load_policy(ckpt, task).infer(dict(state=ep.state[0], tcp_pose=ep.tcp_pose[0], gripper=ep.gripper[:1]))
         assert out["actions"].shape == (16, 7) and np.isfinite(out["actions"]).all()

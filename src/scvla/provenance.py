@@ -31,10 +31,3 @@ def portable_path(path: str | Path | None) -> str | None:
     p = Path(path)
     return os.path.relpath(p) if p.is_absolute() else str(p)
 
-
-def demo_provenance(meta: dict) -> tuple[int | None, str | None]:
-    """(training seed, demo hash) of an SPI base checkpoint's metadata; the hash is None for demos made before
-    hashes were recorded, and for multi-task checkpoints the per-task hashes joined with '+'."""
-    seed = (meta.get("train_config") or {}).get("cfg", {}).get("seed")
-    hashes = [d.get("demo_hash") for d in meta.get("demos") or []]
-    return seed, ("+".join(hashes) if hashes and all(hashes) else None)

@@ -64,7 +64,7 @@ def snapshots(run: Path) -> list[Path]:
 
 
 def run_curve(cfg: CurveConfig) -> Path:
-    from scvla.checkpoint import read_meta
+    from scvla.checkpoint_info import SPI_BASE, describe
     from scvla.eval.rollout import EvalConfig, run_eval
 
     snaps = snapshots(cfg.run)
@@ -73,20 +73,19 @@ def run_curve(cfg: CurveConfig) -> Path:
     out = cfg.out_dir()
     points = []
     for snap in snaps:
-        meta = read_meta(snap)
-        task = cfg.task or meta["tasks"][0]
+        info = describe(snap, (SPI_BASE,))
+        task = cfg.task or info.tasks[0]
         path = out / f"{snap.name}__{task}__s{cfg.seed}__n{cfg.episodes}.json"
         if not path.exists():
             run_eval(EvalConfig(checkpoint=snap, task=task, episodes=cfg.episodes, seed=cfg.seed, workers=cfg.workers,
                                 execute=cfg.execute, max_episode_steps=cfg.max_episode_steps, out=path,
                                 progress=cfg.progress))
         res = json.loads(path.read_text())
-        batch = meta["train_config"]["budget"]["batch_size"]
-        s = res["summary"]
-        points.append(dict(step=meta["step"], samples=meta["step"] * batch, success=s["success_rate"],
+        step, s = info.trained.step, res["summary"]
+        points.append(dict(step=step, samples=step * info.spi.batch_size, success=s["success_rate"],
                            ci95=s["success_ci95"], mean_length=s["mean_length_success"],
-                           train_seconds=meta.get("train_seconds"), source=path.name))
-    write_json_atomic(out / "curve.json", dict(run=cfg.run.name, task=cfg.task or read_meta(snaps[0])["tasks"][0],
+                           train_seconds=info.spi.train_seconds, source=path.name))
+    write_json_atomic(out / "curve.json", dict(run=cfg.run.name, task=cfg.task or describe(snaps[0]).tasks[0],
                                                seeds=[cfg.seed, cfg.seed + cfg.episodes - 1], points=points))
     _table(points, out / "curve.md", cfg)
     _plot(points, out / "curve.png", cfg.run.name)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from scvla import checks
-from scvla.checkpoint import require
+from scvla.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
@@ -28,16 +28,11 @@ from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
 from scvla.policies.base import ChunkedPolicy
-from scvla.provenance import code_version, demo_provenance, portable_path
+from scvla.provenance import code_version, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
 
 EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
-# What each checkpoint kind's config.json must hold for `scvla eval` (checked before anything is built).
-REQUIRED_META: dict[str, dict[str, type]] = {
-    "spi_base": dict(policy=dict, normalizer=dict, instructions=list, tasks=list, obs_mode=str),
-    "sac_residual": dict(task=str, tasks=list, sac=dict, base_checkpoint=str, execute=int, obs_mode=str),
-    "lerobot": dict(policy_type=str, n_action_steps=int, tasks=list),
-}
+SPEC_KINDS = {SPI_BASE: "spi", RESIDUAL: "residual", LEROBOT: "lerobot"}  # checkpoint kind -> PolicySpec kind
 
 
 @dataclass(frozen=True)
@@ -238,10 +233,9 @@ class EvalConfig:
 
 def residual_variant(train_cfg: dict) -> str:
     """Short name of a residual run's reward variant (`scvla.rl.variants`)."""
-    from scvla.rl.variants import reward_variant
+    from scvla.rl.variants import variant_of
 
-    return reward_variant(train_cfg.get("use_guidance", True), train_cfg.get("eta", "reference"),
-                          train_cfg.get("r_env", "normalized_dense"))
+    return variant_of(train_cfg)
 
 
 def training_curves(run_dir: Path) -> dict | None:
@@ -262,61 +256,31 @@ def training_curves(run_dir: Path) -> dict | None:
 
 
 def run_eval(cfg: EvalConfig) -> dict:
-    from scvla.checkpoint import read_meta
-
     if cfg.remote is not None:
         from scvla.serve.client import served_checkpoint
 
-        meta = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
+        served = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
+        source, trained_obs, tasks, period = (cfg.remote, served.get("obs_mode"), served.get("tasks", []),
+                                              served.get("execute"))
     else:
-        meta = read_meta(cfg.checkpoint)
-        kind = meta.get("kind")
-        if kind not in REQUIRED_META:
-            raise ScvlaError(f"{cfg.checkpoint} is a {kind!r} checkpoint: scvla eval takes {', '.join(REQUIRED_META)} "
-                             "checkpoints (from train-base, train-residual, train-lerobot)")
-        require(cfg.checkpoint, meta, **REQUIRED_META[kind])
-    source = cfg.checkpoint or cfg.remote
-    obs_mode = cfg.obs or meta.get("obs_mode", "state")
-    if meta.get("obs_mode") and obs_mode != meta["obs_mode"]:
-        raise ScvlaError(f"{source} was trained with obs mode {meta['obs_mode']!r}, not {obs_mode!r}: "
-                         f"drop --obs or pass --obs {meta['obs_mode']}")
-    if cfg.task not in meta.get("tasks", []):
-        raise ScvlaError(f"{source} was trained on {meta.get('tasks')}, not {cfg.task!r}: "
+        info = describe(cfg.checkpoint)
+        source, trained_obs, tasks, period = cfg.checkpoint, info.obs_mode, info.tasks, info.execute
+    obs_mode = cfg.obs or trained_obs or "state"
+    if trained_obs and obs_mode != trained_obs:
+        raise ScvlaError(f"{source} was trained with obs mode {trained_obs!r}, not {obs_mode!r}: "
+                         f"drop --obs or pass --obs {trained_obs}")
+    if cfg.task not in tasks:
+        raise ScvlaError(f"{source} was trained on {tasks}, not {cfg.task!r}: "
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
-    train_cfg = meta.get("train_config", {}).get("cfg", {})
-    execute = next(v for v in (cfg.execute, meta.get("n_action_steps"), meta.get("execute"), 5) if v is not None)
+    execute = next(v for v in (cfg.execute, period, 5) if v is not None)
     if cfg.remote is not None:
         spec = PolicySpec("remote", cfg.remote)
-        policy_record = dict(kind="remote", remote=cfg.remote, served=meta)
-        ds_horizon = meta["ds_horizon"]
-    elif meta.get("kind") == "lerobot":
-        spec = PolicySpec("lerobot", str(cfg.checkpoint))
-        policy_record = dict(kind="lerobot", policy_type=meta["policy_type"], checkpoint=portable_path(cfg.checkpoint),
-                             train_seed=meta.get("seed", 42), demo_hash=meta.get("demo_hash"),
-                             steps=meta.get("step"), budget=meta.get("budget"), n_action_steps=meta["n_action_steps"],
-                             budget_changes=meta.get("budget_changes"), train_code=meta.get("code"),
-                             tasks=meta.get("tasks"))
-        ds_horizon = 5
-    elif meta.get("kind") == "sac_residual":
-        spec = PolicySpec("residual", str(cfg.checkpoint))
-        base_seed, base_hash = _base_provenance(meta.get("base_checkpoint"))
-        policy_record = dict(kind="residual", variant=residual_variant(train_cfg), checkpoint=portable_path(cfg.checkpoint),
-                             steps=meta.get("step"), budget=train_cfg.get("budget"),
-                             base_checkpoint=portable_path(meta.get("base_checkpoint")),
-                             train_seed=base_seed, rl_seed=train_cfg.get("seed"), demo_hash=base_hash,
-                             residual_scale_eval=meta.get("sac", {}).get("residual_scale_eval"),
-                             train_code=meta.get("code"), tasks=meta.get("tasks"),
-                             curves=training_curves(Path(cfg.checkpoint).parent))
-        ds_horizon = meta.get("ds_horizon", 5)  # the base's delta-state horizon (5 before it was recorded)
+        policy_record = dict(kind="remote", remote=cfg.remote, served=served)
+        ds_horizon = served["ds_horizon"]
     else:
-        spec = PolicySpec("spi", str(cfg.checkpoint))
-        train_seed, demo_hash = demo_provenance(meta)
-        policy_record = dict(kind="spi", checkpoint=portable_path(cfg.checkpoint), ablation=meta["policy"]["ablation"],
-                             train_seed=train_seed, demo_hash=demo_hash, weights=meta.get("weights", "raw"),
-                             steps=meta.get("step"), budget=train_cfg.get("budget"), train_code=meta.get("code"),
-                             tasks=meta.get("tasks"))
-        ds_horizon = train_cfg.get("data", {}).get("ds_horizon", 5)
+        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint))
+        policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     t0 = time.time()
@@ -341,13 +305,27 @@ def run_eval(cfg: EvalConfig) -> dict:
     return result
 
 
-def _base_provenance(base_checkpoint: str | None) -> tuple[int | None, str | None]:
-    """The training seed and demo hash of the base policy a residual refines (None, None if it is gone)."""
-    from scvla.checkpoint import read_meta
-
-    if not base_checkpoint or not Path(base_checkpoint).exists():
-        return None, None
-    return demo_provenance(read_meta(base_checkpoint))
+def checkpoint_record(info: CheckpointInfo) -> dict:
+    """What an evaluation result records about the local checkpoint it evaluated."""
+    t, ckpt = info.trained, portable_path(info.folder)
+    if info.kind == LEROBOT:
+        return dict(kind="lerobot", policy_type=info.lerobot.policy_type, checkpoint=ckpt, train_seed=t.seed,
+                    demo_hash=t.demo_hash, steps=t.step, budget=t.budget, n_action_steps=info.execute,
+                    budget_changes=info.lerobot.budget_changes, train_code=t.code, tasks=info.tasks)
+    if info.kind == RESIDUAL:
+        res = info.residual
+        base_seed, base_hash = None, None  # the base may be gone: the record still names it
+        if res.base_checkpoint.exists():
+            base = describe(res.base_checkpoint, (SPI_BASE,)).trained
+            base_seed, base_hash = base.seed, base.demo_hash
+        return dict(kind="residual", variant=res.variant, checkpoint=ckpt, steps=t.step, budget=t.budget,
+                    base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
+                    demo_hash=base_hash,
+                    residual_scale_eval=res.sac["residual_scale_eval"], train_code=t.code, tasks=info.tasks,
+                    curves=training_curves(info.folder.parent))
+    return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
+                demo_hash=t.demo_hash, weights=info.spi.weights, steps=t.step, budget=t.budget, train_code=t.code,
+                tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:

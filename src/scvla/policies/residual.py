@@ -20,12 +20,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from scvla.checkpoint import load_weights, read_meta, require
+from scvla.checkpoint import load_weights
+from scvla.checkpoint_info import RESIDUAL, describe
 from scvla.errors import ScvlaError
 from scvla.policies.base import ChunkedPolicy
 from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
 
-KIND = "sac_residual"  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
+KIND = RESIDUAL  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
 
 
 def plan_imagination(plan: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -88,24 +89,20 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
     """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale."""
     from scvla.policies.loading import load_policy
 
-    meta = read_meta(folder)
-    if meta.get("kind") != KIND:
-        raise ScvlaError(f"{folder} is a {meta.get('kind')!r} checkpoint, not a residual policy "
-                         "(written by `scvla train-residual`)")
-    require(folder, meta, task=str, sac=dict, base_checkpoint=str, execute=int)
-    if task != meta["task"]:
-        raise ScvlaError(f"{folder} was trained on {meta['task']!r}, not {task!r}")
-    base_ckpt = Path(meta["base_checkpoint"])
-    if not base_ckpt.exists():
-        raise ScvlaError(f"{folder} refers to the base checkpoint {base_ckpt}, which no longer exists")
-    base = load_policy(base_ckpt, task, obs_mode=obs_mode, seed=seed)
+    info = describe(folder, (RESIDUAL,))
+    res = info.residual
+    if task != res.task:
+        raise ScvlaError(f"{folder} was trained on {res.task!r}, not {task!r}")
+    if not res.base_checkpoint.exists():
+        raise ScvlaError(f"{folder} refers to the base checkpoint {res.base_checkpoint}, which no longer exists")
+    base = load_policy(res.base_checkpoint, task, obs_mode=obs_mode, seed=seed)
     try:
-        actor = build_actor(meta["sac"])
-        sac = meta["sac"]
-        lam = sac["residual_scale_eval"] if lam is None else lam
-        low, high = sac["action_low"], sac["action_high"]
+        actor = build_actor(res.sac)
     except (KeyError, TypeError, ValueError) as e:
         raise ScvlaError(f"{Path(folder) / 'config.json'}: 'sac' is incomplete or malformed ({type(e).__name__}: {e}); "
                          "use another checkpoint or re-train") from None
+    sac = res.sac
+    lam = sac["residual_scale_eval"] if lam is None else lam
+    low, high = sac["action_low"], sac["action_high"]
     load_weights(folder, actor)
-    return ResidualPolicy(base, actor.eval(), lam, execute=meta["execute"], action_low=low, action_high=high)
+    return ResidualPolicy(base, actor.eval(), lam, execute=info.execute, action_low=low, action_high=high)

@@ -24,6 +24,12 @@ def reward_variant(use_guidance: bool = True, eta: str = "reference", r_env: str
     return name + (f"+{r_env}" if r_env != "normalized_dense" else "")
 
 
+def variant_of(train_cfg: dict) -> str:
+    """The variant of a recorded `TrainResidualConfig` (entries it lacks: their defaults)."""
+    return reward_variant(train_cfg.get("use_guidance", True), train_cfg.get("eta", "reference"),
+                          train_cfg.get("r_env", "normalized_dense"))
+
+
 def file_name(variant: str) -> str:
     """The variant as it appears in file and folder names (no '+')."""
     return variant.replace("+", "_")

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from scvla.checkpoint import read_meta
+from scvla.checkpoint_info import RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.errors import ScvlaError
 from scvla.serve import protocol as P
 
@@ -81,26 +81,22 @@ class ServedPolicy:
         }
 
 
-def _pick_task(meta: dict, task: str | None, folder: Path) -> str:
-    tasks = meta.get("tasks", [])
+def _pick_task(info: CheckpointInfo, task: str | None) -> str:
+    tasks = info.tasks
     if task is None:
         if len(tasks) != 1:
-            raise ScvlaError(f"{folder} was trained on {tasks}: pick the one to serve with --task")
+            raise ScvlaError(f"{info.folder} was trained on {tasks}: pick the one to serve with --task")
         return tasks[0]
     if task not in tasks:
-        raise ScvlaError(f"{folder} was trained on {tasks}, not {task!r}: serve one of those with --task")
+        raise ScvlaError(f"{info.folder} was trained on {tasks}, not {task!r}: serve one of those with --task")
     return task
 
 
-def _spi_record(meta: dict, folder: Path) -> dict:
-    from scvla.provenance import demo_provenance
-
-    train_cfg = meta.get("train_config", {}).get("cfg", {})
-    train_seed, demo_hash = demo_provenance(meta)
-    return dict(kind="spi", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
-                obs_mode=meta["obs_mode"], ablation=meta["policy"]["ablation"], budget=train_cfg.get("budget"),
-                train_seed=train_seed, demo_hash=demo_hash, weights=meta.get("weights", "raw"),
-                ds_horizon=train_cfg.get("data", {}).get("ds_horizon", 5), train_code=meta.get("code"))
+def _spi_record(info: CheckpointInfo) -> dict:
+    t = info.trained
+    return dict(kind="spi", name=info.folder.parent.name, step=t.step, tasks=info.tasks, obs_mode=info.obs_mode,
+                ablation=info.spi.policy.ablation, budget=t.budget, train_seed=t.seed, demo_hash=t.demo_hash,
+                weights=info.spi.weights, ds_horizon=info.ds_horizon, train_code=t.code)
 
 
 def _fields(model, task: str, obs_mode: str) -> list[P.ObsField]:
@@ -130,41 +126,33 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     from scvla.policies.loading import load_model
 
     folder = Path(checkpoint)
-    meta = read_meta(folder)
-    kind = meta.get("kind")
-    if kind == "lerobot":
-        raise ScvlaError(f"{folder} is a LeRobot baseline: serve it with LeRobot's own policy server; "
-                         "`scvla serve` serves SPI base and residual checkpoints")
-    if kind not in ("spi_base", "sac_residual"):
-        raise ScvlaError(f"{folder} is a {kind!r} checkpoint: `scvla serve` serves SPI base and residual checkpoints")
-    task = _pick_task(meta, task, folder)
-    base_folder = Path(meta["base_checkpoint"]) if kind == "sac_residual" else folder
+    info = describe(folder, (SPI_BASE, RESIDUAL), hint="serve a LeRobot baseline with LeRobot's own policy server")
+    task = _pick_task(info, task)
+    base_folder = info.residual.base_checkpoint if info.kind == RESIDUAL else folder
     if not (base_folder / "config.json").exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {base_folder}, which no longer exists")
-    model, base_meta = load_model(base_folder)
-    record = _spi_record(base_meta, base_folder)
-    if kind == "spi_base":
-        return served_spi(model, task, base_meta["obs_mode"], execute, record)
+    model, base_info = load_model(base_folder)
+    record = _spi_record(base_info)
+    if info.kind == SPI_BASE:
+        return served_spi(model, task, base_info.obs_mode, execute, record)
 
     from scvla.checkpoint import load_weights
-    from scvla.eval.rollout import residual_variant
     from scvla.policies.residual import ResidualPolicy, build_actor
     from scvla.policies.spi import SPIPolicy
 
-    sac = meta["sac"]
+    res, t = info.residual, info.trained
+    sac = res.sac
     actor = build_actor(sac)
     load_weights(folder, actor)
     actor.eval()
     scale = sac["residual_scale_eval"] if lam is None else float(lam)
-    train_cfg = meta.get("train_config", {}).get("cfg", {})
-    record = dict(kind="residual", name=folder.parent.name, step=meta.get("step"), tasks=meta.get("tasks"),
-                  obs_mode=meta["obs_mode"], variant=residual_variant(train_cfg), budget=train_cfg.get("budget"),
-                  residual_scale=scale, execute=meta["execute"], ds_horizon=meta.get("ds_horizon", 5), train_code=meta.get("code"),
-                  rl_seed=train_cfg.get("seed"), train_seed=record["train_seed"], demo_hash=record["demo_hash"],
-                  base=record)
+    record = dict(kind="residual", name=folder.parent.name, step=t.step, tasks=info.tasks, obs_mode=info.obs_mode,
+                  variant=res.variant, budget=t.budget, residual_scale=scale, execute=info.execute,
+                  ds_horizon=info.ds_horizon, train_code=t.code, rl_seed=t.seed, train_seed=record["train_seed"],
+                  demo_hash=record["demo_hash"], base=record)
 
     def new_policy() -> ResidualPolicy:
-        return ResidualPolicy(SPIPolicy(model, task), actor, scale, execute=meta["execute"],
+        return ResidualPolicy(SPIPolicy(model, task), actor, scale, execute=info.execute,
                               action_low=sac["action_low"], action_high=sac["action_high"])
 
-    return ServedPolicy("residual", task, _fields(model, task, base_meta["obs_mode"]), 1, 1, record, new_policy)
+    return ServedPolicy("residual", task, _fields(model, task, base_info.obs_mode), 1, 1, record, new_policy)

@@ -39,6 +39,7 @@ import torch
 
 from scvla import checks
 from scvla.checkpoint import checkpoint_exists, dataclass_dict, load_train_state, read_meta, require, save_checkpoint
+from scvla.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
 from scvla.envs.vector import VectorEnv
@@ -50,7 +51,6 @@ from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
 from scvla.provenance import code_version
-from scvla.data.dataset import Normalizer
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward,
                       get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
 from scvla.rl.config import PAPER_TASKS
@@ -304,13 +304,10 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     run, n_envs = cfg.run_dir(), cfg.num_envs
     ckpt = run / "checkpoint"
     base_ckpt = Path(cfg.base).resolve()
-    base_meta = read_meta(base_ckpt)
-    if base_meta.get("kind") != "spi_base":
-        raise ScvlaError(f"--base {cfg.base} is a {base_meta.get('kind')!r} checkpoint, not an SPI base policy")
-    require(base_ckpt, base_meta, tasks=list, obs_mode=str)
-    if cfg.task not in base_meta["tasks"]:
-        raise ScvlaError(f"--base {cfg.base} was trained on {base_meta['tasks']}, not {cfg.task!r}")
-    base_norm = Normalizer.from_dict(base_meta["normalizer"])
+    base_info = describe(base_ckpt, (SPI_BASE,))
+    if cfg.task not in base_info.tasks:
+        raise ScvlaError(f"--base {cfg.base} was trained on {base_info.tasks}, not {cfg.task!r}")
+    base_norm = base_info.spi.normalizer
     sac = cfg.sac_config(action_std=base_norm.action.std)
     schedule = ResidualSchedule.from_config(sac)
     eval_every, eval_episodes, ckpt_every = cfg.cadence()
@@ -318,7 +315,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                                       base_norm.delta_state.std)
     scale_note = scale_report(sac, base_norm.action.std)
     record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
-                  base_step=base_meta.get("step"))
+                  base_step=base_info.trained.step)
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
     state = None
@@ -341,7 +338,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
-    ds_horizon = base_meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5)
+    ds_horizon = base_info.ds_horizon
     agent = SACAgent(sac, obs_stats=obs_stats)
     rb = ReplayBuffer(sac.buffer_size, seed=sac.seed)
     step, updates, ep_done = 0, 0, 0
@@ -364,7 +361,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         return TRAIN_SEED_START + RL_SEEDS_PER_RUN * cfg.seed + k * n_envs + env
 
     meta_base = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
-                     obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
+                     obs_mode=base_info.obs_mode, execute=cfg.execute, sac=dataclass_dict(sac),
                      train_config=record, num_parameters=agent.num_params(), code=code_version(),
                      residual_scale_check=scale_note, ds_horizon=ds_horizon)
 
@@ -392,7 +389,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     ep_log = CsvLog(run / "episodes.csv", EPISODE_FIELDS, start if state else None)
     eval_log = CsvLog(run / "eval.csv", EVAL_FIELDS, start if state else None)
     diag, diag_log = Diagnostics(), CsvLog(run / DIAG_FILE, DIAG_FIELDS, start if state else None)
-    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
+    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_info.obs_mode, max_episode_steps=cfg.max_episode_steps,
                         reward_mode=cfg.r_env)
     venv = VectorEnv(env_cfg, n_envs)
     eval_env = None

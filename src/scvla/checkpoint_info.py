@@ -1,0 +1,174 @@
+"""What a checkpoint folder holds, read and validated once: `describe(folder) -> CheckpointInfo`.
+
+Every reader of a checkpoint's config.json (evaluation, the policy loaders, Stage II's base, the
+server, learning curves) goes through here, so a missing entry, a wrong type, an unknown kind or
+another architecture's policy is one clear line (`ScvlaError`) wherever the folder is used.
+The on-disk format is unchanged; entries that early checkpoints did not record get the values
+they were always read with (`LEGACY_DS_HORIZON`, weights "raw", LeRobot seed 42).
+
+    info = describe("runs/base/StackCube-v1__full__s42/checkpoint")
+    info.kind, info.tasks, info.obs_mode, info.ds_horizon, info.trained.seed, info.spi.policy.ablation
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from scvla.checkpoint import META, read_meta, require
+from scvla.errors import ScvlaError
+
+if TYPE_CHECKING:
+    from scvla.data.dataset import Normalizer
+    from scvla.policies.spi import PolicyConfig
+
+SPI_BASE, RESIDUAL, LEROBOT = "spi_base", "sac_residual", "lerobot"
+WRITTEN_BY = {SPI_BASE: ("an SPI base policy", "scvla train-base"),
+              RESIDUAL: ("a residual policy", "scvla train-residual"),
+              LEROBOT: ("a LeRobot baseline", "scvla train-lerobot")}
+KINDS = tuple(WRITTEN_BY)
+# The entries each kind's config.json must hold, with their types (checked before anything is built).
+REQUIRED: dict[str, dict[str, type]] = {
+    SPI_BASE: dict(policy=dict, normalizer=dict, instructions=list, tasks=list, obs_mode=str),
+    RESIDUAL: dict(task=str, tasks=list, sac=dict, base_checkpoint=str, execute=int, obs_mode=str),
+    LEROBOT: dict(policy_type=str, n_action_steps=int, tasks=list),
+}
+# The SAC entries a residual policy is rebuilt from (`scvla.policies.residual.build_actor` and its scales).
+ACTOR_KEYS = ("hidden_dims", "log_std_min", "log_std_max", "residual_scale_eval", "action_low", "action_high")
+LEGACY_DS_HORIZON = 5  # the delta-state horizon of checkpoints written before it was recorded
+LEGACY_LEROBOT_SEED = 42  # LeRobot checkpoints record no top-level seed; every baseline so far used 42
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """How the policy was trained; None where the checkpoint did not record it."""
+
+    seed: int | None
+    """Training seed (Stage I, LeRobot); for a residual, its RL seed (its base's is in the base's info)."""
+    demo_hash: str | None
+    """Hash of the demonstrations (multi-task: per-task hashes joined with '+')."""
+    code: dict | None
+    """scvla version, commit and dirty flag of the training code."""
+    budget: str | None
+    """Named budget of the training ('paper', 'cpu', 'tiny')."""
+    step: int | None
+    """Training steps done (Stage I, LeRobot: optimiser steps; residual: env transitions)."""
+
+
+@dataclass(frozen=True)
+class SPIBaseInfo:
+    policy: PolicyConfig
+    normalizer: Normalizer
+    instructions: list[str]
+    weights: str
+    """'ema' (the weight average) or 'raw'."""
+    batch_size: int | None
+    """Stage I batch size (training samples = step x batch_size)."""
+    train_seconds: float | None
+
+
+@dataclass(frozen=True)
+class ResidualInfo:
+    task: str
+    base_checkpoint: Path
+    """The frozen SPI base policy it refines."""
+    sac: dict
+    """The `SACConfig` it was trained with, as recorded (the actor's shape, its scales and bounds)."""
+    train_cfg: dict
+    """The `TrainResidualConfig` it was trained with, as recorded."""
+    variant: str
+    """Reward variant (`scvla.rl.variants`)."""
+
+
+@dataclass(frozen=True)
+class LeRobotInfo:
+    policy_type: str
+    """'diffusion' or 'act'."""
+    budget_changes: dict | None
+    """What the cpu budget changed from the paper's settings."""
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    folder: Path
+    kind: str
+    """One of `KINDS`."""
+    tasks: list[str]
+    obs_mode: str
+    execute: int | None
+    """Actions executed per plan, fixed by training (residual: its re-planning period; LeRobot: n_action_steps);
+    None for an SPI base, whose period is chosen at evaluation."""
+    ds_horizon: int
+    """Steps ahead of the delta-state the (base) policy imagines."""
+    trained: Provenance
+    spi: SPIBaseInfo | None = None
+    residual: ResidualInfo | None = None
+    lerobot: LeRobotInfo | None = None
+
+
+def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "") -> CheckpointInfo:
+    """The checkpoint at `folder`, validated. `kinds`: those the caller takes; another kind is one line, which ends
+    with `hint` (what to do instead) if given."""
+    folder = Path(folder)
+    meta = read_meta(folder)
+    kind = meta.get("kind")
+    if kind not in kinds:
+        wanted = " or ".join(f"{WRITTEN_BY[k][0]} (from `{WRITTEN_BY[k][1]}`)" for k in kinds)
+        what = f"is a {kind!r} checkpoint" + (f" ({WRITTEN_BY[kind][0]})" if kind in WRITTEN_BY else "")
+        raise ScvlaError(f"{folder} {what}, not {wanted}" + (f": {hint}" if hint else ""))
+    require(folder, meta, **REQUIRED[kind])
+    train_cfg = (meta.get("train_config") or {}).get("cfg") or {}
+    common = dict(folder=folder, kind=kind, tasks=meta["tasks"])
+    if kind == SPI_BASE:
+        # Demos made before hashes were recorded give None; a multi-task policy joins its per-task hashes.
+        hashes = [d.get("demo_hash") for d in meta.get("demos") or []]
+        demo_hash = "+".join(hashes) if hashes and all(hashes) else None
+        return CheckpointInfo(**common, obs_mode=meta["obs_mode"], execute=None,
+                              ds_horizon=(train_cfg.get("data") or {}).get("ds_horizon", LEGACY_DS_HORIZON),
+                              trained=Provenance(train_cfg.get("seed"), demo_hash, meta.get("code"),
+                                                 train_cfg.get("budget"), meta.get("step")),
+                              spi=_spi_base(folder, meta))
+    if kind == RESIDUAL:
+        from scvla.rl.variants import variant_of
+
+        missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]
+        if missing:
+            raise ScvlaError(f"{folder / META}: 'sac' is incomplete or malformed (no {missing[0]!r}); use another "
+                             "checkpoint or re-train")
+        return CheckpointInfo(**common, obs_mode=meta["obs_mode"], execute=meta["execute"],
+                              ds_horizon=meta.get("ds_horizon", LEGACY_DS_HORIZON),
+                              trained=Provenance(train_cfg.get("seed"), None, meta.get("code"),
+                                                 train_cfg.get("budget"), meta.get("step")),
+                              residual=ResidualInfo(meta["task"], Path(meta["base_checkpoint"]), meta["sac"],
+                                                    train_cfg, variant_of(train_cfg)))
+    return CheckpointInfo(**common, obs_mode=meta.get("obs_mode", "state"), execute=meta["n_action_steps"],
+                          ds_horizon=LEGACY_DS_HORIZON,
+                          trained=Provenance(meta.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),
+                                             meta.get("code"), meta.get("budget"), meta.get("step")),
+                          lerobot=LeRobotInfo(meta["policy_type"], meta.get("budget_changes")))
+
+
+def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
+    """The architecture and normaliser of an SPI base checkpoint (another architecture's policy: one line)."""
+    from scvla.data.dataset import Normalizer
+    from scvla.policies.spi import PolicyConfig
+
+    path = folder / META
+    try:
+        policy = PolicyConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["policy"].items()})
+    except (TypeError, ScvlaError) as e:  # unknown or bad architecture entries
+        raise ScvlaError(f"{path}: 'policy' does not describe an SPI policy ({e}); use another checkpoint or "
+                         "re-train") from None
+    try:
+        normalizer = Normalizer.from_dict(meta["normalizer"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ScvlaError(f"{path}: 'normalizer' is incomplete or malformed ({type(e).__name__}: {e}); use another "
+                         "checkpoint or re-train") from None
+    budget = (meta.get("train_config") or {}).get("budget") or {}
+    return SPIBaseInfo(policy, normalizer, meta["instructions"], meta.get("weights", "raw"), budget.get("batch_size"),
+                       meta.get("train_seconds"))
+
+
+__all__ = ["KINDS", "LEROBOT", "RESIDUAL", "SPI_BASE", "CheckpointInfo", "LeRobotInfo", "Provenance", "ResidualInfo",
+           "SPIBaseInfo", "describe"]
