@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from scvla.data.demos import DemoConfig, make_demos
-from scvla.envs.tasks import PAPER_TASKS
+from scvla.envs.tasks import PAPER_TASK_SPECS
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 torch.set_num_threads(1)
@@ -36,7 +36,7 @@ def demo_root(tmp_path_factory) -> Path:
     # SCVLA_TEST_DEMO_CACHE=/some/dir reuses demos across local runs (CI always makes them afresh).
     cache = os.environ.get("SCVLA_TEST_DEMO_CACHE")
     root = Path(cache) if cache else tmp_path_factory.mktemp("demos")
-    for task in PAPER_TASKS:
+    for task in PAPER_TASK_SPECS:
         make_demos(DemoConfig(task=task, num=2, out=root / task, workers=2), progress=False)
     return root
 

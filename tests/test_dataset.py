@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation as R
 
 from scvla.data import keys
 from scvla.data.dataset import STATS_FILE, DatasetConfig, DemoDataset
-from scvla.envs.tasks import PAPER_TASKS
+from scvla.envs.tasks import PAPER_TASK_SPECS
 
 pytestmark = pytest.mark.sim
 
@@ -75,9 +75,9 @@ def test_stats_saved_once_and_reused(place_sphere_demos):
 
 
 def test_multitask_dataset(demo_root):
-    folders = [demo_root / t for t in PAPER_TASKS]
+    folders = [demo_root / t for t in PAPER_TASK_SPECS]
     ds = DemoDataset(folders)
-    assert ds.tasks == list(PAPER_TASKS)
+    assert ds.tasks == list(PAPER_TASK_SPECS)
     widths = {t: len(ds.normalizer.state[t].mean) for t in ds.tasks}
     assert ds.normalizer.state_dim == max(widths.values())
     assert len(set(ds.instructions)) == 4

@@ -18,13 +18,13 @@ from scvla.cli import main
 from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_dataset_episodes, load_manifest
 from scvla.envs import EnvConfig, make_env
-from scvla.envs.tasks import PAPER_TASKS
+from scvla.envs.tasks import PAPER_TASK_SPECS
 from scvla.errors import ScvlaError
 
 pytestmark = pytest.mark.sim
 
 
-@pytest.mark.parametrize("task", list(PAPER_TASKS))
+@pytest.mark.parametrize("task", list(PAPER_TASK_SPECS))
 def test_two_demos_per_task(demo_root, task):
     manifest, eps = load_dataset_episodes(demo_root / task)
     assert manifest["task"] == task and manifest["control_mode"] == "pd_ee_delta_pose"
@@ -36,7 +36,7 @@ def test_two_demos_per_task(demo_root, task):
         assert ep.success[-1], "every kept demo succeeds at its last step"
         assert ep.actions.shape == (ep.length, 7) and np.abs(ep.actions).max() <= 1.0 + 1e-6
         assert ep.state.shape[0] == ep.tcp_pose.shape[0] == ep.gripper.shape[0] == ep.length + 1
-        assert ep.length < PAPER_TASKS[task].max_episode_steps
+        assert ep.length < PAPER_TASK_SPECS[task].max_episode_steps
         np.testing.assert_allclose(np.linalg.norm(ep.tcp_pose[:, 3:], axis=1), 1.0, atol=1e-4)
 
 
@@ -182,7 +182,7 @@ def test_cli_errors_are_one_line(capsys):
     assert main(["demos", "--task", "StackCub-v1", "--num", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert "unknown task 'StackCub-v1'" in err and "Did you mean StackCube-v1?" in err
+    assert "unknown task 'StackCub-v1'" in err and "Did you mean 'StackCube-v1'?" in err
     assert "PegInsertionSide-v1" in err
 
 

@@ -13,7 +13,7 @@ def test_unknown_task_lists_supported():
     with pytest.raises(ScvlaError) as e:
         EnvConfig(task="PlaceSpheres-v1")
     msg = str(e.value)
-    assert "Did you mean PlaceSphere-v1?" in msg
+    assert "Did you mean 'PlaceSphere-v1'?" in msg
     for t in ("StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"):
         assert t in msg
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from scvla.rl import (ETA_SCHEDULES, OBS_SLICES, PAPER_TASKS, Phase, ReplayBuffer, ResidualActor,
+from scvla.rl import (ETA_SCHEDULES, OBS_SLICES, TABLE8, Phase, ReplayBuffer, ResidualActor,
                       ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward, get_eta_schedule,
                       guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
 
@@ -368,7 +368,7 @@ def test_replay_buffer_wraps_and_round_trips():
 
 
 def test_config_budgets_and_validation():
-    for task, (total, starts, explore, train, ev) in PAPER_TASKS.items():
+    for task, (total, starts, explore, train, ev) in TABLE8.items():
         cfg = sac_config_for(task)
         assert (cfg.total_steps, cfg.learning_starts, cfg.exploration_steps) == (total, starts, explore)
         assert (cfg.residual_scale_train, cfg.residual_scale_eval, cfg.buffer_size) == (train, ev, total)

@@ -8,6 +8,7 @@ writable (judged by trying: an empty probe file, removed at once) fails before a
 
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
 import os
@@ -52,6 +53,12 @@ def in_range(option: str, value, lo, hi, hi_open: bool = True) -> None:
         lo <= value < hi if hi_open else lo <= value <= hi)
     if not ok:
         raise _bad(option, value, f"must be in [{lo}, {hi}{')' if hi_open else ']'}")
+
+
+def did_you_mean(name: str, known, n: int = 2, cutoff: float = 0.6) -> str:
+    """" Did you mean 'a' or 'b'?" for the names in `known` closest to `name`, or "" if none is close."""
+    close = difflib.get_close_matches(name, list(known), n=n, cutoff=cutoff)
+    return f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
 
 
 def one_of(option: str, value, choices) -> None:

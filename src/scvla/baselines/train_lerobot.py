@@ -36,6 +36,7 @@ from scvla.data.format import MANIFEST_FILE, check_manifest, load_manifest
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
+from scvla.profiles import PROFILES, Budget
 from scvla.provenance import code_version
 
 PolicyType = Literal["diffusion", "act"]
@@ -67,13 +68,6 @@ TINY_CHANGES = {
     "act": ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
             "--policy.n_vae_encoder_layers=1", "--policy.n_heads=4", "--policy.optimizer_lr=1e-4"],
 }
-BUDGETS = {  # steps, batch size, save every
-    "paper": (200_000, 64, 20_000),
-    "cpu": (1_500, 32, 500),
-    "tiny": (200, 16, 100),
-}
-
-
 def policy_args(policy: str, budget: str) -> list[str]:
     extra = {"paper": [], "cpu": list(CPU_CHANGES[policy]), "tiny": TINY_CHANGES[policy]}[budget]
     return PAPER_ARGS[policy] + extra
@@ -88,7 +82,7 @@ class TrainLeRobotConfig:
     DP and ACT take no instruction, so the zero-padded state vector is all that tells the tasks apart)."""
     policy: PolicyType = "diffusion"
     """LeRobot policy type: 'diffusion' (Diffusion Policy) or 'act'."""
-    budget: Literal["paper", "cpu", "tiny"] = "cpu"
+    budget: Budget = "cpu"
     """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, 1.5k steps of batch 32), 'tiny' (tests)."""
     steps: int | None = None
     """Override the budget's number of training steps."""
@@ -110,7 +104,7 @@ class TrainLeRobotConfig:
     def __post_init__(self):
         resolve_tasks(self.task)  # an unknown task fails here, in one line
         checks.one_of("--policy", self.policy, list(SHORT))
-        checks.one_of("--budget", self.budget, list(BUDGETS))
+        checks.one_of("--budget", self.budget, list(PROFILES))
         checks.at_least("--steps", self.steps, 1)
         checks.at_least("--batch-size", self.batch_size, 1)
         checks.at_least("--num-threads", self.num_threads, 1)
@@ -122,7 +116,7 @@ class TrainLeRobotConfig:
         return Path(self.out or Path("runs/lerobot") / f"{self.task}__{SHORT[self.policy]}__s{self.seed}")
 
     def total_steps(self) -> int:
-        return BUDGETS[self.budget][0] if self.steps is None else self.steps
+        return PROFILES[self.budget].lerobot.steps if self.steps is None else self.steps
 
 
 def _source_digest(folders: list[Path]) -> str:
@@ -173,12 +167,12 @@ def _read_json(path: Path, default):
 
 
 def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str]:
-    _, batch, save = BUDGETS[cfg.budget]
-    steps, batch = cfg.total_steps(), batch if cfg.batch_size is None else cfg.batch_size
+    budget = PROFILES[cfg.budget].lerobot
+    steps, batch = cfg.total_steps(), budget.batch_size if cfg.batch_size is None else cfg.batch_size
     return [f"--dataset.repo_id=scvla/{cfg.task}", f"--dataset.root={dataset}", f"--policy.type={cfg.policy}",
             f"--policy.device={cfg.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
             f"--output_dir={out}", f"--steps={steps}", f"--batch_size={batch}", "--num_workers=0",
-            f"--save_freq={min(save, steps)}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
+            f"--save_freq={min(budget.save_every, steps)}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
             f"--seed={cfg.seed}", *policy_args(cfg.policy, cfg.budget)]
 
 
@@ -243,4 +237,4 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     return ckpt
 
 
-__all__ = ["BUDGETS", "CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "policy_args", "train_lerobot"]
+__all__ = ["CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "policy_args", "train_lerobot"]

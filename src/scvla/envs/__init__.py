@@ -1,7 +1,7 @@
 from scvla.envs.factory import EnvConfig, ScvlaEnv, make_env, make_maniskill_env
-from scvla.envs.tasks import PAPER_TASKS, TaskSpec, get_task, resolve_tasks, supported_tasks
+from scvla.envs.tasks import PAPER_TASK_SPECS, TaskSpec, get_task, resolve_tasks, supported_tasks
 
 __all__ = [
     "EnvConfig", "ScvlaEnv", "make_env", "make_maniskill_env",
-    "PAPER_TASKS", "TaskSpec", "get_task", "resolve_tasks", "supported_tasks",
+    "PAPER_TASK_SPECS", "TaskSpec", "get_task", "resolve_tasks", "supported_tasks",
 ]

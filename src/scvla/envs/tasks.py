@@ -7,10 +7,10 @@ instructions; any other task with a solution works with generic defaults.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass
 from functools import cache
 
+from scvla.checks import did_you_mean
 from scvla.errors import ScvlaError
 
 
@@ -24,7 +24,7 @@ class TaskSpec:
     settle_steps: int = 20
 
 
-PAPER_TASKS: dict[str, TaskSpec] = {
+PAPER_TASK_SPECS: dict[str, TaskSpec] = {
     t.name: t
     for t in [
         TaskSpec("StackCube-v1", 800, "stack the red cube on top of the green cube"),
@@ -50,20 +50,18 @@ def supported_tasks() -> list[str]:
 
 def get_task(name: str) -> TaskSpec:
     """The spec of `name`; an unknown name fails at once with the supported list."""
-    if name in PAPER_TASKS:
-        return PAPER_TASKS[name]
+    if name in PAPER_TASK_SPECS:
+        return PAPER_TASK_SPECS[name]
     tasks = supported_tasks()
     if name not in tasks:
-        close = difflib.get_close_matches(name, tasks, n=1)
-        hint = f" Did you mean {close[0]}?" if close else ""
-        raise ScvlaError(f"unknown task {name!r}.{hint} Supported tasks: {', '.join(tasks)}")
+        raise ScvlaError(f"unknown task {name!r}.{did_you_mean(name, tasks, n=1)} Supported tasks: {', '.join(tasks)}")
     words = name.split("-")[0]
     return TaskSpec(name, DEFAULT_MAX_EPISODE_STEPS, f"solve the task {words}")
 
 
 def resolve_tasks(spec: str) -> list[str]:
     """'all' -> the paper's four tasks; 'A,B' -> both (each checked)."""
-    names = list(PAPER_TASKS) if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    names = list(PAPER_TASK_SPECS) if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
     for n in names:
         get_task(n)
     return names

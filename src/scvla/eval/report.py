@@ -18,7 +18,7 @@ from scvla.eval.compare import SeedResult, paired_comparison, row_stats
 from scvla.io import atomic_path
 from scvla.rl.variants import LABELS as VARIANT_LABELS
 from scvla.seeds import TEST_SEED_START, seed_range
-from scvla.rl.config import CPU_TOTAL_STEPS as CPU_RL_STEPS
+from scvla.profiles import PROFILES
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
 SHORT = {"StackCube-v1": "StackCube", "PlaceSphere-v1": "PlaceSphere", "LiftPegUpright-v1": "LiftPegUpright",
@@ -88,7 +88,7 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     scope = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
     scope = f"{scope}, {pol.get('budget') or '?'} budget"
     if kind == "residual":
-        default = CPU_RL_STEPS.get(r["task"]) if pol.get("budget") == "cpu" else None
+        default = PROFILES["cpu"].residual.total_steps.get(r["task"]) if pol.get("budget") == "cpu" else None
         if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
             scope += f", {pol.get('steps') // 1000}k RL steps"
     return kind, variant, scope

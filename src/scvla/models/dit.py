@@ -26,7 +26,6 @@ Batch keys of `DiT.loss` are the constants below; `sample` takes tensors directl
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from dataclasses import dataclass
 from typing import Literal, Mapping, Optional
@@ -35,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from scvla.checks import did_you_mean
 from scvla.models import flow
 
 OBS_TOKENS = "obs_tokens"  # (B, N, obs_token_dim) from an encoder in encoders.py
@@ -245,9 +245,7 @@ class DiTConfig:
     def preset(cls, name: str, **overrides) -> "DiTConfig":
         """A named preset (see DIT_PRESETS), optionally with fields replaced."""
         if name not in DIT_PRESETS:
-            near = difflib.get_close_matches(name, DIT_PRESETS, n=1)
-            hint = f" Did you mean {near[0]!r}?" if near else ""
-            raise KeyError(f"unknown DiT preset {name!r}; known: {sorted(DIT_PRESETS)}.{hint}")
+            raise KeyError(f"unknown DiT preset {name!r}; known: {sorted(DIT_PRESETS)}.{did_you_mean(name, DIT_PRESETS, n=1)}")
         return dataclasses.replace(DIT_PRESETS[name], **overrides)
 
 

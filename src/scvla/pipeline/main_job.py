@@ -22,7 +22,10 @@ from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import atomic_path, write_json_atomic
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+from scvla.profiles import PROFILES
 from scvla.provenance import code_version
+
+BUDGET = "cpu"  # the profile of every setting the pipeline does not set itself (batch sizes, evaluation cadence, ...)
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ class PipelineConfig:
         from scvla.train.residual import TrainResidualConfig
 
         try:
-            TrainResidualConfig(base=self.out / "base" / "checkpoint", task=self.task, budget="cpu",
+            TrainResidualConfig(base=self.out / "base" / "checkpoint", task=self.task, budget=BUDGET,
                                 out=self.out / "residual", seed=self.seed, total_steps=self.rl_steps,
                                 learning_starts=self.rl_learning_starts, exploration_steps=self.rl_exploration_steps,
                                 max_episode_steps=self.max_episode_steps)
@@ -80,7 +83,8 @@ class PipelineConfig:
             for ours, theirs in (("--rl-steps", "--total-steps"), ("--rl-learning-starts", "--learning-starts"),
                                  ("--rl-exploration-steps", "--exploration-steps")):
                 msg = msg.replace(theirs, ours)
-            raise ScvlaError(f"{msg} (Stage II runs at the cpu budget's batch size 256)") from None
+            batch = PROFILES[BUDGET].residual.batch_size
+            raise ScvlaError(f"{msg} (Stage II runs at the {BUDGET} budget's batch size {batch})") from None
 
 
 def plan(cfg: PipelineConfig) -> list[Stage]:
@@ -93,12 +97,12 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage("demos", ["demos", "--task", t, "--num", str(cfg.demos), "--workers", str(cfg.demo_workers),
                         "--out", str(demos)], [demos / "manifest.json"]),
         Stage("train-base", ["train-base", "--task", t, "--data-root", str(o / "demos"), "--out", str(base),
-                             "--budget", "cpu", "--steps", str(cfg.base_steps), "--seed", str(cfg.seed + 42),
+                             "--budget", BUDGET, "--steps", str(cfg.base_steps), "--seed", str(cfg.seed + 42),
                              "--num-threads", str(cfg.base_threads)],
               [base / "checkpoint" / "config.json", base / "train_summary.json"], needs=["demos"]),
         Stage("eval-base", ["eval", "--checkpoint", str(base / "checkpoint"), *eval_args, "--out",
                             str(ev / "base.json")], [ev / "base.json"], needs=["train-base"]),
-        Stage("train-residual", ["train-residual", "--base", str(base / "checkpoint"), "--task", t, "--budget", "cpu",
+        Stage("train-residual", ["train-residual", "--base", str(base / "checkpoint"), "--task", t, "--budget", BUDGET,
                                  "--out", str(res), "--seed", str(cfg.seed), "--total-steps", str(cfg.rl_steps),
                                  "--learning-starts", str(cfg.rl_learning_starts),
                                  "--exploration-steps", str(cfg.rl_exploration_steps),

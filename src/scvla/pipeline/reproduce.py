@@ -32,31 +32,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from scvla.envs.tasks import PAPER_TASKS, resolve_tasks
+from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+from scvla.profiles import PROFILES, ReproduceSettings
 from scvla.rl.variants import FIG6_VARIANTS, file_name
 
 GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
-
-
-@dataclass(frozen=True)
-class Profile:
-    base_budget: str
-    rl_budget: str
-    fig6_steps: int | None
-    """Env steps of the Fig. 6 ablation runs (None: the budget's own)."""
-    lerobot_budget: str = "cpu"
-    demos: int = 100
-    episodes: int = 50
-    seeds: tuple[int, ...] = (42, 43, 44)
-    """Training seeds of every per-task Stage I row (Tables 1 and 3): a row's interval holds seed-to-seed spread."""
-    oar_base_seeds: tuple[int, ...] = (42, 43)
-    """Stage I seeds whose checkpoints Stage II refines (50 test episodes each, paired with that very base)."""
-
-
-PROFILES = {"paper": Profile("paper", "paper", None, "paper"), "cpu": Profile("cpu", "cpu", 16_000, "cpu")}
 
 
 @dataclass(frozen=True)
@@ -86,17 +69,18 @@ class ReproduceConfig:
             raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
 
 
-def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: Profile) -> Stage:
+def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings) -> Stage:
     return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
                         "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False)
 
 
 def build_plan(cfg: ReproduceConfig) -> list[Stage]:
-    prof = PROFILES[cfg.profile]
+    budget = cfg.profile  # every training runs at the profile's own budget (`scvla.profiles`)
+    prof = PROFILES[cfg.profile].reproduce
     tasks = resolve_tasks(cfg.tasks)
-    unknown = [t for t in tasks if t not in PAPER_TASKS]
+    unknown = [t for t in tasks if t not in PAPER_TASK_SPECS]
     if unknown:
-        raise ScvlaError(f"scvla reproduce covers the paper's tasks {list(PAPER_TASKS)}, not {unknown}")
+        raise ScvlaError(f"scvla reproduce covers the paper's tasks {list(PAPER_TASK_SPECS)}, not {unknown}")
     res_base, res_oar = Path(f"results/base_{cfg.profile}"), Path(f"results/oar_{cfg.profile}")
     stages: dict[str, Stage] = {}
 
@@ -109,10 +93,10 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         return f"demos/{t}"
 
     def base(t: str, ablation: str, seed: int = 42) -> str:
-        needs = [demos(x) for x in (PAPER_TASKS if t == "all" else [t])]
+        needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
         run = Path("runs/base") / f"{t}__{ablation}__s{seed}"
         name = f"train-base/{t}/{ablation}/s{seed}"
-        add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", prof.base_budget,
+        add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
                          "--seed", str(seed), "--no-progress"],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False))
         return name
@@ -130,7 +114,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         extra = ["--total-steps", str(steps)] if steps else []
         add(Stage(f"train-residual/{t}/{variant}/b{seed}",
                   ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s{seed}" / "checkpoint"), "--task",
-                   t, "--budget", prof.rl_budget, "--out", str(run), "--no-progress", *extra, *flags],
+                   t, "--budget", budget, "--out", str(run), "--no-progress", *extra, *flags],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False))
         add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
                   t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof))
@@ -139,10 +123,10 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         short = {"diffusion": "dp", "act": "act"}[policy]
         run = Path("runs/lerobot") / f"{t}__{short}__s42"
         name = f"train-lerobot/{t}/{short}"
-        needs = [demos(x) for x in (PAPER_TASKS if t == "all" else [t])]
-        add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", prof.lerobot_budget,
+        needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
+        add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", budget,
                          "--no-progress"], [run / "checkpoint" / "config.json"], needs=needs, owned=False))
-        for on in (PAPER_TASKS if t == "all" else [t]):
+        for on in (PAPER_TASK_SPECS if t == "all" else [t]):
             file = f"{t}__{short}.json" if t != "all" else f"all__{short}__{on}.json"
             add(_eval(f"eval-lerobot/{t}/{short}" + (f"/{on}" if t == "all" else ""), name, run / "checkpoint", on,
                       Path(f"results/baselines_{cfg.profile}") / file, prof))
@@ -169,7 +153,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 baseline(t, "act")
         if group == "multitask":
             for ablation in ("full", "no_both"):
-                for t in PAPER_TASKS:
+                for t in PAPER_TASK_SPECS:
                     eval_base("all", ablation, on=t)
             if "baselines" in cfg.only:  # the paper's double-dagger rows: one DP / ACT on all four tasks
                 baseline("all", "diffusion")
@@ -244,4 +228,4 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     return stages
 
 
-__all__ = ["GROUPS", "PROFILES", "ReproduceConfig", "adopt_existing", "build_plan", "run_reproduce"]
+__all__ = ["GROUPS", "ReproduceConfig", "adopt_existing", "build_plan", "run_reproduce"]

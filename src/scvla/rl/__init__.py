@@ -7,7 +7,7 @@
     sac.py       imagination_obs, combine_action, ResidualActor, TwinQ, SACAgent
 """
 
-from scvla.rl.config import ACT_DIM, OBS_DIM, PAPER_TASKS, SACConfig, sac_config_for
+from scvla.rl.config import ACT_DIM, OBS_DIM, TABLE8, SACConfig, sac_config_for
 from scvla.rl.replay import Batch, ReplayBuffer
 from scvla.rl.rewards import (ETA_SCHEDULES, RewardTerms, final_reward, get_eta_schedule, guidance_reward,
                               rotate_to_world)
@@ -15,7 +15,7 @@ from scvla.rl.sac import OBS_SLICES, ResidualActor, SACAgent, TwinQ, combine_act
 from scvla.rl.schedule import Phase, ResidualSchedule
 
 __all__ = [
-    "ACT_DIM", "OBS_DIM", "OBS_SLICES", "PAPER_TASKS", "ETA_SCHEDULES",
+    "ACT_DIM", "OBS_DIM", "OBS_SLICES", "TABLE8", "ETA_SCHEDULES",
     "SACConfig", "sac_config_for",
     "Batch", "ReplayBuffer",
     "RewardTerms", "final_reward", "get_eta_schedule", "guidance_reward", "rotate_to_world",

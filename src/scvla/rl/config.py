@@ -1,9 +1,9 @@
-"""`SACConfig`: every knob of the residual SAC stage (paper Appendix D, Table 8), with named budgets.
+"""`SACConfig`: every knob of the residual SAC stage (paper Appendix D, Table 8), at a named budget.
 
     cfg = sac_config_for("StackCube-v1", budget="cpu")
     cfg = dataclasses.replace(cfg, eta_schedule="constant")   # an ablation
 
-Budgets:
+Budgets (their numbers: `scvla.profiles`):
     paper  Table 8 as printed (sized for a GPU).
     cpu    one task in well under 30 min on this 2-core machine, one thread (arithmetic below).
     tiny   a few hundred steps and small networks, for tests; still reaches gradient updates.
@@ -23,11 +23,12 @@ three times on the shared 2-core machine):
 
 from __future__ import annotations
 
-import difflib
 import math
 import numbers
 from dataclasses import dataclass
 
+from scvla.checks import did_you_mean
+from scvla.profiles import get_profile
 from scvla.rl.rewards import ETA_SCHEDULES
 
 OBS_DIM = 16
@@ -161,22 +162,13 @@ class SACConfig:
 
 
 # Table 8, per task: total steps, learning starts, exploration steps, residual scale train / eval.
-PAPER_TASKS: dict[str, tuple[int, int, int, float, float]] = {
+TABLE8: dict[str, tuple[int, int, int, float, float]] = {
     "StackCube-v1": (500_000, 30_000, 100_000, 0.01, 0.005),
     "PlaceSphere-v1": (500_000, 8_000, 30_000, 0.01, 0.005),
     "LiftPegUpright-v1": (600_000, 30_000, 100_000, 0.01, 0.005),
     "PegInsertionSide-v1": (3_000_000, 60_000, 200_000, 0.1, 0.03),
 }
 
-# cpu budget: total env steps per task (see the module docstring for the arithmetic).
-CPU_TOTAL_STEPS: dict[str, int] = {
-    "StackCube-v1": 40_000,
-    "PlaceSphere-v1": 40_000,
-    "LiftPegUpright-v1": 48_000,
-    "PegInsertionSide-v1": 40_000,
-}
-
-BUDGETS = ("paper", "cpu", "tiny")
 SCALE_RULES = ("table8", "spread")
 # "spread": lambda_train = SPREAD_FRACTION x the mean std of the base's demo position actions, lambda_eval half of it.
 # Table 8's 0.01 is 0.11 / 0.15 / 0.19 of that spread on StackCube / PlaceSphere / LiftPegUpright (measured on the
@@ -184,7 +176,6 @@ SCALE_RULES = ("table8", "spread")
 SPREAD_FRACTION = 0.15
 # A task outside Table 8 gets StackCube's schedule (total / warm-up / injection), scaled per budget like the others.
 DEFAULT_SCHEDULE = (500_000, 30_000, 100_000)
-CPU_DEFAULT_TOTAL = 40_000
 
 
 def spread_scales(action_std) -> tuple[float, float]:
@@ -196,27 +187,21 @@ def spread_scales(action_std) -> tuple[float, float]:
     return train, float(f"{train / 2:.3g}")
 
 
-def _did_you_mean(name: str, known) -> str:
-    close = difflib.get_close_matches(name, list(known), n=2)
-    return f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
-
-
 def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", action_std=None) -> SACConfig:
     """The SAC configuration for `task` at a named budget ("paper", "cpu" or "tiny").
 
     scale "table8": Table 8's residual scales; "spread": from the base's action spread (`spread_scales`, needs
     `action_std`). A task outside Table 8 uses StackCube's schedule and the "spread" scales whatever `scale` says.
     """
-    if budget not in BUDGETS:
-        raise KeyError(f"unknown budget {budget!r}; known: {list(BUDGETS)}.{_did_you_mean(budget, BUDGETS)}")
+    budgeted = get_profile(budget).residual
     if scale not in SCALE_RULES:
         raise KeyError(f"unknown residual scale rule {scale!r}; known: {list(SCALE_RULES)}")
-    known = task in PAPER_TASKS
-    close = difflib.get_close_matches(task, list(PAPER_TASKS), n=1, cutoff=0.8)
-    if not known and close:  # a typo of a Table 8 task, not another task
-        raise KeyError(f"unknown task {task!r}; known: {sorted(PAPER_TASKS)}. Did you mean {close[0]!r}?")
+    known = task in TABLE8
+    hint = did_you_mean(task, TABLE8, n=1, cutoff=0.8)
+    if not known and hint:  # a typo of a Table 8 task, not another task
+        raise KeyError(f"unknown task {task!r}; known: {sorted(TABLE8)}.{hint}")
     if known:
-        total, starts, explore, scale_train, scale_eval = PAPER_TASKS[task]
+        total, starts, explore, scale_train, scale_eval = TABLE8[task]
     else:
         (total, starts, explore), scale = DEFAULT_SCHEDULE, "spread"
     if scale == "spread":
@@ -224,20 +209,14 @@ def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", acti
             raise KeyError(f"{task!r} is not in Table 8: its residual scale comes from the base policy's action "
                            "spread, so pass the base's action std")
         scale_train, scale_eval = spread_scales(action_std)
-    common = dict(task=task, residual_scale_train=scale_train, residual_scale_eval=scale_eval)
-    if budget == "paper":
-        return SACConfig(total_steps=total, learning_starts=starts, exploration_steps=explore,
-                         buffer_size=total, **common)
-    if budget == "cpu":
-        cpu_total = CPU_TOTAL_STEPS.get(task, CPU_DEFAULT_TOTAL)
-        frac = cpu_total / total  # keep Table 8's warm-up and injection fractions
-        return SACConfig(total_steps=cpu_total, learning_starts=round(starts * frac),
-                         exploration_steps=round(explore * frac), buffer_size=cpu_total,
-                         batch_size=256, **common)
-    # tiny: 320 steps; after 64 warm-up steps, 16 rounds of 8 updates (128 in all).
-    return SACConfig(total_steps=320, learning_starts=64, exploration_steps=64, buffer_size=320,
-                     batch_size=32, training_freq=16, hidden_dims=(32, 32), **common)
+    run = budgeted.steps_for(task, total)
+    frac = run / total  # a shorter run keeps Table 8's warm-up and injection fractions (unless the budget fixes them)
+    starts = round(starts * frac) if budgeted.learning_starts is None else budgeted.learning_starts
+    explore = round(explore * frac) if budgeted.exploration_steps is None else budgeted.exploration_steps
+    changed = {k: getattr(budgeted, k) for k in ("batch_size", "training_freq", "hidden_dims")
+               if getattr(budgeted, k) is not None}
+    return SACConfig(task=task, total_steps=run, learning_starts=starts, exploration_steps=explore, buffer_size=run,
+                     residual_scale_train=scale_train, residual_scale_eval=scale_eval, **changed)
 
 
-__all__ = ["ACT_DIM", "BUDGETS", "CPU_TOTAL_STEPS", "OBS_DIM", "PAPER_TASKS", "SACConfig", "SCALE_RULES",
-           "sac_config_for", "spread_scales"]
+__all__ = ["ACT_DIM", "OBS_DIM", "SCALE_RULES", "TABLE8", "SACConfig", "sac_config_for", "spread_scales"]

@@ -13,11 +13,12 @@ tensors are accepted too (np.asarray converts them); results are always numpy.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+from scvla.checks import did_you_mean
 
 # ---------------------------------------------------------------------------
 # Geometry
@@ -108,9 +109,7 @@ ETA_SCHEDULES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 def get_eta_schedule(name: str) -> Callable[[np.ndarray], np.ndarray]:
     """Look up an eta schedule by name; an unknown name answers with the closest known ones."""
     if name not in ETA_SCHEDULES:
-        close = difflib.get_close_matches(name, ETA_SCHEDULES, n=2)
-        hint = f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
-        raise KeyError(f"unknown eta schedule {name!r}; known: {sorted(ETA_SCHEDULES)}.{hint}")
+        raise KeyError(f"unknown eta schedule {name!r}; known: {sorted(ETA_SCHEDULES)}.{did_you_mean(name, ETA_SCHEDULES)}")
     return ETA_SCHEDULES[name]
 
 

@@ -15,7 +15,6 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -31,16 +30,8 @@ from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+from scvla.profiles import PROFILES, Budget
 
-Budget = Literal["paper", "cpu", "tiny"]
-# steps, batch, val/ckpt period. `cpu`: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32
-# step on one thread (measured here; reference.md section 4) is 12-22 min per task, so the
-# eight per-task trainings of Tables 1 and 3 fit in an afternoon two at a time.
-BUDGETS: dict[str, dict] = {
-    "paper": dict(steps=50_000, batch_size=32, val_every=2_500, ckpt_every=2_500),
-    "cpu": dict(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000),
-    "tiny": dict(steps=40, batch_size=8, val_every=20, ckpt_every=20),
-}
 
 
 @dataclass(frozen=True)
@@ -104,7 +95,7 @@ class TrainBaseConfig:
         return Path("runs/base") / f"{name}__{self.policy.ablation}__s{self.seed}"
 
     def resolved(self) -> dict:
-        b = dict(BUDGETS[self.budget])
+        b = dataclasses.asdict(PROFILES[self.budget].base)
         if self.steps is not None:
             b["steps"] = self.steps
         if self.batch_size is not None:
@@ -218,7 +209,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     data_cfg = dataclasses.replace(cfg.data, use_rgb="rgb" in cfg.policy.obs_encoders)
     policy_cfg = cfg.policy
     if policy_cfg.dit_preset is None:  # the budget names the model too: `--budget paper` trains the paper's DiT
-        policy_cfg = dataclasses.replace(policy_cfg, dit_preset=cfg.budget)
+        policy_cfg = dataclasses.replace(policy_cfg, dit_preset=PROFILES[cfg.budget].dit_preset)
     if len(tasks) > 1 and "language" not in policy_cfg.obs_encoders:
         policy_cfg = dataclasses.replace(policy_cfg, obs_encoders=(*policy_cfg.obs_encoders, "language"))
     config_record = dict(cfg=json.loads(json.dumps(dataclass_dict(cfg), default=str)), budget=budget, tasks=tasks)

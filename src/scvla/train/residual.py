@@ -50,19 +50,17 @@ from scvla.io import atomic_path, write_json_atomic
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
+from scvla.profiles import PROFILES, Budget
 from scvla.provenance import code_version
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward,
                       get_eta_schedule, guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
-from scvla.rl.config import PAPER_TASKS
+from scvla.rl.config import TABLE8
 from scvla.rl.variants import file_name, reward_variant
 from scvla.train.diagnostics import FIELDS as DIAG_FIELDS
 from scvla.train.diagnostics import FILE as DIAG_FILE
 from scvla.train.diagnostics import Diagnostics, plot_diagnostics
 from scvla.rl.sac import imagination_obs_stats
 
-Budget = Literal["paper", "cpu", "tiny"]
-# Per budget: (eval_every env steps, eval_episodes). Reference code: every 100k steps, 50 episodes.
-EVAL_DEFAULTS: dict[str, tuple[int, int]] = {"paper": (50_000, 50), "cpu": (5_000, 10), "tiny": (160, 1)}
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
 PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
@@ -196,7 +194,8 @@ class TrainResidualConfig:
             raise ScvlaError(msg) from None
 
     def cadence(self) -> tuple[int, int, int]:
-        every, episodes = EVAL_DEFAULTS[self.budget]
+        budget = PROFILES[self.budget].residual
+        every, episodes = budget.eval_every, budget.eval_episodes
         every = every if self.eval_every is None else self.eval_every
         episodes = episodes if self.eval_episodes is None else self.eval_episodes
         return every, episodes, every if self.ckpt_every is None else self.ckpt_every
@@ -209,7 +208,7 @@ def _flag(field: str) -> str:
 def scale_report(sac: SACConfig, action_std) -> dict:
     """How the residual scale compares with the base's own action spread (printed and kept in the checkpoint)."""
     pos_std = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
-    table8 = sac.task in PAPER_TASKS and PAPER_TASKS[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
+    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
     return dict(rule="Table 8" if table8 else "derived from the base's action spread / overridden",
                 base_pos_action_std=pos_std, base_action_std=[float(x) for x in np.asarray(action_std)],
                 train_over_base_pos_std=sac.residual_scale_train / max(pos_std, 1e-9))
