@@ -136,6 +136,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
         residual=ResidualBudget(total_steps={}, other_task_steps=320, eval_every=160, eval_episodes=1, batch_size=32,
                                 learning_starts=64, exploration_steps=64, training_freq=16, hidden_dims=(32, 32)),
         lerobot=LeRobotBudget(steps=200, batch_size=16, save_every=100),
+        # (`scvla reproduce --profile` offers paper and cpu only; these keep a tiny plan well-formed)
         reproduce=ReproduceSettings(fig6_steps=None, demos=4, episodes=2, seeds=(42,), oar_base_seeds=(42,)),
     ),
 )}
