@@ -40,6 +40,7 @@ import torch
 
 from scvla import checks
 from scvla.checkpoint import checkpoint_exists, dataclass_dict, load_train_state, read_meta, require, save_checkpoint
+from scvla.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
 from scvla.envs.vector import VectorEnv
@@ -50,19 +51,16 @@ from scvla.io import write_json_atomic
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
+from scvla.profiles import PROFILES, Budget
 from scvla.provenance import code_version
-from scvla.data.dataset import Normalizer
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
                       guidance_reward, rotate_to_world, sac_config_for)
-from scvla.rl.config import PAPER_TASKS
+from scvla.rl.config import TABLE8
 from scvla.rl.variants import file_name, reward_variant
 from scvla.train.diagnostics import Diagnostics, plot_diagnostics
 from scvla.train.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
 
-Budget = Literal["paper", "cpu", "tiny"]
-# Per budget: (eval_every env steps, eval_episodes). Reference code: every 100k steps, 50 episodes.
-EVAL_DEFAULTS: dict[str, tuple[int, int]] = {"paper": (50_000, 50), "cpu": (5_000, 10), "tiny": (160, 1)}
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
 PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
@@ -193,7 +191,8 @@ class TrainResidualConfig:
             raise ScvlaError(msg) from None
 
     def cadence(self) -> tuple[int, int, int]:
-        every, episodes = EVAL_DEFAULTS[self.budget]
+        budget = PROFILES[self.budget].residual
+        every, episodes = budget.eval_every, budget.eval_episodes
         every = every if self.eval_every is None else self.eval_every
         episodes = episodes if self.eval_episodes is None else self.eval_episodes
         return every, episodes, every if self.ckpt_every is None else self.ckpt_every
@@ -206,7 +205,7 @@ def _flag(field: str) -> str:
 def scale_report(sac: SACConfig, action_std) -> dict:
     """How the residual scale compares with the base's own action spread (printed and kept in the checkpoint)."""
     pos_std = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
-    table8 = sac.task in PAPER_TASKS and PAPER_TASKS[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
+    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
     return dict(rule="Table 8" if table8 else "derived from the base's action spread / overridden",
                 base_pos_action_std=pos_std, base_action_std=[float(x) for x in np.asarray(action_std)],
                 train_over_base_pos_std=sac.residual_scale_train / max(pos_std, 1e-9))
@@ -470,13 +469,10 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     run, n_envs = cfg.run_dir(), cfg.num_envs
     ckpt = run / "checkpoint"
     base_ckpt = Path(cfg.base).resolve()
-    base_meta = read_meta(base_ckpt)
-    if base_meta.get("kind") != "spi_base":
-        raise ScvlaError(f"--base {cfg.base} is a {base_meta.get('kind')!r} checkpoint, not an SPI base policy")
-    require(base_ckpt, base_meta, tasks=list, obs_mode=str)
-    if cfg.task not in base_meta["tasks"]:
-        raise ScvlaError(f"--base {cfg.base} was trained on {base_meta['tasks']}, not {cfg.task!r}")
-    base_norm = Normalizer.from_dict(base_meta["normalizer"])
+    base_info = describe(base_ckpt, (SPI_BASE,))
+    if cfg.task not in base_info.tasks:
+        raise ScvlaError(f"--base {cfg.base} was trained on {base_info.tasks}, not {cfg.task!r}")
+    base_norm = base_info.spi.normalizer
     sac = cfg.sac_config(action_std=base_norm.action.std)
     schedule = ResidualSchedule.from_config(sac)
     eval_every, eval_episodes, ckpt_every = cfg.cadence()
@@ -484,7 +480,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                                       base_norm.delta_state.std)
     scale_note = scale_report(sac, base_norm.action.std)
     record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
-                  base_step=base_meta.get("step"))
+                  base_step=base_info.trained.step)
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
     state = None
@@ -507,14 +503,14 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
-    ds_horizon = base_meta.get("train_config", {}).get("cfg", {}).get("data", {}).get("ds_horizon", 5)
+    ds_horizon = base_info.ds_horizon
     agent = SACAgent(sac, obs_stats=obs_stats)
     rb = ReplayBuffer(sac.buffer_size, seed=sac.seed)
     meta = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
-                obs_mode=base_meta["obs_mode"], execute=cfg.execute, sac=dataclass_dict(sac),
+                obs_mode=base_info.obs_mode, execute=cfg.execute, sac=dataclass_dict(sac),
                 train_config=record, num_parameters=agent.num_params(), code=code_version(),
                 residual_scale_check=scale_note, ds_horizon=ds_horizon)
-    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_meta["obs_mode"], max_episode_steps=cfg.max_episode_steps,
+    env_cfg = EnvConfig(task=cfg.task, obs_mode=base_info.obs_mode, max_episode_steps=cfg.max_episode_steps,
                         reward_mode=cfg.r_env)
     oar = OnlineRefinement(cfg, sac, schedule, base, agent, rb, env_cfg, ckpt, meta, ds_horizon,
                            (eval_every, eval_episodes, ckpt_every))
