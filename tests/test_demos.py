@@ -17,6 +17,7 @@ import pytest
 from scvla.cli import main
 from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_dataset_episodes, load_manifest
+from scvla.io import read_jsonl
 from scvla.envs import EnvConfig, make_env
 from scvla.envs.tasks import PAPER_TASK_SPECS
 from scvla.errors import ScvlaError
@@ -77,7 +78,13 @@ def test_resume_after_kill(tmp_path):
     with pytest.raises(ScvlaError, match="manifest.json is missing"):
         load_manifest(out)
     mtimes = {p.name: p.stat().st_mtime_ns for p in first}
-    with open(out / "attempts.jsonl", "a") as f:
+    # The kill may land between an episode file's rename and its attempt record: make sure the test sees that
+    # window every time by dropping the record of the last episode written (its file must still be kept).
+    log = out / "attempts.jsonl"
+    records = read_jsonl(log)
+    last = int(first[-1].stem.split("_")[1])
+    log.write_text("".join(json.dumps(r) + "\n" for r in records if r["seed"] != last))
+    with open(log, "a") as f:
         f.write('{"seed": 99, "plann')  # a torn last line, as a crash can leave
     make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1), progress=False)
     manifest, eps = load_dataset_episodes(out)

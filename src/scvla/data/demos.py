@@ -312,6 +312,17 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
     for seed, r in list(attempts.items()):
         if r["replayed"] and load_episode_file(episode_path(folder, seed)) is None:
             del attempts[seed]
+    # A kill between an episode file's rename into place and its attempt record leaves an intact episode
+    # without a record: adopt it (re-planning would only re-make the same bytes).
+    for path in sorted((folder / "episodes").glob("*.h5")):
+        seed = _seed_of_episode_file(path)
+        if seed is None or seed in attempts:
+            continue
+        ep = load_episode_file(path)
+        if ep is not None and ep.seed == seed and path == episode_path(folder, seed):
+            rec = dict(seed=ep.seed, planned=True, replayed=True, length=len(ep.actions), seconds=0.0, recovered=True)
+            append_jsonl(log_path, rec)
+            attempts[ep.seed] = rec
     successes = sorted(s for s, r in attempts.items() if r["replayed"])
     max_attempts = 20 * cfg.num if cfg.max_attempts is None else cfg.max_attempts
     t_start = time.time()
@@ -357,6 +368,14 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         )
     _write_dataset(folder, cfg, successes[: cfg.num], attempts, time.time() - t_start)
     return folder
+
+
+def _seed_of_episode_file(path: Path) -> int | None:
+    """The seed in an episode file's name (`episode_path`), or None for a file of another name."""
+    try:
+        return int(path.stem.rsplit("_", 1)[1])
+    except (IndexError, ValueError):
+        return None
 
 
 def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: dict, seconds: float) -> None:
