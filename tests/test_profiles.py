@@ -41,8 +41,9 @@ def test_the_paper_profile_is_the_papers_model_and_step_counts():
     assert p.base.steps == 50_000 and p.lerobot.steps == 200_000
     for task, (total, starts, explore, *_) in TABLE8.items():
         sac = sac_config_for(task, "paper")
-        assert (sac.total_steps, sac.learning_starts, sac.exploration_steps, sac.batch_size) == (total, starts, explore,
-                                                                                                  1024)
+        run = sac.schedule
+        assert (run.total_steps, run.learning_starts, run.exploration_steps, sac.algo.batch_size) == (total, starts,
+                                                                                                      explore, 1024)
 
 
 def test_each_command_reads_its_budget_from_the_registry(tmp_path):
@@ -51,7 +52,7 @@ def test_each_command_reads_its_budget_from_the_registry(tmp_path):
         assert TrainLeRobotConfig(budget=name, out=tmp_path / "l").total_steps() == p.lerobot.steps
         res = TrainResidualConfig(base=Path("x"), task="StackCube-v1", budget=name, out=tmp_path / "r")
         assert res.cadence()[:2] == (p.residual.eval_every, p.residual.eval_episodes)
-        assert res.sac_config().total_steps == p.residual.steps_for("StackCube-v1", TABLE8["StackCube-v1"][0])
+        assert res.sac_config().schedule.total_steps == p.residual.steps_for("StackCube-v1", TABLE8["StackCube-v1"][0])
     demos = [s for s in build_plan(ReproduceConfig(profile="cpu")) if s.argv[0] == "demos"]
     assert {s.argv[s.argv.index("--num") + 1] for s in demos} == {str(PROFILES["cpu"].reproduce.demos)}
 

@@ -158,11 +158,11 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
 
 def test_config_ablations_and_errors(tiny_base, tmp_path):
     cfg = _cfg(tiny_base, tmp_path / "x")
-    assert cfg.sac_config().use_guidance and cfg.sac_config().eta_schedule == "reference"
+    assert cfg.sac_config().reward.use_guidance and cfg.sac_config().reward.eta_schedule == "reference"
     no_guide = dataclasses.replace(cfg, out=None, use_guidance=False, r_env="sparse")
-    assert not no_guide.sac_config().use_guidance
+    assert not no_guide.sac_config().reward.use_guidance
     assert no_guide.run_dir() == Path("runs/residual") / f"{TASK}__no_guidance_sparse__s0"
-    assert dataclasses.replace(cfg, eta="constant").sac_config().eta_schedule == "constant"
+    assert dataclasses.replace(cfg, eta="constant").sac_config().reward.eta_schedule == "constant"
     with pytest.raises(ScvlaError, match="Did you mean 'constant'"):
         dataclasses.replace(cfg, eta="constnat")
     with pytest.raises(ScvlaError, match="--learning-starts must be >= batch_size"):
@@ -224,7 +224,7 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
         assert res[k] > 0, k
     from scvla.rl import sac_config_for
 
-    bound = 1 / (1 / res["bare_steps_per_s"] + res["update_ms_batch32"] * sac_config_for(TASK, "tiny").utd / 1e3)
+    bound = 1 / (1 / res["bare_steps_per_s"] + res["update_ms_batch32"] * sac_config_for(TASK, "tiny").algo.utd / 1e3)
     assert res["bound_steps_per_s"] == pytest.approx(bound)
     assert res["bound_over_train"] == pytest.approx(bound / res["train_x2_steps_per_s"])
     text = capsys.readouterr().out
@@ -253,7 +253,7 @@ def test_residual_networks_see_o_w_at_order_one(tiny_base, place_sphere_demos):
         np.stack([r["progress"].numpy() for r in rows]))
     raw_std = o_w.std(0)
     assert raw_std[8:11].max() < 0.05, "ds_hat position is centimetres in raw units"
-    agent = SACAgent(dataclasses.replace(sac_config_for(TASK, "tiny"), obs_norm="base_stats"), obs_stats=stats)
+    agent = SACAgent(sac_config_for(TASK, "tiny").override(obs_norm="base_stats"), obs_stats=stats)
     x = torch.from_numpy(o_w)
     for net in (agent.actor, agent.critic):
         z = net.norm(x).numpy()
@@ -268,22 +268,22 @@ def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
     from scvla.rl.config import sac_config_for, spread_scales
 
     cfg = _cfg(tiny_base, tmp_path / "x")
-    assert cfg.sac_config().obs_norm == "base_stats" and cfg.sac_config().critic_input == "executed"
+    assert cfg.sac_config().algo.obs_norm == "base_stats" and cfg.sac_config().algo.critic_input == "executed"
     paper = dataclasses.replace(cfg, recipe="paper", obs_norm="base_stats", critic_input="base_raw_res")
-    assert paper.sac_config().obs_norm == "none" and paper.sac_config().critic_input == "executed"
+    assert paper.sac_config().algo.obs_norm == "none" and paper.sac_config().algo.critic_input == "executed"
     std = np.array([0.06, 0.05, 0.08, 0.01, 0.02, 0.3, 1.0])
     assert spread_scales(std) == (0.00950, 0.00475)
-    spread = dataclasses.replace(cfg, residual_scale="spread").sac_config(action_std=std)
+    spread = dataclasses.replace(cfg, residual_scale="spread").sac_config(action_std=std).schedule
     assert (spread.residual_scale_train, spread.residual_scale_eval) == (0.0095, 0.00475)
-    table8 = sac_config_for("PegInsertionSide-v1", "cpu")
+    table8 = sac_config_for("PegInsertionSide-v1", "cpu").schedule
     assert (table8.residual_scale_train, table8.residual_scale_eval) == (0.1, 0.03)
-    other = sac_config_for("PickCube-v1", "cpu", action_std=std)  # outside Table 8: spread scales, default schedule
-    assert other.residual_scale_train == 0.0095 and other.total_steps == 40_000
+    other = sac_config_for("PickCube-v1", "cpu", action_std=std).schedule  # outside Table 8: spread scales
+    assert other.residual_scale_train == 0.0095 and other.total_steps == 40_000  # and StackCube's schedule
     with pytest.raises(KeyError, match="not in Table 8"):
         sac_config_for("PickCube-v1", "cpu")
     from scvla.rl import SACAgent
 
-    agent = SACAgent(dataclasses.replace(sac_config_for(TASK, "tiny"), critic_input="base_raw_res"))
+    agent = SACAgent(sac_config_for(TASK, "tiny").override(critic_input="base_raw_res"))
     a_base, a_res = torch.full((2, 7), 0.5), torch.full((2, 7), 0.25)
     assert torch.equal(agent.critic_action(a_base, a_res, 0.01), torch.cat([a_base, a_res], -1))
 

@@ -6,6 +6,7 @@ Exact values on hand-made inputs; one short SAC learning check on a 7-d bandit. 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -25,7 +26,7 @@ ROT_Z90 = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # 
 
 
 def tiny_cfg(**kw) -> SACConfig:
-    return dataclasses.replace(sac_config_for("StackCube-v1", "tiny"), **kw)
+    return sac_config_for("StackCube-v1", "tiny").override(**kw)
 
 
 def filled_buffer(n: int = 256, seed: int = 0, lam: float = 0.5) -> ReplayBuffer:
@@ -136,7 +137,7 @@ def test_residual_schedule_phase_boundaries():
     jump = ResidualSchedule(learning_starts=10, exploration_steps=0, train_scale=0.1, eval_scale=0.03)
     assert jump.phase(9) is Phase.WARMUP and jump.lam(9) == 0.0
     assert jump.phase(10) is Phase.MAIN and jump.lam(10) == 0.1
-    paper = ResidualSchedule.from_config(sac_config_for("PegInsertionSide-v1"))
+    paper = ResidualSchedule.from_config(sac_config_for("PegInsertionSide-v1").schedule)
     assert (paper.learning_starts, paper.exploration_steps, paper.train_scale, paper.eval_scale) == (
         60_000, 200_000, 0.1, 0.03)
     with pytest.raises(ValueError, match="exploration_steps"):
@@ -241,17 +242,17 @@ def test_sac_learns_a_one_step_bandit():
 
     start_err = np.linalg.norm(agent.act(obs[:1], deterministic=True)[0] - target)
     assert start_err == pytest.approx(np.linalg.norm(target), abs=1e-6)  # starts at a_res = 0
-    while len(rb) < 4 * cfg.batch_size:
+    while len(rb) < 4 * cfg.algo.batch_size:
         collect()
     for _ in range(300):
         collect()
         for _ in range(2):
-            metrics = agent.update(rb.sample(cfg.batch_size), 1.0)
+            metrics = agent.update(rb.sample(cfg.algo.batch_size), 1.0)
     err = np.linalg.norm(agent.act(obs[:1], deterministic=True)[0] - target)
     assert err < 0.25 < start_err - 0.5, (start_err, err)
     assert all(math.isfinite(v) for v in metrics.values())
     assert -1.0 < metrics["losses/qf1_values"] <= 0.1  # Q = reward = -||a - target||^2 near the optimum
-    assert metrics["losses/alpha"] < cfg.alpha  # entropy above target -7 -> alpha was tuned down
+    assert metrics["losses/alpha"] < cfg.algo.alpha  # entropy above target -7 -> alpha was tuned down
 
 
 def test_target_bootstraps_on_termination_only_and_uses_next_base_action():
@@ -303,18 +304,18 @@ def test_agent_state_dict_gives_an_exact_resume(critic_input, autotune):
     rb = filled_buffer(256)
     a = SACAgent(cfg)
     for _ in range(3):
-        a.update(rb.sample(cfg.batch_size), 0.005)
+        a.update(rb.sample(cfg.algo.batch_size), 0.005)
     agent_state, buffer_state = a.state_dict(), rb.state_dict()
-    ref = [a.update(rb.sample(cfg.batch_size), 0.01) for _ in range(3)]
+    ref = [a.update(rb.sample(cfg.algo.batch_size), 0.01) for _ in range(3)]
     ref_act = a.act(np.ones((2, 16)))
 
     b = SACAgent(dataclasses.replace(cfg, seed=1))  # different init and RNG, then overwritten
     rb2 = ReplayBuffer(256, seed=1)
-    fresh = b.update(filled_buffer(256).sample(cfg.batch_size), 0.01)
+    fresh = b.update(filled_buffer(256).sample(cfg.algo.batch_size), 0.01)
     assert fresh != ref[0]  # the comparison below can fail
     b.load_state_dict(agent_state)
     rb2.load_state_dict(buffer_state)
-    assert [b.update(rb2.sample(cfg.batch_size), 0.01) for _ in range(3)] == ref
+    assert [b.update(rb2.sample(cfg.algo.batch_size), 0.01) for _ in range(3)] == ref
     np.testing.assert_array_equal(b.act(np.ones((2, 16))), ref_act)
     for m1, m2 in ((a.actor, b.actor), (a.critic, b.critic), (a.critic_target, b.critic_target)):
         for p1, p2 in zip(m1.state_dict().values(), m2.state_dict().values()):
@@ -370,27 +371,60 @@ def test_replay_buffer_wraps_and_round_trips():
 def test_config_budgets_and_validation():
     for task, (total, starts, explore, train, ev) in TABLE8.items():
         cfg = sac_config_for(task)
-        assert (cfg.total_steps, cfg.learning_starts, cfg.exploration_steps) == (total, starts, explore)
-        assert (cfg.residual_scale_train, cfg.residual_scale_eval, cfg.buffer_size) == (train, ev, total)
-        assert (cfg.gamma, cfg.tau, cfg.batch_size, cfg.policy_lr, cfg.q_lr) == (0.97, 0.01, 1024, 1e-4, 1e-4)
-        assert (cfg.grad_clip, cfg.utd, cfg.training_freq, cfg.w_guide, cfg.seed) == (50.0, 0.5, 64, 0.6, 0)
-        assert cfg.autotune_alpha and cfg.alpha == 0.2 and cfg.target_entropy == -7.0
-        assert cfg.updates_per_train == 32 and cfg.hidden_dims == (256, 256, 256)
+        run, algo = cfg.schedule, cfg.algo
+        assert (run.total_steps, run.learning_starts, run.exploration_steps) == (total, starts, explore)
+        assert (run.residual_scale_train, run.residual_scale_eval, run.buffer_size) == (train, ev, total)
+        assert (algo.gamma, algo.tau, algo.batch_size, algo.policy_lr, algo.q_lr) == (0.97, 0.01, 1024, 1e-4, 1e-4)
+        assert (algo.grad_clip, algo.utd, algo.training_freq, cfg.reward.w_guide, cfg.seed) == (50.0, 0.5, 64, 0.6, 0)
+        assert algo.autotune_alpha and algo.alpha == 0.2 and algo.target_entropy == -7.0
+        assert algo.updates_per_train == 32 and algo.hidden_dims == (256, 256, 256)
         cpu = sac_config_for(task, "cpu")
-        assert cpu.batch_size == 256 and cpu.total_steps <= 48_000 and cpu.learning_starts >= cpu.batch_size
-        assert cpu.exploration_steps / cpu.total_steps == pytest.approx(explore / total, abs=1e-3)
+        assert cpu.algo.batch_size == 256 and cpu.schedule.total_steps <= 48_000
+        assert cpu.schedule.learning_starts >= cpu.algo.batch_size
+        assert cpu.schedule.exploration_steps / cpu.schedule.total_steps == pytest.approx(explore / total, abs=1e-3)
         tiny = sac_config_for(task, "tiny")
-        assert tiny.learning_starts + tiny.training_freq <= tiny.total_steps <= 1000  # reaches gradient updates
-    assert sac_config_for("PlaceSphere-v1", "cpu").learning_starts == 640
-    with pytest.raises(ValueError, match=r"SACConfig\.gamma.*1\.5"):
+        # reaches gradient updates
+        assert tiny.schedule.learning_starts + tiny.algo.training_freq <= tiny.schedule.total_steps <= 1000
+    assert sac_config_for("PlaceSphere-v1", "cpu").schedule.learning_starts == 640
+    with pytest.raises(ValueError, match=r"SACAlgorithm\.gamma.*1\.5"):
         tiny_cfg(gamma=1.5)
-    with pytest.raises(ValueError, match=r"SACConfig\.critic_input.*'q'"):
+    with pytest.raises(ValueError, match=r"SACAlgorithm\.critic_input.*'q'"):
         tiny_cfg(critic_input="q")
-    with pytest.raises(ValueError, match=r"SACConfig\.learning_starts.*batch_size"):
+    with pytest.raises(ValueError, match=r"SACSchedule\.learning_starts.*batch_size"):
         tiny_cfg(learning_starts=8)
-    with pytest.raises(ValueError, match=r"SACConfig\.eta_schedule"):
+    with pytest.raises(ValueError, match=r"SACReward\.eta_schedule"):
         tiny_cfg(eta_schedule="cosine")
+    with pytest.raises(TypeError):
+        tiny_cfg(gama=0.9)  # a misspelt field fails, as with dataclasses.replace
     with pytest.raises(KeyError, match="Did you mean 'StackCube-v1'"):
         sac_config_for("StackCube")
     with pytest.raises(KeyError, match="Did you mean 'cpu'"):
         sac_config_for("StackCube-v1", "cpuu")
+
+
+# The "sac" record of a checkpoint written before SACConfig was split in parts (runs/dev, StackCube, cpu budget).
+OLD_RECORD = {
+    "task": "StackCube-v1", "total_steps": 40000, "learning_starts": 2400, "exploration_steps": 8000,
+    "residual_scale_train": 0.01, "residual_scale_eval": 0.005, "buffer_size": 40000, "seed": 0, "gamma": 0.97,
+    "tau": 0.01, "batch_size": 256, "policy_lr": 0.0001, "q_lr": 0.0001, "alpha_lr": 0.0001, "autotune_alpha": True,
+    "alpha": 0.2, "target_entropy": -7.0, "grad_clip": 50.0, "utd": 0.5, "training_freq": 64,
+    "hidden_dims": [256, 256, 256], "log_std_min": -5.0, "log_std_max": 2.0, "critic_input": "executed",
+    "obs_norm": "base_stats", "action_low": -1.0, "action_high": 1.0, "w_guide": 0.6, "time_penalty": 1.0,
+    "eta_schedule": "reference", "use_guidance": True, "guide_min_norm": 0.0001, "guide_local_frame": True,
+}
+
+
+def test_config_parts_keep_the_flat_checkpoint_record():
+    """Schedule, algorithm and reward write and read the one flat record checkpoints have always held."""
+    old = SACConfig.from_record(OLD_RECORD)
+    assert (old.schedule.total_steps, old.algo.obs_norm, old.reward.w_guide) == (40000, "base_stats", 0.6)
+    assert old.algo.hidden_dims == (256, 256, 256)
+    assert old.to_record() == OLD_RECORD and list(old.to_record()) == list(OLD_RECORD)  # same keys, same order
+    # what `train-residual --budget cpu --obs-norm base_stats` builds today is that same record
+    assert sac_config_for("StackCube-v1", "cpu").override(obs_norm="base_stats").to_record() == OLD_RECORD
+    cfg = tiny_cfg(seed=3, eta_schedule="constant", critic_input="base_res", total_steps=960)
+    assert SACConfig.from_record(json.loads(json.dumps(cfg.to_record()))) == cfg  # through config.json
+    older = {k: v for k, v in OLD_RECORD.items() if k not in ("critic_input", "obs_norm")}  # before those options
+    assert SACConfig.from_record(older).algo == dataclasses.replace(old.algo, obs_norm="none")
+    with pytest.raises(KeyError, match="gama"):
+        SACConfig.from_record(dict(OLD_RECORD, gama=0.9))

@@ -89,7 +89,7 @@ def _loop_rate(cfg: RLBenchConfig, base: Path, workers: int, updates: bool, root
 
     sac = sac_config_for(cfg.task, cfg.budget)
     # with updates: from the first full batch on, at the budget's batch size / UTD / frequency; without: none
-    starts = max(sac.batch_size, sac.training_freq) if updates else cfg.steps
+    starts = max(sac.algo.batch_size, sac.algo.training_freq) if updates else cfg.steps
     tr = TrainResidualConfig(base=base, task=cfg.task, budget=cfg.budget, out=root / f"w{workers}_u{int(updates)}",
                              num_envs=workers, total_steps=cfg.steps, learning_starts=starts, exploration_steps=0,
                              eval_episodes=1, eval_every=10 * cfg.steps, max_episode_steps=cfg.max_episode_steps,
@@ -104,15 +104,15 @@ def _update_ms(batch_size: int, iters: int, budget: str, task: str) -> float:
     from scvla.rl.config import ACT_DIM, OBS_DIM
 
     base = sac_config_for(task, budget)
-    sac = dataclasses.replace(base, batch_size=batch_size, learning_starts=batch_size, exploration_steps=0,
-                              total_steps=max(base.total_steps, batch_size))  # only the update is timed
+    sac = base.override(batch_size=batch_size, learning_starts=batch_size, exploration_steps=0,
+                        total_steps=max(base.schedule.total_steps, batch_size))  # only the update is timed
     agent, rb = SACAgent(sac), ReplayBuffer(4 * batch_size, seed=0)
     rng = np.random.default_rng(0)
     n = 4 * batch_size
     rb.add(rng.standard_normal((n, OBS_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)),
            rng.standard_normal(n), rng.standard_normal((n, OBS_DIM)), rng.uniform(-1, 1, (n, ACT_DIM)),
-           np.zeros(n, dtype=np.float32), lam=np.full(n, sac.residual_scale_train))
-    lam = sac.residual_scale_train
+           np.zeros(n, dtype=np.float32), lam=np.full(n, sac.schedule.residual_scale_train))
+    lam = sac.schedule.residual_scale_train
     for _ in range(3):
         agent.update(rb.sample(batch_size), lam=lam)
     times = []
@@ -131,7 +131,7 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
     if not (base / "config.json").exists():
         raise ScvlaError(f"no base checkpoint at {base}: train one with `scvla train-base --task {cfg.task} "
                          "--budget cpu` or pass --base")
-    sac = sac_config_for(cfg.task, cfg.budget)
+    algo = sac_config_for(cfg.task, cfg.budget).algo
     res: dict = dict(task=cfg.task, budget=cfg.budget, steps=cfg.steps, command=shlex.join(["scvla", *sys.argv[1:]]),
                      code=code_version(), cpus=os.cpu_count())
     res["bare_steps_per_s"] = _bare_rate(cfg.task, cfg.bare_steps, cfg.max_episode_steps)
@@ -145,23 +145,23 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
         w = max(cfg.workers)
         rate = _loop_rate(cfg, base, w, updates=True, root=Path(tmp))
         res[f"train_x{w}_steps_per_s"] = rate
-        print(f"training (collection + SAC updates, batch {sac.batch_size}, UTD {sac.utd}), {w} worker(s): "
+        print(f"training (collection + SAC updates, batch {algo.batch_size}, UTD {algo.utd}), {w} worker(s): "
               f"{rate:.1f} steps/s   ratio to bare {rate / res['bare_steps_per_s']:.2f}", flush=True)
     if len(cfg.workers) >= 2:
         lo, hi = min(cfg.workers), max(cfg.workers)
         res["collect_scaling"] = res[f"collect_x{hi}_steps_per_s"] / res[f"collect_x{lo}_steps_per_s"]
         print(f"collection scaling {lo} -> {hi} workers: x{res['collect_scaling']:.2f} (ideal x{hi / lo:.0f})")
-    for bs in sorted({sac.batch_size, 1024}):
+    for bs in sorted({algo.batch_size, 1024}):
         ms = _update_ms(bs, cfg.update_iters, cfg.budget, cfg.task)
         res[f"update_ms_batch{bs}"] = ms
-        per_step = ms * sac.utd
-        print(f"SAC update, batch {bs}: {ms:.1f} ms  = {per_step:.1f} ms per env step at UTD {sac.utd}  "
+        per_step = ms * algo.utd
+        print(f"SAC update, batch {bs}: {ms:.1f} ms  = {per_step:.1f} ms per env step at UTD {algo.utd}  "
               f"(bare simulator step: {1e3 / res['bare_steps_per_s']:.1f} ms, ratio {per_step * res['bare_steps_per_s'] / 1e3:.1f}x)")
     # The bound the issue sets: one bare simulator step plus the SAC updates it pays for, run back to back.
-    update_per_step_s = res[f"update_ms_batch{sac.batch_size}"] * sac.utd / 1e3
+    update_per_step_s = res[f"update_ms_batch{algo.batch_size}"] * algo.utd / 1e3
     res["bound_steps_per_s"] = 1.0 / (1.0 / res["bare_steps_per_s"] + update_per_step_s)
     res["bound_over_train"] = res["bound_steps_per_s"] / res[f"train_x{w}_steps_per_s"]
-    print(f"bound (bare step + SAC updates at batch {sac.batch_size}, UTD {sac.utd}): {res['bound_steps_per_s']:.1f} "
+    print(f"bound (bare step + SAC updates at batch {algo.batch_size}, UTD {algo.utd}): {res['bound_steps_per_s']:.1f} "
           f"steps/s; the training loop runs at {1 / res['bound_over_train']:.2f} of it (bound / loop = "
           f"{res['bound_over_train']:.2f}x, target <= 1.5x)")
     if cfg.out:

@@ -1,6 +1,6 @@
 """Stage II, online action refinement: residual SAC, replay, rewards and the lambda schedule.
 
-    config.py    SACConfig (Table 8) and sac_config_for(task, budget)
+    config.py    SACConfig (Table 8): its schedule, algorithm and reward parts; sac_config_for(task, budget)
     rewards.py   guidance reward, eta(p) schedules, final reward terms
     schedule.py  ResidualSchedule: lambda(step) in three phases
     replay.py    ReplayBuffer, Batch

@@ -1,7 +1,14 @@
 """`SACConfig`: every knob of the residual SAC stage (paper Appendix D, Table 8), at a named budget.
 
     cfg = sac_config_for("StackCube-v1", budget="cpu")
-    cfg = dataclasses.replace(cfg, eta_schedule="constant")   # an ablation
+    cfg = cfg.override(eta_schedule="constant")   # an ablation
+    cfg.algo.gamma, cfg.reward.w_guide, cfg.schedule.total_steps
+
+Three parts, composed with the task and seed in `SACConfig`:
+    SACSchedule   the run's length and lambda phases (Table 8's per-task row, scaled by the budget)
+    SACAlgorithm  the SAC learner: discount, rates, batch, UTD, networks, entropy, critic input
+    SACReward     the shaped reward: guidance weight, eta schedule, time penalty
+A checkpoint keeps them as ONE flat record (`to_record` / `from_record`), as it always has.
 
 Budgets (their numbers: `scvla.profiles`):
     paper  Table 8 as printed (sized for a GPU).
@@ -25,7 +32,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from scvla.checks import did_you_mean
 from scvla.profiles import get_profile
@@ -40,10 +47,28 @@ CRITIC_INPUTS = ("executed", "base_res", "base_raw_res")
 OBS_NORMS = ("none", "base_stats")
 
 
+def _check(part, ok: bool, name: str, cond: str) -> None:
+    if not ok:
+        raise ValueError(f"{type(part).__name__}.{name} must be {cond}, got {getattr(part, name)!r}")
+
+
+def _positive_ints(part, *names: str) -> None:
+    for f in names:
+        v = getattr(part, f)
+        _check(part, isinstance(v, numbers.Integral) and v > 0, f, "a positive int")
+
+
+def _finite(part, *names: str, positive: bool = False) -> None:
+    for f in names:
+        v = getattr(part, f)
+        ok = math.isfinite(v) and (v > 0 if positive else v >= 0)
+        _check(part, ok, f, "finite and > 0" if positive else "finite and >= 0")
+
+
 @dataclass(frozen=True)
-class SACConfig:
-    task: str
-    """ManiSkill task id, e.g. StackCube-v1."""
+class SACSchedule:
+    """How long the run is and when the residual comes in: Table 8's per-task row, at a budget's length."""
+
     total_steps: int
     """Environment transitions (summed over parallel envs) of the whole run."""
     learning_starts: int
@@ -56,8 +81,21 @@ class SACConfig:
     """lambda for evaluation rollouts."""
     buffer_size: int
     """Replay capacity in transitions (Table 8: the total steps)."""
-    seed: int = 0
-    """Seeds the networks, the agent's sampling generator and the replay sampler."""
+
+    def __post_init__(self):
+        _positive_ints(self, "total_steps", "buffer_size")
+        for f in ("learning_starts", "exploration_steps"):
+            v = getattr(self, f)
+            _check(self, isinstance(v, numbers.Integral) and v >= 0, f, "an int >= 0")
+        _check(self, self.learning_starts + self.exploration_steps <= self.total_steps, "exploration_steps",
+               f"<= total_steps - learning_starts ({self.total_steps - self.learning_starts})")
+        _finite(self, "residual_scale_train", "residual_scale_eval")
+
+
+@dataclass(frozen=True)
+class SACAlgorithm:
+    """The SAC learner: its updates, networks and entropy (Table 8's shared rows)."""
+
     gamma: float = 0.97
     """Discount; bootstrapping is cut on termination only, never on truncation."""
     tau: float = 0.01
@@ -98,6 +136,33 @@ class SACConfig:
     """Lower bound of the executed (normalised) action."""
     action_high: float = 1.0
     """Upper bound of the executed (normalised) action."""
+
+    def __post_init__(self):
+        _positive_ints(self, "batch_size", "training_freq")
+        _check(self, 0.0 < self.gamma <= 1.0, "gamma", "in (0, 1]")
+        _check(self, 0.0 < self.tau <= 1.0, "tau", "in (0, 1]")
+        _finite(self, "policy_lr", "q_lr", "alpha_lr", "alpha", "grad_clip", "utd", positive=True)
+        _check(self, self.updates_per_train >= 1, "utd",
+               f"large enough that training_freq * utd >= 1 (training_freq={self.training_freq})")
+        _check(self, math.isfinite(self.target_entropy), "target_entropy", "finite")
+        hidden = self.hidden_dims
+        _check(self, len(hidden) >= 1 and all(isinstance(h, numbers.Integral) and h > 0 for h in hidden),
+               "hidden_dims", "a non-empty tuple of positive ints")
+        _check(self, self.log_std_min < self.log_std_max, "log_std_min", f"< log_std_max ({self.log_std_max})")
+        _check(self, self.critic_input in CRITIC_INPUTS, "critic_input", f"one of {CRITIC_INPUTS}")
+        _check(self, self.obs_norm in OBS_NORMS, "obs_norm", f"one of {OBS_NORMS}")
+        _check(self, self.action_low < self.action_high, "action_low", f"< action_high ({self.action_high})")
+
+    @property
+    def updates_per_train(self) -> int:
+        """Gradient updates run every `training_freq` env transitions (Table 8: 64 * 0.5 = 32)."""
+        return int(self.training_freq * self.utd)
+
+
+@dataclass(frozen=True)
+class SACReward:
+    """The shaped reward r = eta(p_hat) * w_guide * r_guide + r_env - c (`scvla.rl.rewards.final_reward`)."""
+
     w_guide: float = 0.6
     """Guidance reward weight."""
     time_penalty: float = 1.0
@@ -112,53 +177,58 @@ class SACConfig:
     """ds_hat position is in the TCP frame at t (rotate by R_t); False: world frame."""
 
     def __post_init__(self):
-        def bad(field: str, cond: str):
-            raise ValueError(f"SACConfig.{field} must be {cond}, got {getattr(self, field)!r}")
+        _finite(self, "w_guide", "guide_min_norm")
+        _check(self, math.isfinite(self.time_penalty), "time_penalty", "finite")
+        _check(self, self.eta_schedule in ETA_SCHEDULES, "eta_schedule", f"one of {sorted(ETA_SCHEDULES)}")
 
-        for f in ("total_steps", "buffer_size", "batch_size", "training_freq"):
-            if not (isinstance(getattr(self, f), numbers.Integral) and getattr(self, f) > 0):
-                bad(f, "a positive int")
-        for f in ("learning_starts", "exploration_steps"):
-            if not (isinstance(getattr(self, f), numbers.Integral) and getattr(self, f) >= 0):
-                bad(f, "an int >= 0")
-        if self.learning_starts < self.batch_size:
-            bad("learning_starts", f">= batch_size ({self.batch_size}) so the first update has a full batch")
-        if self.learning_starts + self.exploration_steps > self.total_steps:
-            bad("exploration_steps", f"<= total_steps - learning_starts ({self.total_steps - self.learning_starts})")
-        for f in ("residual_scale_train", "residual_scale_eval", "w_guide", "guide_min_norm"):
-            if not (math.isfinite(getattr(self, f)) and getattr(self, f) >= 0):
-                bad(f, "finite and >= 0")
-        if not 0.0 < self.gamma <= 1.0:
-            bad("gamma", "in (0, 1]")
-        if not 0.0 < self.tau <= 1.0:
-            bad("tau", "in (0, 1]")
-        for f in ("policy_lr", "q_lr", "alpha_lr", "alpha", "grad_clip", "utd"):
-            if not (math.isfinite(getattr(self, f)) and getattr(self, f) > 0):
-                bad(f, "finite and > 0")
-        if int(self.training_freq * self.utd) < 1:
-            bad("utd", f"large enough that training_freq * utd >= 1 (training_freq={self.training_freq})")
-        if not math.isfinite(self.target_entropy):
-            bad("target_entropy", "finite")
-        if not math.isfinite(self.time_penalty):
-            bad("time_penalty", "finite")
-        hidden = self.hidden_dims
-        if not (len(hidden) >= 1 and all(isinstance(h, numbers.Integral) and h > 0 for h in hidden)):
-            bad("hidden_dims", "a non-empty tuple of positive ints")
-        if not self.log_std_min < self.log_std_max:
-            bad("log_std_min", f"< log_std_max ({self.log_std_max})")
-        if self.critic_input not in CRITIC_INPUTS:
-            bad("critic_input", f"one of {CRITIC_INPUTS}")
-        if self.obs_norm not in OBS_NORMS:
-            bad("obs_norm", f"one of {OBS_NORMS}")
-        if not self.action_low < self.action_high:
-            bad("action_low", f"< action_high ({self.action_high})")
-        if self.eta_schedule not in ETA_SCHEDULES:
-            bad("eta_schedule", f"one of {sorted(ETA_SCHEDULES)}")
 
-    @property
-    def updates_per_train(self) -> int:
-        """Gradient updates run every `training_freq` env transitions (Table 8: 64 * 0.5 = 32)."""
-        return int(self.training_freq * self.utd)
+_PART_TYPES = dict(schedule=SACSchedule, algo=SACAlgorithm, reward=SACReward)  # SACConfig's field -> its type
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """A residual SAC run: its task and seed, and the three parts above."""
+
+    task: str
+    """ManiSkill task id, e.g. StackCube-v1."""
+    schedule: SACSchedule
+    seed: int = 0
+    """Seeds the networks, the agent's sampling generator and the replay sampler."""
+    algo: SACAlgorithm = field(default_factory=SACAlgorithm)
+    reward: SACReward = field(default_factory=SACReward)
+
+    def __post_init__(self):
+        if self.schedule.learning_starts < self.algo.batch_size:  # the one rule across parts
+            raise ValueError(f"SACSchedule.learning_starts must be >= batch_size ({self.algo.batch_size}) so the "
+                             f"first update has a full batch, got {self.schedule.learning_starts!r}")
+
+    def to_record(self) -> dict:
+        """The flat record a checkpoint keeps (config.json "sac"): one key per field, in the order checkpoints
+        have always had, tuples as lists; eval, serving and resume read it."""
+        record = dict(task=self.task, **asdict(self.schedule), seed=self.seed, **asdict(self.algo),
+                      **asdict(self.reward))
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in record.items()}
+
+    @classmethod
+    def from_record(cls, record: dict) -> SACConfig:
+        """Back from a flat record; a field the record lacks (an older checkpoint) takes its default here."""
+        known = {"task", "seed"} | {f.name for part in _PART_TYPES.values() for f in fields(part)}
+        if unknown := sorted(set(record) - known):
+            raise KeyError(f"not SACConfig fields: {unknown}")
+        value = {k: (tuple(v) if isinstance(v, list) else v) for k, v in record.items()}
+        parts = {name: part(**{f.name: value[f.name] for f in fields(part) if f.name in value})
+                 for name, part in _PART_TYPES.items()}
+        return cls(task=value["task"], seed=value.get("seed", 0), **parts)
+
+    def override(self, **changes) -> SACConfig:
+        """A copy with fields changed by their flat names, each in its part: `cfg.override(eta_schedule="constant")`.
+        An unknown name raises TypeError, as `dataclasses.replace` does."""
+        parts = {}
+        for name in _PART_TYPES:
+            part = getattr(self, name)
+            mine = {f.name: changes.pop(f.name) for f in fields(part) if f.name in changes}
+            parts[name] = replace(part, **mine) if mine else part
+        return replace(self, **parts, **changes)
 
 
 # Table 8, per task: total steps, learning starts, exploration steps, residual scale train / eval.
@@ -215,8 +285,10 @@ def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", acti
     explore = round(explore * frac) if budgeted.exploration_steps is None else budgeted.exploration_steps
     changed = {k: getattr(budgeted, k) for k in ("batch_size", "training_freq", "hidden_dims")
                if getattr(budgeted, k) is not None}
-    return SACConfig(task=task, total_steps=run, learning_starts=starts, exploration_steps=explore, buffer_size=run,
-                     residual_scale_train=scale_train, residual_scale_eval=scale_eval, **changed)
+    schedule = SACSchedule(total_steps=run, learning_starts=starts, exploration_steps=explore, buffer_size=run,
+                           residual_scale_train=scale_train, residual_scale_eval=scale_eval)
+    return SACConfig(task=task, schedule=schedule, algo=SACAlgorithm(**changed))
 
 
-__all__ = ["ACT_DIM", "OBS_DIM", "SCALE_RULES", "TABLE8", "SACConfig", "sac_config_for", "spread_scales"]
+__all__ = ["ACT_DIM", "OBS_DIM", "SCALE_RULES", "TABLE8", "SACAlgorithm", "SACConfig", "SACReward", "SACSchedule",
+           "sac_config_for", "spread_scales"]

@@ -5,14 +5,14 @@ twin critics -> `SACAgent` with the update in one method.
 The residual acts around a frozen base policy:  a = clip(a_base + lambda * a_res, low, high).
 Its input is the sparse-world-imagination observation o_w (16,), see `imagination_obs`.
 
-Critic input, a documented choice (`SACConfig.critic_input`):
+Critic input, a documented choice (`SACAlgorithm.critic_input`):
     "executed" (default): Q(o_w, a), a = clip(a_base + lambda a_res), the action the env ran.
     "base_res":           Q(o_w, [a_base, lambda a_res]), the two parts kept apart.
     "base_raw_res":       Q(o_w, [a_base, a_res]), the residual unscaled: with lambda = 0.01 the executed
                           action moves by at most 0.01 while base actions spread 0.05-0.15 across states,
                           so dQ/da under "executed" mostly measures the base; here it sees the residual at O(1).
 
-Observation normalisation (`SACConfig.obs_norm`): o_w mixes metres (TCP position, ds_hat ~0.01 m),
+Observation normalisation (`SACAlgorithm.obs_norm`): o_w mixes metres (TCP position, ds_hat ~0.01 m),
 a unit quaternion, the gripper opening (~0.01 m spread) and p_hat in [0, 1]. With "base_stats" the actor
 and critics first map it to O(1) units with fixed statistics from the base policy's own dataset
 (`imagination_obs_stats`), stored as buffers in the networks (so in every checkpoint); "none" is the paper's.
@@ -170,24 +170,25 @@ class SACAgent:
 
     def __init__(self, cfg: SACConfig, device: str | torch.device = "cpu", obs_dim: int = OBS_DIM,
                  act_dim: int = ACT_DIM, obs_stats: tuple[np.ndarray, np.ndarray] | None = None):
-        self.cfg, self.device = cfg, torch.device(device)
-        act_in = act_dim if cfg.critic_input == "executed" else 2 * act_dim
-        if cfg.obs_norm == "base_stats" and obs_stats is None:
-            raise ValueError("SACConfig.obs_norm='base_stats' needs obs_stats (see imagination_obs_stats)")
-        norm = ObsNorm(*obs_stats) if cfg.obs_norm == "base_stats" else None
+        algo = cfg.algo  # the learner's settings; the schedule and the reward belong to the training loop
+        self.algo, self.device = algo, torch.device(device)
+        act_in = act_dim if algo.critic_input == "executed" else 2 * act_dim
+        if algo.obs_norm == "base_stats" and obs_stats is None:
+            raise ValueError("SACAlgorithm.obs_norm='base_stats' needs obs_stats (see imagination_obs_stats)")
+        norm = ObsNorm(*obs_stats) if algo.obs_norm == "base_stats" else None
         with torch.random.fork_rng(devices=[]):  # seeded init that leaves the global RNG alone
             torch.manual_seed(cfg.seed)
-            self.actor = ResidualActor(obs_dim, act_dim, cfg.hidden_dims, cfg.log_std_min, cfg.log_std_max,
+            self.actor = ResidualActor(obs_dim, act_dim, algo.hidden_dims, algo.log_std_min, algo.log_std_max,
                                        obs_norm=norm)
-            self.critic = TwinQ(obs_dim, act_in, cfg.hidden_dims, obs_norm=norm)
+            self.critic = TwinQ(obs_dim, act_in, algo.hidden_dims, obs_norm=norm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         for m in (self.actor, self.critic, self.critic_target):
             m.to(self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        self.log_alpha = torch.tensor(math.log(cfg.alpha), device=self.device, requires_grad=cfg.autotune_alpha)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.policy_lr)
-        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.q_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr) if cfg.autotune_alpha else None
+        self.log_alpha = torch.tensor(math.log(algo.alpha), device=self.device, requires_grad=algo.autotune_alpha)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=algo.policy_lr)
+        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=algo.q_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=algo.alpha_lr) if algo.autotune_alpha else None
 
     @property
     def alpha(self) -> float:
@@ -198,9 +199,9 @@ class SACAgent:
 
     def critic_action(self, a_base: torch.Tensor, a_res: torch.Tensor, lam) -> torch.Tensor:
         """The action part of the critic input (see the module docstring)."""
-        if self.cfg.critic_input == "executed":
-            return combine_action(a_base, a_res, lam, self.cfg.action_low, self.cfg.action_high)  # (B, A)
-        if self.cfg.critic_input == "base_raw_res":
+        if self.algo.critic_input == "executed":
+            return combine_action(a_base, a_res, lam, self.algo.action_low, self.algo.action_high)  # (B, A)
+        if self.algo.critic_input == "base_raw_res":
             return torch.cat([a_base, a_res], -1)  # (B, 2A)
         return torch.cat([a_base, torch.as_tensor(lam, dtype=a_res.dtype, device=a_res.device) * a_res], -1)
 
@@ -213,7 +214,7 @@ class SACAgent:
 
     def update(self, b: Batch, lam: float) -> dict[str, float]:
         """One gradient step of critics, actor and temperature, then the Polyak target update."""
-        cfg, gen = self.cfg, self.generator
+        algo, gen = self.algo, self.generator
         alpha = self.log_alpha.detach().exp()
 
         # Critics: soft Bellman target y = r + gamma (1 - done) [min_j Q'_j(o', a') - alpha log pi(a_res'|o')],
@@ -222,13 +223,13 @@ class SACAgent:
             next_res, next_logp, _ = self.actor(b.next_obs, generator=gen)  # (B, A), (B,)
             q1_next, q2_next = self.critic_target(b.next_obs, self.critic_action(b.a_base_next, next_res, lam))
             soft_v_next = torch.min(q1_next, q2_next) - alpha * next_logp  # (B,)
-            target_q = b.reward + cfg.gamma * (1.0 - b.terminated) * soft_v_next  # (B,)
+            target_q = b.reward + algo.gamma * (1.0 - b.terminated) * soft_v_next  # (B,)
         q1, q2 = self.critic(b.obs, self.critic_action(b.a_base, b.a_res, b.lam[:, None]))  # action that ran
         qf1_loss, qf2_loss = F.mse_loss(q1, target_q), F.mse_loss(q2, target_q)
         qf_loss = qf1_loss + qf2_loss
         self.q_opt.zero_grad()
         qf_loss.backward()
-        qf_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+        qf_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), algo.grad_clip)
         self.q_opt.step()
 
         # Actor: minimise E_o[alpha log pi(a_res|o) - min_j Q_j(o, a_base + lam a_res)], reparameterised.
@@ -238,14 +239,14 @@ class SACAgent:
         actor_loss = (alpha * logp - torch.min(q1_pi, q2_pi)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
-        actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
+        actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), algo.grad_clip)
         self.actor_opt.step()
         self.critic.requires_grad_(True)
 
         # Temperature: minimise E[-alpha (log pi + target_entropy)] (SAC v2, Eq. 18).
         alpha_loss = torch.zeros(())
         if self.alpha_opt is not None:
-            alpha_loss = (-self.log_alpha.exp() * (logp.detach() + cfg.target_entropy)).mean()
+            alpha_loss = (-self.log_alpha.exp() * (logp.detach() + algo.target_entropy)).mean()
             self.alpha_opt.zero_grad()
             alpha_loss.backward()
             self.alpha_opt.step()
@@ -253,7 +254,7 @@ class SACAgent:
         # Targets: Polyak averaging, target <- (1 - tau) target + tau online.
         with torch.no_grad():
             for p, p_t in zip(self.critic.parameters(), self.critic_target.parameters()):
-                p_t.lerp_(p, cfg.tau)
+                p_t.lerp_(p, algo.tau)
 
         return {
             "losses/qf1_values": q1.mean().item(), "losses/qf2_values": q2.mean().item(),

@@ -44,7 +44,7 @@ class ResidualSchedule:
 
     @classmethod
     def from_config(cls, cfg) -> "ResidualSchedule":
-        """Build from an `SACConfig` (duck-typed: any object with the four fields)."""
+        """Build from an `SACSchedule` (duck-typed: any object with the four fields)."""
         return cls(
             learning_starts=cfg.learning_starts,
             exploration_steps=cfg.exploration_steps,

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.checkpoint import checkpoint_exists, dataclass_dict, load_train_state, read_meta, require, save_checkpoint
+from scvla.checkpoint import checkpoint_exists, load_train_state, read_meta, require, save_checkpoint
 from scvla.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
@@ -180,13 +180,13 @@ class TrainResidualConfig:
         try:
             base = sac_config_for(self.task, self.budget, scale="table8" if paper else self.residual_scale,
                                   action_std=action_std)
-            return dataclasses.replace(base, seed=self.seed, eta_schedule=self.eta, use_guidance=self.use_guidance,
-                                       time_penalty=self.time_penalty,
-                                       obs_norm="none" if paper else self.obs_norm,
-                                       critic_input="executed" if paper else self.critic_input, **over)
+            return base.override(seed=self.seed, eta_schedule=self.eta, use_guidance=self.use_guidance,
+                                 time_penalty=self.time_penalty,
+                                 obs_norm="none" if paper else self.obs_norm,
+                                 critic_input="executed" if paper else self.critic_input, **over)
         except (KeyError, ValueError) as e:
-            # "SACConfig.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
-            msg = re.sub(r"SACConfig\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
+            # "SACAlgorithm.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
+            msg = re.sub(r"SAC\w+\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
                          else m.group(0), str(e.args[0]))
             raise ScvlaError(msg) from None
 
@@ -205,10 +205,11 @@ def _flag(field: str) -> str:
 def scale_report(sac: SACConfig, action_std) -> dict:
     """How the residual scale compares with the base's own action spread (printed and kept in the checkpoint)."""
     pos_std = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
-    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == (sac.residual_scale_train, sac.residual_scale_eval)
+    scales = (sac.schedule.residual_scale_train, sac.schedule.residual_scale_eval)
+    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == scales
     return dict(rule="Table 8" if table8 else "derived from the base's action spread / overridden",
                 base_pos_action_std=pos_std, base_action_std=[float(x) for x in np.asarray(action_std)],
-                train_over_base_pos_std=sac.residual_scale_train / max(pos_std, 1e-9))
+                train_over_base_pos_std=scales[0] / max(pos_std, 1e-9))
 
 
 # ----------------------------------------------------------------------------- guidance geometry
@@ -267,13 +268,15 @@ class OnlineRefinement:
         self.n = n = cfg.num_envs
         self.eval_every, self.eval_episodes, self.ckpt_every = cadence  # env steps, episodes, env steps
         self.step, self.updates, self.episodes = 0, 0, 0
-        self.next_train, self.next_eval, self.next_ckpt = sac.learning_starts + sac.training_freq, 0, self.ckpt_every
+        first_update = schedule.learning_starts + sac.algo.training_freq
+        self.next_train, self.next_eval, self.next_ckpt = first_update, 0, self.ckpt_every
         self.ep_index = [0] * n  # index of the episode running in each env (its seed follows from it)
         # Training collection: the residual sampled with the agent's generator, lambda set per step.
-        self.policy = ResidualPolicy(base, agent.actor, 0.0, cfg.execute, sac.action_low, sac.action_high,
+        low, high = sac.algo.action_low, sac.algo.action_high
+        self.policy = ResidualPolicy(base, agent.actor, 0.0, cfg.execute, low, high,
                                      num_envs=n, deterministic=False, generator=agent.generator)
         self.eval_policy = ResidualPolicy(SPIPolicy(base.model, cfg.task), agent.actor, schedule.lam_eval(),
-                                          cfg.execute, sac.action_low, sac.action_high)
+                                          cfg.execute, low, high)
         self.goals: list[Goal | None] = [None] * n
         self.pending: Transition | None = None
         self.lam = 0.0
@@ -302,9 +305,9 @@ class OnlineRefinement:
         self.start = self.step
         self.log = RunLog(self.cfg.run_dir(), self.start, resumed)
         self.venv = VectorEnv(self.env_cfg, self.n)
-        self.bar = tqdm(total=self.sac.total_steps, initial=self.start, desc="train-residual",
+        self.bar = tqdm(total=self.sac.schedule.total_steps, initial=self.start, desc="train-residual",
                         disable=not self.cfg.progress, dynamic_ncols=True)
-        self.next_log = self.step + self.sac.training_freq
+        self.next_log = self.step + self.sac.algo.training_freq
         self.t0, self.eval_seconds, self.sps = time.time(), 0.0, 0.0
 
     def seed_of(self, env: int, k: int) -> int:
@@ -316,7 +319,7 @@ class OnlineRefinement:
     def query_base(self) -> None:
         for i in self.policy.plan(self.obs):  # each new chunk fixes a goal point
             _, ds_hat = plan_imagination(self.policy.base.plans[i])
-            self.goals[i] = chunk_goal(self.obs[i], ds_hat, self.sac.guide_local_frame)
+            self.goals[i] = chunk_goal(self.obs[i], ds_hat, self.sac.reward.guide_local_frame)
 
     def store(self) -> None:
         if self.pending is None:
@@ -352,7 +355,7 @@ class OnlineRefinement:
                         train_state)
 
     def collect(self) -> None:
-        sac, n = self.sac, self.n
+        reward, n = self.sac.reward, self.n
         self.lam = self.policy.lam = self.schedule.lam(self.step)
         pos_t = np.stack([o["tcp_pose"][:3] for o in self.obs]).astype(np.float64)  # (N, 3)
         p_hat, _ = self.policy.imagination()  # (N, 1), of the chunks in force at t
@@ -369,9 +372,9 @@ class OnlineRefinement:
         origin = pos_t if self.cfg.guide_origin == "step" else np.stack([g.origin for g in self.goals])
         goal = np.stack([g.point for g in self.goals])
         r_guide = guidance_reward(origin, pos_next, np.zeros((n, 4)), goal - origin,
-                                  min_norm=sac.guide_min_norm, local_frame=False)
-        terms = final_reward(r_guide, p_hat, r_env, w_guide=sac.w_guide, time_penalty=sac.time_penalty,
-                             eta=sac.eta_schedule, use_guidance=sac.use_guidance)
+                                  min_norm=reward.guide_min_norm, local_frame=False)
+        terms = final_reward(r_guide, p_hat, r_env, w_guide=reward.w_guide, time_penalty=reward.time_penalty,
+                             eta=reward.eta_schedule, use_guidance=reward.use_guidance)
         for k, v in terms.as_dict().items():
             self.terms_acc.setdefault(k, []).append(float(v.mean()))
             self.diag.add(k, v)
@@ -402,16 +405,17 @@ class OnlineRefinement:
         self.ep_ret[i] = self.ep_env[i] = self.ep_guide[i] = self.ep_len[i] = 0.0
 
     def update(self) -> None:
-        sac = self.sac
+        algo = self.sac.algo
         if not self.schedule.updates_allowed(self.step):
             return
         while self.step >= self.next_train:
-            self.next_train += sac.training_freq
-            if len(self.rb) < sac.batch_size:
+            self.next_train += algo.training_freq
+            if len(self.rb) < algo.batch_size:
                 continue  # resumed without the buffer: refill first
             round_stats: dict[str, list[float]] = {}
-            for _ in range(sac.updates_per_train):
-                for k, v in self.agent.update(self.rb.sample(sac.batch_size), lam=self.schedule.lam(self.step)).items():
+            for _ in range(algo.updates_per_train):
+                stats = self.agent.update(self.rb.sample(algo.batch_size), lam=self.schedule.lam(self.step))
+                for k, v in stats.items():
                     round_stats.setdefault(k, []).append(v)
                 self.updates += 1
             self.log.scalars({k: float(np.mean(v)) for k, v in round_stats.items()}, self.step)
@@ -423,7 +427,7 @@ class OnlineRefinement:
         step, lam, recent = self.step, self.lam, self.recent
         self.sps = (step - self.start) / max(time.time() - self.t0 - self.eval_seconds, 1e-9)
         if step >= self.next_log:
-            self.next_log += self.sac.training_freq
+            self.next_log += self.sac.algo.training_freq
             self.log.scalars({k: float(np.mean(v)) for k, v in self.terms_acc.items()}, step, "charts/reward_")
             self.terms_acc = {}
             self.log.scalars({"lambda": lam, "phase": int(self.schedule.phase(step)), "sps": self.sps,
@@ -474,12 +478,12 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         raise ScvlaError(f"--base {cfg.base} was trained on {base_info.tasks}, not {cfg.task!r}")
     base_norm = base_info.spi.normalizer
     sac = cfg.sac_config(action_std=base_norm.action.std)
-    schedule = ResidualSchedule.from_config(sac)
+    schedule, total = ResidualSchedule.from_config(sac.schedule), sac.schedule.total_steps
     eval_every, eval_episodes, ckpt_every = cfg.cadence()
     obs_stats = imagination_obs_stats(base_norm.proprio.mean, base_norm.proprio.std, base_norm.delta_state.mean,
                                       base_norm.delta_state.std)
     scale_note = scale_report(sac, base_norm.action.std)
-    record = dict(cfg=dataclasses.asdict(cfg), sac=dataclass_dict(sac), base_checkpoint=str(base_ckpt),
+    record = dict(cfg=dataclasses.asdict(cfg), sac=sac.to_record(), base_checkpoint=str(base_ckpt),
                   base_step=base_info.trained.step)
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
@@ -492,22 +496,22 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             require(ckpt, meta, train_config=dict, step=int)
         if meta.get("kind") != KIND or _comparable(meta["train_config"]) != _comparable(record):
             raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
-        if meta["step"] >= sac.total_steps:
+        if meta["step"] >= total:
             print(f"[train-residual] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
         state = load_train_state(ckpt)
         if state is None:
             raise ScvlaError(f"{ckpt} has no training state to resume from: delete {run} to train from scratch, "
                              "or choose another --out")
-        print(f"[train-residual] resuming {run} from step {meta['step']} of {sac.total_steps}")
+        print(f"[train-residual] resuming {run} from step {meta['step']} of {total}")
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
     ds_horizon = base_info.ds_horizon
     agent = SACAgent(sac, obs_stats=obs_stats)
-    rb = ReplayBuffer(sac.buffer_size, seed=sac.seed)
+    rb = ReplayBuffer(sac.schedule.buffer_size, seed=sac.seed)
     meta = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
-                obs_mode=base_info.obs_mode, execute=cfg.execute, sac=dataclass_dict(sac),
+                obs_mode=base_info.obs_mode, execute=cfg.execute, sac=sac.to_record(),
                 train_config=record, num_parameters=agent.num_params(), code=code_version(),
                 residual_scale_check=scale_note, ds_horizon=ds_horizon)
     env_cfg = EnvConfig(task=cfg.task, obs_mode=base_info.obs_mode, max_episode_steps=cfg.max_episode_steps,
@@ -520,11 +524,12 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     oar.open_logs(resumed=state is not None)
     if oar.start == 0:
         oar.log.hyperparameters(record)
-        print(f"[train-residual] {cfg.task} ({cfg.variant}, recipe {cfg.recipe}): {sac.total_steps} steps, "
+        print(f"[train-residual] {cfg.task} ({cfg.variant}, recipe {cfg.recipe}): {total} steps, "
               f"{n_envs} envs, {agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
-        print(f"[train-residual] residual scale: train {sac.residual_scale_train}, eval {sac.residual_scale_eval} "
+        print(f"[train-residual] residual scale: train {schedule.train_scale}, eval {schedule.eval_scale} "
               f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
-              f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.obs_norm}, critic sees {sac.critic_input}")
+              f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.algo.obs_norm}, "
+              f"critic sees {sac.algo.critic_input}")
 
     # Algorithm 1, one iteration = one step of every env (num_envs transitions).
     try:
@@ -532,7 +537,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         while True:
             oar.query_base()
             oar.store()
-            finished = oar.step >= sac.total_steps
+            finished = oar.step >= total
             if oar.step >= oar.next_eval or finished:
                 oar.evaluate()
             if finished:
