@@ -10,7 +10,7 @@ import pytest
 
 from scvla.checkpoint import META, save_checkpoint
 from scvla.checkpoint_info import LEGACY_DS_HORIZON, RESIDUAL, SPI_BASE, describe
-from scvla.data.dataset import Normalizer
+from scvla.data.normalize import Normalizer
 from scvla.data.normalize import Stats
 from scvla.errors import ScvlaError
 from scvla.policies.loading import load_model

@@ -236,7 +236,8 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
 def test_residual_networks_see_o_w_at_order_one(tiny_base, place_sphere_demos):
     """With the base's dataset statistics, every moving o_w dimension enters actor and critics at O(1)."""
     from scvla.checkpoint import read_meta
-    from scvla.data.dataset import DemoDataset, Normalizer
+    from scvla.data.dataset import DemoDataset
+    from scvla.data.normalize import Normalizer
     from scvla.rl import SACAgent, imagination_obs, sac_config_for
     from scvla.rl.sac import OBS_STD_FLOOR, imagination_obs_stats
 

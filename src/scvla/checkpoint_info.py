@@ -20,7 +20,7 @@ from scvla.checkpoint import META, read_meta, require
 from scvla.errors import ScvlaError
 
 if TYPE_CHECKING:
-    from scvla.data.dataset import Normalizer
+    from scvla.data.normalize import Normalizer
     from scvla.policies.spi import PolicyConfig
 
 SPI_BASE, RESIDUAL, LEROBOT = "spi_base", "sac_residual", "lerobot"
@@ -151,7 +151,7 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
 
 def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
     """The architecture and normaliser of an SPI base checkpoint (another architecture's policy: one line)."""
-    from scvla.data.dataset import Normalizer
+    from scvla.data.normalize import Normalizer
     from scvla.policies.spi import PolicyConfig
 
     path = folder / META

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.data.dataset import DatasetConfig, Normalizer
+from scvla.data.dataset import DatasetConfig
+from scvla.data.normalize import Normalizer
 from scvla.data.normalize import Stats
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
 

@@ -20,7 +20,7 @@ from torch.utils.data import Dataset
 
 from scvla.data import keys
 from scvla.data.format import Episode, load_dataset_episodes
-from scvla.data.normalize import Stats, compute_folder_stats, load_stats, save_stats
+from scvla.data.normalize import Normalizer, Stats, compute_folder_stats, load_stats, save_stats
 from scvla.data.targets import delta_state, future_index, progress
 from scvla.errors import ScvlaError
 
@@ -43,44 +43,6 @@ class DatasetConfig:
         if self.ds_horizon < 1 or not (0 <= self.ds_jitter <= self.ds_horizon):
             raise ScvlaError(f"--data.ds-horizon {self.ds_horizon}, --data.ds-jitter {self.ds_jitter}: "
                              "need H >= 1 and 0 <= D <= H")
-
-
-@dataclass
-class Normalizer:
-    """Everything needed to map raw values to the model's units and back."""
-
-    tasks: list[str]
-    state: dict[str, Stats]  # per task
-    state_dim: int  # padded width
-    action: Stats
-    proprio: Stats
-    delta_state: Stats
-
-    def state_in(self, task: str, s: np.ndarray) -> np.ndarray:
-        x = self.state[task].normalize(s)
-        pad = self.state_dim - x.shape[-1]
-        return np.concatenate([x, np.zeros((*x.shape[:-1], pad), np.float32)], -1) if pad else x
-
-    def to_dict(self) -> dict:
-        return dict(
-            tasks=self.tasks,
-            state={k: v.to_dict() for k, v in self.state.items()},
-            state_dim=self.state_dim,
-            action=self.action.to_dict(),
-            proprio=self.proprio.to_dict(),
-            delta_state=self.delta_state.to_dict(),
-        )
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Normalizer":
-        return cls(
-            tasks=list(d["tasks"]),
-            state={k: Stats.from_dict(v) for k, v in d["state"].items()},
-            state_dim=int(d["state_dim"]),
-            action=Stats.from_dict(d["action"]),
-            proprio=Stats.from_dict(d["proprio"]),
-            delta_state=Stats.from_dict(d["delta_state"]),
-        )
 
 
 def _folder_stats(folder: Path, episodes: list[Episode], cfg: DatasetConfig) -> dict[str, Stats]:

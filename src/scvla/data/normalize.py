@@ -1,5 +1,10 @@
 """Normalisation statistics: computed once per dataset folder, saved beside it, and carried
-inside checkpoints so training and inference use the same transforms."""
+inside checkpoints so training and inference use the same transforms.
+
+    Stats       one quantity's per-dimension mean / std (poolable across folders)
+    Normalizer  every transform a policy checkpoint carries (meta "normalizer"): state per task, action,
+                proprio, delta-state
+"""
 
 from __future__ import annotations
 
@@ -47,6 +52,44 @@ class Stats:
         mean = sum(p.mean * p.count for p in parts) / n
         second = sum((p.std**2 + p.mean**2) * p.count for p in parts) / n
         return Stats(mean, np.sqrt(np.maximum(second - mean**2, 0.0)), n)
+
+
+@dataclass
+class Normalizer:
+    """Everything needed to map raw values to the model's units and back."""
+
+    tasks: list[str]
+    state: dict[str, Stats]  # per task
+    state_dim: int  # padded width
+    action: Stats
+    proprio: Stats
+    delta_state: Stats
+
+    def state_in(self, task: str, s: np.ndarray) -> np.ndarray:
+        x = self.state[task].normalize(s)
+        pad = self.state_dim - x.shape[-1]
+        return np.concatenate([x, np.zeros((*x.shape[:-1], pad), np.float32)], -1) if pad else x
+
+    def to_dict(self) -> dict:
+        return dict(
+            tasks=self.tasks,
+            state={k: v.to_dict() for k, v in self.state.items()},
+            state_dim=self.state_dim,
+            action=self.action.to_dict(),
+            proprio=self.proprio.to_dict(),
+            delta_state=self.delta_state.to_dict(),
+        )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalizer":
+        return cls(
+            tasks=list(d["tasks"]),
+            state={k: Stats.from_dict(v) for k, v in d["state"].items()},
+            state_dim=int(d["state_dim"]),
+            action=Stats.from_dict(d["action"]),
+            proprio=Stats.from_dict(d["proprio"]),
+            delta_state=Stats.from_dict(d["delta_state"]),
+        )
 
 
 def compute_folder_stats(episodes, ds_targets: list[np.ndarray]) -> dict[str, Stats]:

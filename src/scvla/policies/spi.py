@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from scvla.data import keys
-from scvla.data.dataset import Normalizer
+from scvla.data.normalize import Normalizer
 from scvla.models import dit as D
 from scvla.models.dit import DiT, DiTConfig
 from scvla.models.encoders import LanguageEncoder, ObservationEncoder, RGBEncoder, StateEncoder
