@@ -92,6 +92,10 @@ def test_residual_and_lerobot_checkpoints(tmp_path, spi_ckpt):
                                            budget="cpu", step=1500, checkpoint_format=1)))
     info = describe(lr)
     assert (info.execute, info.obs_mode, info.trained.seed, info.lerobot.policy_type) == (20, "state", 42, "act")
+    # train-lerobot records its seed in train_config.cfg (not at the top level): read from there
+    meta = json.loads((lr / META).read_text())
+    (lr / META).write_text(json.dumps(dict(meta, train_config=dict(cfg=dict(seed=7, policy="act")))))
+    assert describe(lr).trained.seed == 7
 
 
 @pytest.mark.parametrize("edit, expect", [

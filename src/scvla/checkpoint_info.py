@@ -37,7 +37,7 @@ REQUIRED: dict[str, dict[str, type]] = {
 # The SAC entries a residual policy is rebuilt from (`scvla.policies.residual.build_actor` and its scales).
 ACTOR_KEYS = ("hidden_dims", "log_std_min", "log_std_max", "residual_scale_eval", "action_low", "action_high")
 LEGACY_DS_HORIZON = 5  # the delta-state horizon of checkpoints written before it was recorded
-LEGACY_LEROBOT_SEED = 42  # LeRobot checkpoints record no top-level seed; every baseline so far used 42
+LEGACY_LEROBOT_SEED = 42  # train-lerobot's default seed, for a LeRobot checkpoint without its train_config
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,7 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                                                     train_cfg, variant_of(train_cfg)))
     return CheckpointInfo(**common, obs_mode=meta.get("obs_mode", "state"), execute=meta["n_action_steps"],
                           ds_horizon=LEGACY_DS_HORIZON,
-                          trained=Provenance(meta.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),
+                          trained=Provenance(train_cfg.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),
                                              meta.get("code"), meta.get("budget"), meta.get("step")),
                           lerobot=LeRobotInfo(meta["policy_type"], meta.get("budget_changes")))
 
