@@ -206,7 +206,9 @@ def _to_numpy_tree(d):
     return d.detach().cpu().numpy() if hasattr(d, "detach") else np.asarray(d)
 
 
-_WORKER: DemoWorker | None = None  # one per worker process, built by its initializer
+# One per worker process, built by its initializer: a Pool worker's state can live nowhere else, and the Pool
+# gives the per-seed processes (rgb), submission-order results and error transport `make_demos` relies on.
+_WORKER: DemoWorker | None = None
 
 
 def _init_worker(cfg: DemoConfig) -> None:
