@@ -74,7 +74,7 @@ class ResidualInfo:
     base_checkpoint: Path
     """The frozen SPI base policy it refines."""
     sac: dict
-    """The `SACConfig` it was trained with, as recorded (the actor's shape, its scales and bounds)."""
+    """The `SACConfig` it was trained with, as its flat record (`SACConfig.to_record`): actor shape, scales, bounds."""
     train_cfg: dict
     """The `TrainResidualConfig` it was trained with, as recorded."""
     variant: str

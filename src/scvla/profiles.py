@@ -52,15 +52,15 @@ class ResidualBudget:
     eval_episodes: int
     """Episodes per evaluation."""
     batch_size: int | None = None
-    """SAC batch size (None: Table 8's 1024, `SACConfig`'s default)."""
+    """SAC batch size (None: Table 8's 1024, `SACAlgorithm`'s default)."""
     learning_starts: int | None = None
     """Warm-up transitions (None: Table 8's fraction of the total)."""
     exploration_steps: int | None = None
     """Residual-injection ramp (None: Table 8's fraction of the total)."""
     training_freq: int | None = None
-    """Transitions between rounds of updates (None: `SACConfig`'s default)."""
+    """Transitions between rounds of updates (None: `SACAlgorithm`'s default)."""
     hidden_dims: tuple[int, ...] | None = None
-    """Actor and critic widths (None: `SACConfig`'s default)."""
+    """Actor and critic widths (None: `SACAlgorithm`'s default)."""
 
     def steps_for(self, task: str, table8_total: int) -> int:
         """Env transitions for `task`, whose Table 8 (or default) schedule runs `table8_total`."""

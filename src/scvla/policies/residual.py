@@ -136,7 +136,7 @@ class ResidualPolicy(BatchedPolicy):
 
 
 def build_actor(sac: dict) -> ResidualActor:
-    """The actor network described by a checkpoint's SAC config (a `SACConfig` as a dict); the observation
+    """The actor network described by a checkpoint's SAC config (`SACConfig.to_record()`); the observation
     statistics of a normalised actor are placeholders here, filled from the checkpoint's weights."""
     norm = ObsNorm(np.zeros(16), np.ones(16)) if sac.get("obs_norm", "none") == "base_stats" else None
     return ResidualActor(hidden=tuple(sac["hidden_dims"]), log_std_min=sac["log_std_min"],

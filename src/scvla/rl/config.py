@@ -192,10 +192,13 @@ class SACConfig:
     task: str
     """ManiSkill task id, e.g. StackCube-v1."""
     schedule: SACSchedule
+    """Run length, warm-up, injection ramp, residual scales, replay capacity."""
     seed: int = 0
     """Seeds the networks, the agent's sampling generator and the replay sampler."""
     algo: SACAlgorithm = field(default_factory=SACAlgorithm)
+    """The learner (what `SACAgent` reads)."""
     reward: SACReward = field(default_factory=SACReward)
+    """The shaped reward (what the training loop's `collect` reads)."""
 
     def __post_init__(self):
         if self.schedule.learning_starts < self.algo.batch_size:  # the one rule across parts

@@ -205,11 +205,11 @@ def _flag(field: str) -> str:
 def scale_report(sac: SACConfig, action_std) -> dict:
     """How the residual scale compares with the base's own action spread (printed and kept in the checkpoint)."""
     pos_std = float(np.mean(np.asarray(action_std, dtype=np.float64)[:3]))
-    scales = (sac.schedule.residual_scale_train, sac.schedule.residual_scale_eval)
-    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == scales
+    run = sac.schedule
+    table8 = sac.task in TABLE8 and TABLE8[sac.task][3:] == (run.residual_scale_train, run.residual_scale_eval)
     return dict(rule="Table 8" if table8 else "derived from the base's action spread / overridden",
                 base_pos_action_std=pos_std, base_action_std=[float(x) for x in np.asarray(action_std)],
-                train_over_base_pos_std=scales[0] / max(pos_std, 1e-9))
+                train_over_base_pos_std=run.residual_scale_train / max(pos_std, 1e-9))
 
 
 # ----------------------------------------------------------------------------- guidance geometry
