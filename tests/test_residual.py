@@ -269,7 +269,7 @@ def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
     from scvla.rl.config import sac_config_for, spread_scales
 
     cfg = _cfg(tiny_base, tmp_path / "x")
-    assert cfg.sac_config().algo.obs_norm == "base_stats" and cfg.sac_config().algo.critic_input == "executed"
+    assert cfg.sac_config().algo.obs_norm == "base_stats" and cfg.sac_config().algo.critic_input == "base_raw_res"
     paper = dataclasses.replace(cfg, recipe="paper", obs_norm="base_stats", critic_input="base_raw_res")
     assert paper.sac_config().algo.obs_norm == "none" and paper.sac_config().algo.critic_input == "executed"
     std = np.array([0.06, 0.05, 0.08, 0.01, 0.02, 0.3, 1.0])

@@ -111,8 +111,10 @@ class TrainResidualConfig:
     three options below; 'default': those options as given."""
     obs_norm: Literal["base_stats", "none"] = "base_stats"
     """o_w into the actor and critics: normalised with the base's dataset statistics, or raw (the paper's)."""
-    critic_input: Literal["executed", "base_res", "base_raw_res"] = "executed"
-    """What the critics score with o_w: the executed action, [a_base, lambda a_res], or [a_base, a_res]."""
+    critic_input: Literal["executed", "base_res", "base_raw_res"] = "base_raw_res"
+    """What the critics score with o_w: the executed action (the paper's), [a_base, lambda a_res], or [a_base, a_res]
+    (default: the critic sees the residual at O(1), not moved by lambda <= 0.01; chosen on development seeds:
+    results/dev/oar_StackCube_b42, +0.12 over the base against +0.06 for the executed action, neither significant)."""
     residual_scale: Literal["table8", "spread"] = "table8"
     """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
     eta: str = "reference"
