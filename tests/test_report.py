@@ -136,11 +136,16 @@ def test_dev_study_options_are_paired_with_their_base(tmp_path):
     for r in (base, option):
         r["policy"]["train_seed"] = 42
         r["episodes"] = [dict(e, seed=e["seed"] + 2_000_000) for e in r["episodes"]]  # dev seeds 3,000,000..
+        r["config"]["seed"] = 3_000_000
     option["policy"]["kind"] = "residual"
+    option["policy"].update(variant="full", steps=320,
+                            curves={"train": {"columns": ["env_step", "success", "length"], "rows": [[64, 0, 800]]}})
     _write(root, "dev/oar_StackCube_b42/base.json", base)
     _write(root, "dev/oar_StackCube_b42/critic_x.json", option)
+    _write(root, "dev/oar_StackCube_b42/critic_y.json", dict(option, policy=dict(option["policy"], steps=640)))
     text = write_report(ReportConfig(results=root)).read_text()
-    (c,) = json.loads((root / "summary.json").read_text())["dev_comparisons"]
+    assert not (root / "figures").exists() or not list((root / "figures").glob("fig6_*"))  # dev runs: no Fig. 6
+    c, _ = json.loads((root / "summary.json").read_text())["dev_comparisons"]
     assert (c["study"], c["option"], c["seeds"]) == ("oar_StackCube_b42", "critic_x", [3_000_000, 3_000_005])
     assert abs(c["diff"] - 2 / 6) < 1e-12 and c["pairs"] == 6 and c["discordant"] == 2
     assert c["success"] == 5 / 6 and c["base_success"] == 3 / 6

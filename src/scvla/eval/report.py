@@ -328,10 +328,11 @@ FIG6_LABELS = VARIANT_LABELS
 
 
 def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
-    """Per task, the residual runs whose learning curves are embedded, when there are at least two."""
+    """Per task, the residual runs (test seeds: development studies are not figures) whose learning curves are
+    embedded, when there are at least two."""
     groups: dict[str, list[dict]] = defaultdict(list)
     for r in results:
-        if r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("train"):
+        if is_final(r) and r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("train"):
             groups[r["task"]].append(r)
     return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],
                                         r["policy"]["steps"]))
