@@ -428,3 +428,26 @@ def test_config_parts_keep_the_flat_checkpoint_record():
     assert SACConfig.from_record(older).algo == dataclasses.replace(old.algo, obs_norm="none")
     with pytest.raises(KeyError, match="gama"):
         SACConfig.from_record(dict(OLD_RECORD, gama=0.9))
+
+
+def test_run_logs_of_a_fresh_run_drop_what_a_run_killed_before_its_first_checkpoint_left(tmp_path):
+    """A fresh Stage II run starts its CSVs and TensorBoard empty; a resumed one keeps rows up to its step."""
+    from scvla.train.runlog import RunLog
+
+    run = tmp_path / "run"
+    (run / "tb").mkdir(parents=True)
+    (run / "tb" / "events.out.tfevents.stale").write_bytes(b"x")
+    stale = "env_step,episode\n252,1\n278,2\n"
+    for name in ("episodes.csv", "eval.csv", "diagnostics.csv"):
+        (run / name).write_text(stale)
+    log = RunLog(run, 0, resumed=False)
+    log.close()
+    import csv
+
+    for name in ("episodes.csv", "eval.csv", "diagnostics.csv"):
+        assert list(csv.DictReader(open(run / name))) == [], name
+    assert not (run / "tb" / "events.out.tfevents.stale").exists()
+    (run / "episodes.csv").write_text("env_step,episode\n252,1\n278,2\n")
+    log = RunLog(run, 260, resumed=True)
+    log.close()
+    assert [r["env_step"] for r in csv.DictReader(open(run / "episodes.csv"))] == ["252"]

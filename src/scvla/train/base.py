@@ -302,8 +302,12 @@ def train_base(cfg: TrainBaseConfig) -> Path:
 
     writer = None
     if rank == 0:
+        import shutil
+
         from torch.utils.tensorboard import SummaryWriter
 
+        if start == 0:  # a fresh run: events of one killed before its first checkpoint belong to no checkpoint
+            shutil.rmtree(run / "tb", ignore_errors=True)
         writer = SummaryWriter(str(run / "tb"), purge_step=start if start else None)
         if start == 0:
             writer.add_text("config", "```\n" + json.dumps(config_record, indent=2) + "\n```")

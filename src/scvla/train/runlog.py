@@ -54,8 +54,14 @@ class RunLog:
     """The three CSV logs and the TensorBoard writer of one run; `start` > 0: resumed at that step."""
 
     def __init__(self, run: Path, start: int, resumed: bool):
+        import shutil
+
         from torch.utils.tensorboard import SummaryWriter
 
+        if not resumed:  # a fresh run: logs left by one killed before its first checkpoint belong to no checkpoint
+            for name in ("episodes.csv", "eval.csv", DIAG_FILE):
+                (run / name).unlink(missing_ok=True)
+            shutil.rmtree(run / "tb", ignore_errors=True)
         # Everything logged at step <= start came before that checkpoint: purge only what came after it.
         self.tb = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
         cut = start if resumed else None
