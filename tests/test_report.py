@@ -150,3 +150,23 @@ def test_dev_study_options_are_paired_with_their_base(tmp_path):
     assert abs(c["diff"] - 2 / 6) < 1e-12 and c["pairs"] == 6 and c["discordant"] == 2
     assert c["success"] == 5 / 6 and c["base_success"] == 3 / 6
     assert "| oar_StackCube_b42 | critic_x | StackCube-v1 | 3000000..3000005 | 0.83 / 0.50 | +0.33" in text
+
+
+def test_a_row_on_a_recorded_demo_set_drops_legacy_unrecorded_results(tmp_path):
+    """A legacy result (no demo hash, other draw) never pools with, or blocks, the rows on the fixed demos."""
+    root = tmp_path / "results"
+    legacy = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
+    legacy["policy"].update(kind="residual", variant="full", steps=40_000)  # legacy residual results carry no train seed either
+    new = _result("PlaceSphere-v1", "full", [1] * 5 + [0] * 5, [100] * 10)
+    new["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
+    base = _result("PlaceSphere-v1", "full", [0] * 10, [100] * 10)
+    base["policy"].update(train_seed=42, demo_hash="sha256:bbbb")
+    _write(root, "oar_cpu/PlaceSphere-v1__full.json", legacy)
+    _write(root, "oar_cpu/PlaceSphere-v1__full__b42.json", new)
+    _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", base)
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    oar = next(r for r in summary["rows"] if r["method"] == "spi_oar")
+    assert oar["seeds"] == [42] and oar["success_mean"] == 0.5 and oar["demo_hash"] == "sha256:bbbb"
+    (c,) = [c for c in summary["comparisons"] if c["a"] == "spi_oar/full"]
+    assert c["diff"] == 0.5 and c["pairs"] == 10

@@ -176,6 +176,10 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
                 row.results[row.results.index(same[0])] = r
             continue
         row.results.append(r)
+    for per_task in rows.values():  # a row with results on a recorded demo set drops the legacy, unrecorded ones
+        for row in per_task.values():
+            if any(x["policy"].get("demo_hash") for x in row.results):
+                row.results = [x for x in row.results if x["policy"].get("demo_hash")]
     return rows
 
 
