@@ -2,7 +2,7 @@
 
 import pytest
 
-from scvla.eval.compare import SeedResult, paired_comparison, row_stats, verdict
+from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats, verdict
 from scvla.eval.stats import wilson_interval
 
 pytestmark = pytest.mark.unit
@@ -50,3 +50,13 @@ def test_verdict_needs_interval_and_p():
     assert verdict(-0.01, 0.2, 0.01) == "not shown"
     assert verdict(0.01, 0.2, 0.2) == "not shown"
     assert verdict(-0.3, -0.1, 0.001) == "contradicted"
+
+
+def test_paired_length_uses_only_episodes_both_succeed_in():
+    a = SeedResult(42, {1: True, 2: True, 3: False, 4: True}, {1: 100, 2: 90, 3: 800, 4: 50})
+    b = SeedResult(42, {1: True, 2: True, 3: True, 4: False}, {1: 110, 2: 100, 3: 120, 4: 800})
+    other_seed = SeedResult(7, {1: True}, {1: 1})
+    c = paired_length([a, other_seed], [b])
+    assert c["length_diff"] == -10.0 and c["length_pairs"] == 2 and c["length_ci95"] == [-10.0, -10.0]
+    assert c["length_p_value"] == pytest.approx(0.5, abs=0.03)  # two equal pairs: P(|mean of +-10| >= 10) = 1/2
+    assert paired_length([SeedResult(42, {1: False}, {1: 800})], [b]) is None

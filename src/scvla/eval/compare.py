@@ -106,6 +106,31 @@ def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 
                 discordant=int(nz.sum()), verdict=verdict(lo, hi, p))
 
 
+def paired_length(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
+    """A - B in completion length on the paired episodes both succeed in (same training seed, same evaluation
+    seed): two-level bootstrap interval and sign-flip p, as for success; None if no such episode."""
+    b_by = {s.train_seed: s for s in b}
+    diffs = []
+    for sa in a:
+        sb = b_by.get(sa.train_seed)
+        if sb is None:
+            continue
+        both = sorted(e for e in set(sa.success) & set(sb.success) if sa.success[e] and sb.success[e])
+        if both:
+            diffs.append(np.array([float(sa.length[e] - sb.length[e]) for e in both]))
+    if not diffs:
+        return None
+    rng = np.random.default_rng(rng_seed)
+    observed = float(np.mean([d.mean() for d in diffs]))
+    boot = _boot_mean(diffs, rng, n_boot)
+    flat = np.concatenate(diffs)
+    weights = np.concatenate([np.full(len(d), 1.0 / (len(d) * len(diffs))) for d in diffs])
+    null = rng.choice([-1.0, 1.0], size=(n_boot, len(flat))) @ (flat * weights)
+    p = float((np.sum(np.abs(null) >= abs(observed) - 1e-12) + 1) / (n_boot + 1))
+    return dict(length_diff=observed, length_ci95=[float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
+                length_p_value=p, length_pairs=int(len(flat)))
+
+
 def verdict(lo: float, hi: float, p: float) -> str:
     """For a claim "A is better than B" (diff = A - B)."""
     if lo > 0 and p < ALPHA:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scvla import checks
-from scvla.eval.compare import SeedResult, paired_comparison, row_stats
+from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
 from scvla.io import atomic_path
 from scvla.rl.variants import LABELS as VARIANT_LABELS
 from scvla.seeds import TEST_SEED_START, seed_range
@@ -200,6 +200,10 @@ def _name_of(kind: str, variant: str) -> str:
     return f"{method_of(kind, variant)}/{variant or 'full'}"
 
 
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"= {p:.3f}"
+
+
 def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
     """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
     out, refused = [], []
@@ -225,7 +229,10 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                 if c is None:
                     refused.append(f"{label}: no training seed and evaluation seed in common")
                     continue
-                out.append(dict(a=_name_of(*a), b=_name_of(*b), task=task, profile=profile, claim=claim, **c))
+                lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
+                                                                     length_p_value=None, length_pairs=0)
+                out.append(dict(a=_name_of(*a), b=_name_of(*b), task=task, profile=profile, claim=claim, **c,
+                                **lengths))
     return out, refused
 
 
@@ -304,11 +311,14 @@ def build_tables(results: list[dict]) -> str:
               "episodes); p from a sign-flip randomisation test within pairs. *reproduced*: interval above 0 and "
               "p < 0.05; *contradicted*: below 0 and p < 0.05; otherwise *not shown*.", ""]
     if comps:
-        lines += ["| claim | task | A - B | 95% interval | p | seeds | verdict |", "|---|---|---|---|---|---|---|"]
+        lines += ["| claim | task | A - B | 95% interval | p | seeds | verdict | length A - B where both succeed "
+                  "[95%], p (pairs) |", "|---|---|---|---|---|---|---|---|"]
         for c in comps:
+            ln = ("-" if c["length_diff"] is None else f"{c['length_diff']:+.1f} [{c['length_ci95'][0]:+.1f}, "
+                  f"{c['length_ci95'][1]:+.1f}], p {_p(c['length_p_value'])} ({c['length_pairs']})")
             lines.append(f"| {c['a']} vs {c['b']}: {c['claim']} | {SHORT[c['task']]} | {c['diff']:+.2f} | "
                          f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] | {c['p_value']:.3f} | {c['seeds']} | "
-                         f"**{c['verdict']}** |")
+                         f"**{c['verdict']}** | {ln} |")
     else:
         lines.append("No comparison can be made yet: no two rows share a recorded demonstration set.")
     if refused:
