@@ -68,30 +68,32 @@ def row_stats(seeds: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) 
     )
 
 
-def paired_arrays(a: list[SeedResult], b: list[SeedResult]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per shared training seed, A's and B's successes on their shared evaluation seeds."""
+def _paired_episodes(a: list[SeedResult], b: list[SeedResult], keep=None) -> list[tuple[SeedResult, SeedResult, list[int]]]:
+    """Per shared training seed: (A, B, the shared evaluation seeds `keep(A, B, e)` accepts), if any."""
     b_by = {s.train_seed: s for s in b}
     out = []
     for sa in a:
         sb = b_by.get(sa.train_seed)
         if sb is None:
             continue
-        common = sorted(set(sa.success) & set(sb.success))
+        common = sorted(e for e in set(sa.success) & set(sb.success) if keep is None or keep(sa, sb, e))
         if common:
-            out.append((np.array([float(sa.success[e]) for e in common]), np.array([float(sb.success[e]) for e in common])))
+            out.append((sa, sb, common))
     return out
 
 
-def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
-    """A - B in success rate, paired by (training seed, evaluation seed); None if nothing pairs."""
-    pairs = paired_arrays(a, b)
-    if not pairs:
-        return None
-    diffs = [xa - xb for xa, xb in pairs]  # per seed, per paired episode: -1, 0 or +1
+def paired_arrays(a: list[SeedResult], b: list[SeedResult]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per shared training seed, A's and B's successes on their shared evaluation seeds."""
+    return [(np.array([float(sa.success[e]) for e in common]), np.array([float(sb.success[e]) for e in common]))
+            for sa, sb, common in _paired_episodes(a, b)]
+
+
+def _paired_test(diffs: list[np.ndarray], rng_seed: int, n_boot: int) -> tuple[float, float, float, float, int]:
+    """Mean over seeds of per-seed mean differences, its two-level bootstrap 95% interval, and the p-value of a
+    sign-flip test (under H0 each pair's difference is as likely to have either sign); also the non-zero pairs."""
     observed = float(np.mean([d.mean() for d in diffs]))
     rng = np.random.default_rng(rng_seed)
     boot = _boot_mean(diffs, rng, n_boot)
-    # Sign-flip test: under H0 each pair's difference is as likely to have either sign.
     flat = np.concatenate(diffs)
     weights = np.concatenate([np.full(len(d), 1.0 / (len(d) * len(diffs))) for d in diffs])
     nz = flat != 0
@@ -101,34 +103,30 @@ def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 
         signs = rng.choice([-1.0, 1.0], size=(n_boot, int(nz.sum())))
         null = signs @ (flat[nz] * weights[nz])
         p = float((np.sum(np.abs(null) >= abs(observed) - 1e-12) + 1) / (n_boot + 1))
-    lo, hi = float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))
-    return dict(diff=observed, ci95=[lo, hi], p_value=p, pairs=int(len(flat)), seeds=len(pairs),
-                discordant=int(nz.sum()), verdict=verdict(lo, hi, p))
+    return observed, float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975)), p, int(nz.sum())
+
+
+def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
+    """A - B in success rate, paired by (training seed, evaluation seed); None if nothing pairs."""
+    pairs = paired_arrays(a, b)
+    if not pairs:
+        return None
+    diffs = [xa - xb for xa, xb in pairs]  # per seed, per paired episode: -1, 0 or +1
+    observed, lo, hi, p, discordant = _paired_test(diffs, rng_seed, n_boot)
+    return dict(diff=observed, ci95=[lo, hi], p_value=p, pairs=int(sum(len(d) for d in diffs)), seeds=len(pairs),
+                discordant=discordant, verdict=verdict(lo, hi, p))
 
 
 def paired_length(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
     """A - B in completion length on the paired episodes both succeed in (same training seed, same evaluation
     seed): two-level bootstrap interval and sign-flip p, as for success; None if no such episode."""
-    b_by = {s.train_seed: s for s in b}
-    diffs = []
-    for sa in a:
-        sb = b_by.get(sa.train_seed)
-        if sb is None:
-            continue
-        both = sorted(e for e in set(sa.success) & set(sb.success) if sa.success[e] and sb.success[e])
-        if both:
-            diffs.append(np.array([float(sa.length[e] - sb.length[e]) for e in both]))
-    if not diffs:
+    both = _paired_episodes(a, b, keep=lambda sa, sb, e: sa.success[e] and sb.success[e])
+    if not both:
         return None
-    rng = np.random.default_rng(rng_seed)
-    observed = float(np.mean([d.mean() for d in diffs]))
-    boot = _boot_mean(diffs, rng, n_boot)
-    flat = np.concatenate(diffs)
-    weights = np.concatenate([np.full(len(d), 1.0 / (len(d) * len(diffs))) for d in diffs])
-    null = rng.choice([-1.0, 1.0], size=(n_boot, len(flat))) @ (flat * weights)
-    p = float((np.sum(np.abs(null) >= abs(observed) - 1e-12) + 1) / (n_boot + 1))
-    return dict(length_diff=observed, length_ci95=[float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
-                length_p_value=p, length_pairs=int(len(flat)))
+    diffs = [np.array([float(sa.length[e] - sb.length[e]) for e in common]) for sa, sb, common in both]
+    observed, lo, hi, p, _ = _paired_test(diffs, rng_seed, n_boot)
+    return dict(length_diff=observed, length_ci95=[lo, hi], length_p_value=p,
+                length_pairs=int(sum(len(d) for d in diffs)))
 
 
 def verdict(lo: float, hi: float, p: float) -> str:
