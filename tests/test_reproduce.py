@@ -7,6 +7,7 @@ import pytest
 
 from scvla.errors import ScvlaError
 from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
+from scvla.pipeline.stages import unmet
 
 pytestmark = pytest.mark.unit
 
@@ -63,13 +64,18 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     assert not adopt_existing(stage)  # nothing there yet
     cmd = ["scvla", *stage.argv]
     cmd[cmd.index("--workers") + 1] = "2"  # workers do not change a result
-    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa"}
-    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy}))
+    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa", "steps": 12_000, "budget": "cpu"}
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy,
+                               "config": {"execute": 5}}))
     assert not adopt_existing(stage)  # no demo set made yet: its hash is unknown
     manifest = tmp_path / "data/demos/StackCube-v1/manifest.json"
     manifest.parent.mkdir(parents=True)
     manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
-    assert adopt_existing(stage)
+    assert adopt_existing(stage) and not unmet(stage)  # the runner adopts it only if its settings match too
+    older = dict(policy, steps=6_000)  # made by the same command when `--budget cpu` meant 6k steps: re-run
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": older, "config": {"execute": 5}}))
+    assert unmet(stage) == {"policy.steps": (12_000, 6_000)}
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy, "config": {"execute": 5}}))
     manifest.write_text(json.dumps({"demo_hash": "sha256:bbbb"}))  # trained on another draw of demos: re-run
     assert not adopt_existing(stage)
     manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
@@ -78,3 +84,18 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     assert not adopt_existing(stage)
     out.write_text("{torn")
     assert not adopt_existing(stage)
+
+
+def test_each_stage_names_the_settings_its_record_must_show():
+    """`--budget cpu` is one command whatever the profile says: every result stage says which step count (and, for
+    SPI, which execution period) it stands for, so a result from an older budget is re-run, never adopted."""
+    stages = {s.name: s for s in build_plan(ReproduceConfig(profile="cpu"))}
+    assert stages["train-base/StackCube-v1/full/s42"].expect == {"steps": 12_000}
+    assert stages["eval-base/StackCube-v1/full/s42"].expect == {"policy.steps": 12_000, "policy.budget": "cpu",
+                                                                 "config.execute": 5}
+    assert stages["train-residual/LiftPegUpright-v1/full/b42"].expect == {"steps": 48_000}
+    assert stages["eval-residual/PlaceSphere-v1/constant_eta/b42"].expect == {"policy.steps": 16_000,
+                                                                             "policy.budget": "cpu"}
+    assert stages["eval-lerobot/StackCube-v1/dp"].expect == {"policy.steps": 1_500, "policy.budget": "cpu"}
+    paper = {s.name: s for s in build_plan(ReproduceConfig(profile="paper", only=("table1",), tasks="PegInsertionSide-v1"))}
+    assert paper["eval-residual/PegInsertionSide-v1/full/b42"].expect["policy.steps"] == 3_000_000

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from scvla.errors import ScvlaError
-from scvla.pipeline.stages import Stage, StageRunner
+from scvla.pipeline.stages import Stage, StageRunner, assign_keys, unmet
 
 pytestmark = pytest.mark.unit  # a stand-in program, no simulator
 
@@ -20,7 +20,7 @@ with open(log, "a") as f:
     f.write(tag + "\\n")
 if tag.startswith("fail"):
     sys.exit(3)
-pathlib.Path(out).write_text(tag)
+pathlib.Path(out).write_text(tag[len("json:"):] if tag.startswith("json:") else tag)
 """
 
 
@@ -85,6 +85,30 @@ def test_adopted_outputs_and_corrupt_state(setup):
         StageRunner(tmp / "stages.json")
 
 
+def test_a_record_made_at_other_settings_is_stale_and_reruns(setup):
+    """Same command, other settings behind it (`--budget cpu` at another step count): `expect` catches it."""
+    tmp, _, runner, _ = setup
+
+    def plan(writes: int, expects: int):
+        return [Stage("t", [str(tmp / "t.json"), f'json:{{"steps": {writes}, "policy": {{"budget": "cpu"}}}}',
+                            str(tmp / "runs.log")], [tmp / "t.json"], expect={"steps": expects, "policy.budget": "cpu"})]
+
+    assert runner().run(plan(100, 100)) == {"t": "ran"}
+    assert runner().run(plan(100, 100)) == {"t": "cached"}
+    stale = plan(100, 200)[0]
+    assign_keys([stale])
+    assert runner().status(stale) == "stale" and unmet(stale) == {"steps": (200, 100)}
+    # the command still writes the old step count: the runner says so instead of recording a wrong 'done'
+    with pytest.raises(ScvlaError, match=r"records steps = 100 \(the plan expects 200\)"):
+        runner().run(plan(100, 200))
+    assert runner().run(plan(200, 200)) == {"t": "ran"} and len((tmp / "runs.log").read_text().splitlines()) == 3
+    # adoption obeys it too: an earlier record at another step count is not taken as done
+    r = StageRunner(tmp / "other.json", adopt=lambda s: True, program=[sys.executable, str(tmp / "prog.py")])
+    assert r.run(plan(200, 200)) == {"t": "cached"}
+    (tmp / "t.json").write_text("{torn")
+    assert unmet(plan(200, 200)[0]) == {"steps": (200, None), "policy.budget": ("cpu", None)}
+
+
 def test_stage_that_writes_nothing_is_an_error(setup):
     tmp, _, runner, _ = setup
     bad = [Stage("a", [str(tmp / "elsewhere.txt"), "a1", str(tmp / "log")], [tmp / "a.txt"])]
@@ -104,7 +128,7 @@ def test_sigterm_stops_the_running_stage(tmp_path):
     driver.write_text(f"""
 import sys
 from pathlib import Path
-from scvla.pipeline.stages import Stage, StageRunner
+from scvla.pipeline.stages import Stage, StageRunner, assign_keys, unmet
 r = StageRunner(Path({str(tmp_path / 'stages.json')!r}), program=[sys.executable, {str(slow)!r}])
 try:
     r.run([Stage("slow", [{str(tmp_path / 'pid.txt')!r}], [Path({str(tmp_path / 'never.txt')!r})])])

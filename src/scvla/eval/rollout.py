@@ -29,7 +29,7 @@ from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
-from scvla.policies.base import ChunkExecutor, Policy
+from scvla.policies.base import SPI_EXECUTE, ChunkExecutor, Policy
 from scvla.policies.factory import PolicySpec, build_policy
 from scvla.provenance import code_version, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
@@ -146,7 +146,7 @@ def summarize(records: list[dict]) -> dict:
     return out
 
 
-def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, execute: int = 5,
+def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, execute: int = SPI_EXECUTE,
              workers: int = 2, ds_horizon: int = 5, progress: bool = True) -> tuple[dict, list[dict]]:
     """Run `episodes` episodes with seeds seed, seed + 1, ...; returns (summary, records)."""
     from tqdm import tqdm
@@ -246,7 +246,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         raise ScvlaError(f"{source} was trained on {tasks}, not {cfg.task!r}: "
                          "evaluate it on one of those tasks")
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
-    execute = next(v for v in (cfg.execute, period, 5) if v is not None)
+    execute = next(v for v in (cfg.execute, period, SPI_EXECUTE) if v is not None)
     if cfg.remote is not None:
         spec = PolicySpec("remote", cfg.remote)
         policy_record = dict(kind="remote", remote=cfg.remote, served=served)

@@ -35,7 +35,9 @@ from typing import Literal
 from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
+from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
+from scvla.rl.config import TABLE8
 from scvla.rl.variants import FIG6_VARIANTS, file_name
 
 GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
@@ -69,14 +71,20 @@ class ReproduceConfig:
             raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
 
 
-def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings) -> Stage:
+def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
+          expect: dict[str, object]) -> Stage:
     return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
-                        "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False)
+                        "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False,
+                 expect=expect)
 
 
 def build_plan(cfg: ReproduceConfig) -> list[Stage]:
     budget = cfg.profile  # every training runs at the profile's own budget (`scvla.profiles`)
-    prof = PROFILES[cfg.profile].reproduce
+    profile = PROFILES[cfg.profile]
+    prof = profile.reproduce
+    # `--budget cpu` is the same command whatever the profile says today, so each stage also names the step count
+    # its record must show (`Stage.expect`): results made at an older budget are re-run, not adopted.
+    base_steps = profile.base.steps
     tasks = resolve_tasks(cfg.tasks)
     unknown = [t for t in tasks if t not in PAPER_TASK_SPECS]
     if unknown:
@@ -98,7 +106,8 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         name = f"train-base/{t}/{ablation}/s{seed}"
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
                          "--seed", str(seed), "--no-progress"],
-                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False))
+                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False,
+                  expect={"steps": base_steps}))
         return name
 
     def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42) -> None:
@@ -106,18 +115,22 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         on = on or t
         out = res_base / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else ""), trained,
-                  Path("runs/base") / f"{t}__{ablation}__s{seed}" / "checkpoint", on, out, prof))
+                  Path("runs/base") / f"{t}__{ablation}__s{seed}" / "checkpoint", on, out, prof,
+                  {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
         trained = base(t, "full", seed)
         run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__s0"
         extra = ["--total-steps", str(steps)] if steps else []
+        env_steps = steps or profile.residual.steps_for(t, TABLE8[t][0])
         add(Stage(f"train-residual/{t}/{variant}/b{seed}",
                   ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s{seed}" / "checkpoint"), "--task",
                    t, "--budget", budget, "--out", str(run), "--no-progress", *extra, *flags],
-                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False))
+                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False,
+                  expect={"steps": env_steps}))
         add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
-                  t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof))
+                  t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof,
+                  {"policy.steps": env_steps, "policy.budget": budget}))
 
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]
@@ -129,7 +142,8 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         for on in (PAPER_TASK_SPECS if t == "all" else [t]):
             file = f"{t}__{short}.json" if t != "all" else f"all__{short}__{on}.json"
             add(_eval(f"eval-lerobot/{t}/{short}" + (f"/{on}" if t == "all" else ""), name, run / "checkpoint", on,
-                      Path(f"results/baselines_{cfg.profile}") / file, prof))
+                      Path(f"results/baselines_{cfg.profile}") / file, prof,
+                      {"policy.steps": profile.lerobot.steps, "policy.budget": budget}))
 
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
@@ -189,7 +203,8 @@ def current_demo_hash(tasks: list[str]) -> str | None:
 
 def adopt_existing(s: Stage) -> bool:
     """An evaluation JSON counts as done if the same command made it (up to workers / progress) from a policy
-    trained on today's demo sets (its recorded demo hash equals theirs): rows on other draws are re-run."""
+    trained on today's demo sets (its recorded demo hash equals theirs): rows on other draws are re-run.
+    (The runner also checks the stage's `expect`: a row at another budget's step count is re-run too.)"""
     if s.argv[0] != "eval" or not s.outputs[0].exists():
         return False
     try:
@@ -214,10 +229,12 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
         counts: dict[str, int] = {}
         for i, s in enumerate(stages, 1):
             st = runner.status(s)
-            st = "done" if st == "done" else "to run" if s.name in needed else "not needed"
+            st = "done" if st == "done" else ("stale" if st == "stale" else "to run") if s.name in needed \
+                else "not needed"
             counts[st] = counts.get(st, 0) + 1
             print(f"[{i:3d}/{len(stages)}] {st:10s} {s.name:42s} $ {s.command}")
-        print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists)")
+        print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists;"
+              " 'stale': made by the same command at settings that have changed since)")
         return stages
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)

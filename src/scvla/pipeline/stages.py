@@ -13,7 +13,10 @@ Per stage, in order:
   * otherwise it runs. Every sub-command resumes its own partial work (demos keep finished
     episodes, trainings continue from their last checkpoint), so an interrupted stage continues;
   * `adopt(stage)` may accept outputs made before the runner existed (e.g. an evaluation JSON
-    whose recorded command is this stage's command).
+    whose recorded command is this stage's command);
+  * a stage's `expect` names facts its record (last output, a JSON file) must hold, such as the step count a
+    `--budget cpu` resolves to today: a record that says otherwise is stale (same command, other settings)
+    and the stage runs again, whether it was recorded or would be adopted.
 
 Stages run as `python -m scvla.cli ARGV` child processes: one at a time with their output on the
 terminal, or `jobs` at a time (dependencies respected) with one log file each.
@@ -52,11 +55,32 @@ class Stage:
     """Names of the stages whose outputs it reads."""
     owned: bool = True
     """Its outputs belong to this plan alone and may be deleted when its config changes."""
+    expect: dict[str, object] = field(default_factory=dict)
+    """Dotted keys and the values the stage's record (`outputs[-1]`, JSON) must hold, e.g. {"policy.steps": 12000}."""
     key: str = ""
 
     @property
     def command(self) -> str:
         return shlex.join(["scvla", *self.argv])
+
+
+def unmet(s: Stage) -> dict[str, tuple[object, object]]:
+    """The expectations `s`'s record does not meet: {dotted key: (expected, recorded)} (empty: all met)."""
+    if not s.expect:
+        return {}
+    try:
+        record = json.loads(Path(s.outputs[-1]).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        record = None
+    missing = object()
+    out = {}
+    for dotted, want in s.expect.items():
+        got = record
+        for part in dotted.split("."):
+            got = got.get(part, missing) if isinstance(got, dict) else missing
+        if got != want:
+            out[dotted] = (want, None if got is missing else got)
+    return out
 
 
 def assign_keys(stages: list[Stage]) -> None:
@@ -116,11 +140,12 @@ class StageRunner:
         write_json_atomic(self.state_file, self.state)
 
     def status(self, s: Stage) -> str:
-        """'done', 'changed' (done with another config) or 'todo'."""
+        """'done', 'changed' (done with another config), 'stale' (done by the same command whose settings have
+        changed since: its record misses an expectation) or 'todo'."""
         rec = self.state.get(s.name)
         present = all(Path(p).exists() for p in s.outputs)
         if rec and rec.get("key") == s.key and present:
-            return "done"
+            return "stale" if unmet(s) else "done"
         if rec and rec.get("key") != s.key:
             return "changed"
         return "todo"
@@ -128,7 +153,7 @@ class StageRunner:
     def _done(self, s: Stage) -> bool:
         """Done with this key, or adopted (outputs made earlier by the same command)."""
         st = self.status(s)
-        if st == "todo" and self.adopt is not None and self.adopt(s):
+        if st == "todo" and self.adopt is not None and self.adopt(s) and not unmet(s):
             self._record(s, 0.0)
             return True
         return st == "done"
@@ -151,7 +176,7 @@ class StageRunner:
         return needed
 
     def _clear_if_changed(self, s: Stage) -> None:
-        if self.status(s) == "changed":
+        if self.status(s) in ("changed", "stale"):
             if s.owned:
                 for p in s.outputs:
                     p = Path(p)
@@ -220,6 +245,11 @@ class StageRunner:
                     missing = [str(p) for p in s.outputs if not Path(p).exists()]
                     if missing:
                         raise ScvlaError(f"stage {name!r} finished without writing {missing}")
+                    wrong = unmet(s)
+                    if wrong:
+                        said = ", ".join(f"{k} = {got!r} (the plan expects {want!r})" for k, (want, got) in wrong.items())
+                        raise ScvlaError(f"stage {name!r} finished but {s.outputs[-1]} records {said}: its outputs "
+                                         "were made with other settings; delete them and re-run the same command")
                     self._record(s, time.time() - t0)
                     outcome[name] = "ran"
                     say(index[name], n, s, f"done in {time.time() - t0:.0f} s")
@@ -237,4 +267,4 @@ class StageRunner:
         return outcome
 
 
-__all__ = ["Stage", "StageRunner", "assign_keys"]
+__all__ = ["Stage", "StageRunner", "assign_keys", "unmet"]

@@ -1,5 +1,5 @@
 """Policies: one batched contract (`Policy`) and one wrapper that executes its chunks (`ChunkExecutor`)."""
 
-from scvla.policies.base import ChunkExecutor, Chunks, Policy, PolicyInfo
+from scvla.policies.base import SPI_EXECUTE, ChunkExecutor, Chunks, Policy, PolicyInfo
 
-__all__ = ["ChunkExecutor", "Chunks", "Policy", "PolicyInfo"]
+__all__ = ["SPI_EXECUTE", "ChunkExecutor", "Chunks", "Policy", "PolicyInfo"]

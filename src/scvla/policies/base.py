@@ -110,12 +110,16 @@ class Step:
     delta_state: np.ndarray | None = None  # (N, 7)
 
 
+SPI_EXECUTE = 5
+"""Actions an SPI policy executes from each 16-action chunk before re-planning (the reference code's 5)."""
+
+
 @dataclass
 class ChunkExecutor:
     """Executes the first `execute` actions of each chunk of `policy`, per env, then asks for a new one."""
 
     policy: Policy
-    execute: int = 5
+    execute: int = SPI_EXECUTE
     num_envs: int = 1
     plans: list[Plan | None] = field(init=False)
     fresh: set[int] = field(init=False, default_factory=set)  # envs with a new plan not yet acted on
