@@ -152,6 +152,15 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     mtime = (ckpt / WEIGHTS).stat().st_mtime_ns
     assert train_residual(_cfg(residual_run["base"], out, total_steps=320)) == ckpt
     assert (ckpt / WEIGHTS).stat().st_mtime_ns == mtime
+    # One killed after its last checkpoint but before its summary (the plot failed, say) is completed, not
+    # left without the train_summary.json its pipeline stage waits for.
+    summary = json.loads((out / "train_summary.json").read_text())
+    (out / "train_summary.json").unlink()
+    (out / "diagnostics.png").unlink()
+    assert train_residual(_cfg(residual_run["base"], out, total_steps=320)) == ckpt
+    again = json.loads((out / "train_summary.json").read_text())
+    assert again["steps"] == 320 and again["updates"] == summary["updates"] and again["eval"] == summary["eval"]
+    assert (out / "diagnostics.png").exists() and json.loads((ckpt / "config.json").read_text())["updates"] == 128
     with pytest.raises(ScvlaError, match="another config"):
         train_residual(_cfg(residual_run["base"], out, total_steps=400, use_guidance=False))
 

@@ -498,14 +498,17 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             require(ckpt, meta, train_config=dict, step=int)
         if meta.get("kind") != KIND or _comparable(meta["train_config"]) != _comparable(record):
             raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
-        if meta["step"] >= total:
+        if meta["step"] >= total and (run / "train_summary.json").exists():
             print(f"[train-residual] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
+        if meta["step"] >= total:  # killed after its last checkpoint, before its summary: evaluate and write it
+            print(f"[train-residual] {run} finished ({meta['step']} steps) without its summary; completing it")
         state = load_train_state(ckpt)
         if state is None:
             raise ScvlaError(f"{ckpt} has no training state to resume from: delete {run} to train from scratch, "
                              "or choose another --out")
-        print(f"[train-residual] resuming {run} from step {meta['step']} of {total}")
+        if meta["step"] < total:
+            print(f"[train-residual] resuming {run} from step {meta['step']} of {total}")
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
     base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
