@@ -160,6 +160,7 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     assert train_residual(_cfg(residual_run["base"], out, total_steps=320)) == ckpt
     again = json.loads((out / "train_summary.json").read_text())
     assert again["steps"] == 320 and again["updates"] == summary["updates"] and again["eval"] == summary["eval"]
+    assert again["resumed_from"] == 320 and again["env_steps_per_s"] is None  # no pace claimed for 0 steps
     assert (out / "diagnostics.png").exists() and json.loads((ckpt / "config.json").read_text())["updates"] == 128
     with pytest.raises(ScvlaError, match="another config"):
         train_residual(_cfg(residual_run["base"], out, total_steps=400, use_guidance=False))

@@ -323,6 +323,32 @@ def test_agent_state_dict_gives_an_exact_resume(critic_input, autotune):
     assert a.alpha == b.alpha
 
 
+def test_layernorm_critics_and_critic_warmup():
+    """Beyond-the-paper options: LayerNorm in the critics only; the warm-up's updates leave the actor and alpha
+    as they were, its counter survives a resume, and the update after it moves the actor."""
+    plain, normed = SACAgent(tiny_cfg()), SACAgent(tiny_cfg(critic_layernorm=True))
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.critic.modules())
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in normed.critic.q1) == len(tiny_cfg().algo.hidden_dims)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in normed.actor.modules())
+    cfg = tiny_cfg(critic_warmup=2)
+    agent, rb = SACAgent(cfg), filled_buffer(256)
+    actor0 = [p.clone() for p in agent.actor.parameters()]
+    critic0 = [p.clone() for p in agent.critic.parameters()]
+    alpha0 = agent.alpha
+    for _ in range(2):
+        metrics = agent.update(rb.sample(cfg.algo.batch_size), 0.01)
+    assert all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters())) and agent.alpha == alpha0
+    assert not all(torch.equal(a, b) for a, b in zip(critic0, agent.critic.parameters()))
+    assert metrics["losses/actor_grad_norm"] == 0.0
+    resumed = SACAgent(cfg)
+    resumed.load_state_dict(agent.state_dict())
+    assert resumed.num_updates == 2
+    resumed.update(rb.sample(cfg.algo.batch_size), 0.01)
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, resumed.actor.parameters()))
+    with pytest.raises(ValueError, match="critic_warmup"):
+        tiny_cfg(critic_warmup=-1)
+
+
 # ----------------------------------------------------------------------------- replay buffer
 
 
@@ -419,9 +445,13 @@ def test_config_parts_keep_the_flat_checkpoint_record():
     old = SACConfig.from_record(OLD_RECORD)
     assert (old.schedule.total_steps, old.algo.obs_norm, old.reward.w_guide) == (40000, "base_stats", 0.6)
     assert old.algo.hidden_dims == (256, 256, 256)
-    assert old.to_record() == OLD_RECORD and list(old.to_record()) == list(OLD_RECORD)  # same keys, same order
+    since = ("critic_layernorm", "critic_warmup")  # options added after that record, written at their defaults
+    now = old.to_record()
+    assert {k: v for k, v in now.items() if k not in since} == OLD_RECORD  # same values ...
+    assert [k for k in now if k not in since] == list(OLD_RECORD)  # ... same order
+    assert (now["critic_layernorm"], now["critic_warmup"]) == (False, 0)
     # what `train-residual --budget cpu --obs-norm base_stats` builds today is that same record
-    assert sac_config_for("StackCube-v1", "cpu").override(obs_norm="base_stats").to_record() == OLD_RECORD
+    assert sac_config_for("StackCube-v1", "cpu").override(obs_norm="base_stats").to_record() == now
     cfg = tiny_cfg(seed=3, eta_schedule="constant", critic_input="base_res", total_steps=960)
     assert SACConfig.from_record(json.loads(json.dumps(cfg.to_record()))) == cfg  # through config.json
     older = {k: v for k, v in OLD_RECORD.items() if k not in ("critic_input", "obs_norm")}  # before those options
@@ -451,3 +481,24 @@ def test_run_logs_of_a_fresh_run_drop_what_a_run_killed_before_its_first_checkpo
     log = RunLog(run, 260, resumed=True)
     log.close()
     assert [r["env_step"] for r in csv.DictReader(open(run / "episodes.csv"))] == ["252"]
+
+
+def test_a_run_recorded_before_an_option_existed_resumes_as_the_same_config():
+    """Resume compares configs with the options a run predates at their defaults: adding an option never strands
+    a run in progress as 'another config', while setting it to something else still does."""
+    from pathlib import Path
+
+    from scvla.train.residual import TrainResidualConfig, _comparable
+
+    def record(**kw):
+        cfg = TrainResidualConfig(base=Path("runs/base/x/checkpoint"), task="StackCube-v1", **kw)
+        sac = cfg.sac_config(action_std=[0.1] * 7).to_record()
+        return dict(cfg=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)), sac=sac, base_step=1)
+
+    new = ("critic_layernorm", "critic_warmup")
+    now = record()
+    older = dict(now, cfg={k: v for k, v in now["cfg"].items() if k not in new},
+                 sac={k: v for k, v in now["sac"].items() if k not in new})
+    assert _comparable(older) == _comparable(now)
+    assert _comparable(older) != _comparable(record(critic_warmup=100))
+    assert _comparable(older) != _comparable(record(critic_layernorm=True))

@@ -132,6 +132,12 @@ class SACAlgorithm:
     obs_norm: str = "none"
     """"none": o_w in raw units (the paper's); "base_stats": normalised with the base policy's dataset statistics
     (`scvla train-residual`'s default, see `TrainResidualConfig.obs_norm`)."""
+    critic_layernorm: bool = False
+    """Beyond the paper (RLPD, Ball et al. 2023): LayerNorm after every hidden layer of the critics, which bounds
+    Q's growth on out-of-distribution actions early in training."""
+    critic_warmup: int = 0
+    """Beyond the paper (ResFiT): the first `critic_warmup` gradient updates train the critics only, so the actor's
+    first steps follow a critic that has already seen the base policy's returns (0: off, the paper's)."""
     action_low: float = -1.0
     """Lower bound of the executed (normalised) action."""
     action_high: float = 1.0
@@ -151,6 +157,8 @@ class SACAlgorithm:
         _check(self, self.log_std_min < self.log_std_max, "log_std_min", f"< log_std_max ({self.log_std_max})")
         _check(self, self.critic_input in CRITIC_INPUTS, "critic_input", f"one of {CRITIC_INPUTS}")
         _check(self, self.obs_norm in OBS_NORMS, "obs_norm", f"one of {OBS_NORMS}")
+        _check(self, isinstance(self.critic_warmup, numbers.Integral) and self.critic_warmup >= 0, "critic_warmup",
+               "an int >= 0")
         _check(self, self.action_low < self.action_high, "action_low", f"< action_high ({self.action_high})")
 
     @property

@@ -16,6 +16,9 @@ Observation normalisation (`SACAlgorithm.obs_norm`): o_w mixes metres (TCP posit
 a unit quaternion, the gripper opening (~0.01 m spread) and p_hat in [0, 1]. With "base_stats" the actor
 and critics first map it to O(1) units with fixed statistics from the base policy's own dataset
 (`imagination_obs_stats`), stored as buffers in the networks (so in every checkpoint); "none" is the paper's.
+
+Beyond the paper, both off by default (`SACAlgorithm`): LayerNorm critics (`critic_layernorm`, RLPD) and a critic
+warm-up (`critic_warmup` updates in which only the critics learn, ResFiT).
 The replayed action is rebuilt with the lambda stored with the transition (what ran then); the
 target's next action and the actor's action use the current lambda given to `update`.
 """
@@ -68,10 +71,10 @@ def combine_action(a_base, a_res, lam, low: float = -1.0, high: float = 1.0):
     return np.clip(np.where(np.asarray(lam) == 0, a_base, mixed), low, high)
 
 
-def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, layernorm: bool = False) -> nn.Sequential:
     layers, d = [], in_dim
     for h in hidden:
-        layers += [nn.Linear(d, h), nn.ReLU()]
+        layers += [nn.Linear(d, h), *([nn.LayerNorm(h)] if layernorm else []), nn.ReLU()]
         d = h
     layers.append(nn.Linear(d, out_dim))
     return nn.Sequential(*layers)
@@ -154,11 +157,11 @@ class TwinQ(nn.Module):
     """Two independent Q-networks Q_i(o_w, action input) -> (B,)."""
 
     def __init__(self, obs_dim: int, act_in_dim: int, hidden: tuple[int, ...] = (256, 256, 256),
-                 obs_norm: ObsNorm | None = None):
+                 obs_norm: ObsNorm | None = None, layernorm: bool = False):
         super().__init__()
         self.norm = _norm_or_identity(obs_norm)
-        self.q1 = mlp(obs_dim + act_in_dim, hidden, 1)
-        self.q2 = mlp(obs_dim + act_in_dim, hidden, 1)
+        self.q1 = mlp(obs_dim + act_in_dim, hidden, 1, layernorm)
+        self.q2 = mlp(obs_dim + act_in_dim, hidden, 1, layernorm)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([self.norm(obs), act], dim=-1)  # (B, obs_dim + act_in_dim)
@@ -180,7 +183,7 @@ class SACAgent:
             torch.manual_seed(cfg.seed)
             self.actor = ResidualActor(obs_dim, act_dim, algo.hidden_dims, algo.log_std_min, algo.log_std_max,
                                        obs_norm=norm)
-            self.critic = TwinQ(obs_dim, act_in, algo.hidden_dims, obs_norm=norm)
+            self.critic = TwinQ(obs_dim, act_in, algo.hidden_dims, obs_norm=norm, layernorm=algo.critic_layernorm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         for m in (self.actor, self.critic, self.critic_target):
             m.to(self.device)
@@ -189,6 +192,7 @@ class SACAgent:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=algo.policy_lr)
         self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=algo.q_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=algo.alpha_lr) if algo.autotune_alpha else None
+        self.num_updates = 0  # gradient updates so far (the critic warm-up counts them)
 
     @property
     def alpha(self) -> float:
@@ -233,19 +237,24 @@ class SACAgent:
         self.q_opt.step()
 
         # Actor: minimise E_o[alpha log pi(a_res|o) - min_j Q_j(o, a_base + lam a_res)], reparameterised.
+        # During the critic warm-up (`critic_warmup` updates) its loss is computed but no step is taken.
+        warming = self.num_updates < algo.critic_warmup
+        self.num_updates += 1
         self.critic.requires_grad_(False)  # gradients flow through Q to the action only
         a_res, logp, _ = self.actor(b.obs, generator=gen)
         q1_pi, q2_pi = self.critic(b.obs, self.critic_action(b.a_base, a_res, lam))
         actor_loss = (alpha * logp - torch.min(q1_pi, q2_pi)).mean()
         self.actor_opt.zero_grad()
-        actor_loss.backward()
-        actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), algo.grad_clip)
-        self.actor_opt.step()
+        actor_grad = torch.zeros(())
+        if not warming:
+            actor_loss.backward()
+            actor_grad = nn.utils.clip_grad_norm_(self.actor.parameters(), algo.grad_clip)
+            self.actor_opt.step()
         self.critic.requires_grad_(True)
 
-        # Temperature: minimise E[-alpha (log pi + target_entropy)] (SAC v2, Eq. 18).
+        # Temperature: minimise E[-alpha (log pi + target_entropy)] (SAC v2, Eq. 18); not while warming up.
         alpha_loss = torch.zeros(())
-        if self.alpha_opt is not None:
+        if self.alpha_opt is not None and not warming:
             alpha_loss = (-self.log_alpha.exp() * (logp.detach() + algo.target_entropy)).mean()
             self.alpha_opt.zero_grad()
             alpha_loss.backward()
@@ -272,7 +281,7 @@ class SACAgent:
             "critic_target": self.critic_target.state_dict(), "actor_opt": self.actor_opt.state_dict(),
             "q_opt": self.q_opt.state_dict(), "log_alpha": self.log_alpha.detach(),
             "alpha_opt": None if self.alpha_opt is None else self.alpha_opt.state_dict(),
-            "generator": self.generator.get_state(),
+            "generator": self.generator.get_state(), "num_updates": self.num_updates,
         })
 
     def load_state_dict(self, state: dict) -> None:
@@ -288,3 +297,4 @@ class SACAgent:
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(state["alpha_opt"])
         self.generator.set_state(state["generator"])
+        self.num_updates = int(state.get("num_updates", 0))  # older states: before the critic warm-up existed

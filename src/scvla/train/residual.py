@@ -107,14 +107,19 @@ class TrainResidualConfig:
     w_guide: float | None = None
     """Override the guidance weight (paper: 0.6)."""
     recipe: Literal["default", "paper"] = "default"
-    """'paper': the paper's recipe exactly (raw o_w, critic on the executed action, Table 8 scales), overriding the
-    three options below; 'default': those options as given."""
+    """'paper': the paper's recipe exactly (raw o_w, critic on the executed action, Table 8 scales, none of the
+    beyond-the-paper options), overriding the options below; 'default': those options as given."""
     obs_norm: Literal["base_stats", "none"] = "base_stats"
     """o_w into the actor and critics: normalised with the base's dataset statistics, or raw (the paper's)."""
     critic_input: Literal["executed", "base_res", "base_raw_res"] = "base_raw_res"
     """What the critics score with o_w: the executed action (the paper's), [a_base, lambda a_res], or [a_base, a_res]
     (default: the critic sees the residual at O(1), not moved by lambda <= 0.01; chosen on development seeds:
     results/dev/oar_StackCube_b42, +0.12 over the base against +0.06 for the executed action, neither significant)."""
+    critic_layernorm: bool = False
+    """Beyond the paper (RLPD): LayerNorm in the critics' hidden layers ('paper' recipe: off)."""
+    critic_warmup: int = 0
+    """Beyond the paper (ResFiT): gradient updates that train the critics only before the actor starts
+    ('paper' recipe: 0)."""
     residual_scale: Literal["table8", "spread"] = "table8"
     """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
     eta: str = "reference"
@@ -185,7 +190,9 @@ class TrainResidualConfig:
             return base.override(seed=self.seed, eta_schedule=self.eta, use_guidance=self.use_guidance,
                                  time_penalty=self.time_penalty,
                                  obs_norm="none" if paper else self.obs_norm,
-                                 critic_input="executed" if paper else self.critic_input, **over)
+                                 critic_input="executed" if paper else self.critic_input,
+                                 critic_layernorm=self.critic_layernorm and not paper,
+                                 critic_warmup=0 if paper else self.critic_warmup, **over)
         except (KeyError, ValueError) as e:
             # "SACAlgorithm.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
             msg = re.sub(r"SAC\w+\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
@@ -244,8 +251,13 @@ class Transition:
 
 
 def _comparable(record: dict) -> dict:
-    cfg = {k: v for k, v in record["cfg"].items() if k not in NOT_IDENTITY}
-    sac = {k: v for k, v in record["sac"].items() if k != "total_steps"}
+    """A run's identity. An option the recorded run predates counts at its default (what that run ran with), so
+    adding an option never strands a run in progress as 'another config'."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainResidualConfig)
+                if f.default is not dataclasses.MISSING}
+    cfg = json.loads(json.dumps({**defaults, **record["cfg"]}, default=str))
+    cfg = {k: v for k, v in cfg.items() if k not in NOT_IDENTITY}
+    sac = {k: v for k, v in SACConfig.from_record(record["sac"]).to_record().items() if k != "total_steps"}
     return dict(record, cfg=cfg, sac=sac)
 
 
@@ -455,14 +467,16 @@ class OnlineRefinement:
         cfg, run = self.cfg, self.cfg.run_dir()
         plot_diagnostics(run, title=f"{cfg.task} Stage II ({cfg.variant}, recipe {cfg.recipe})")
         seconds = time.time() - self.t0
+        collected = self.step > self.start  # False: a finished run whose summary was being completed
         summary = dict(steps=self.step, resumed_from=self.start, updates=self.updates, episodes=self.episodes,
                        seconds=round(seconds, 1), eval_seconds=round(self.eval_seconds, 1),
-                       env_steps_per_s=round(self.sps, 1), eval=self.last_eval)
+                       env_steps_per_s=round(self.sps, 1) if collected else None, eval=self.last_eval)
         write_json_atomic(run / "train_summary.json", summary)
         self.log.close_tb()
         ev = self.last_eval
-        print(f"[train-residual] done: {self.ckpt}  {self.step} steps, {self.updates} updates, {self.sps:.0f} env "
-              f"steps/s; eval success {ev['successes']}/{ev['episodes']}")
+        pace = f"{self.sps:.0f} env steps/s" if collected else "no steps left to run"
+        print(f"[train-residual] done: {self.ckpt}  {self.step} steps, {self.updates} updates, {pace}; "
+              f"eval success {ev['successes']}/{ev['episodes']}")
         return self.ckpt
 
 
@@ -534,7 +548,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         print(f"[train-residual] residual scale: train {schedule.train_scale}, eval {schedule.eval_scale} "
               f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.algo.obs_norm}, "
-              f"critic sees {sac.algo.critic_input}")
+              f"critic sees {sac.algo.critic_input}" + (", LayerNorm critics" if sac.algo.critic_layernorm else "")
+              + (f", critic warm-up {sac.algo.critic_warmup} updates" if sac.algo.critic_warmup else ""))
 
     # Algorithm 1, one iteration = one step of every env (num_envs transitions).
     try:
