@@ -60,6 +60,10 @@ class TrainBaseConfig:
     val_frames: int = 256
     num_threads: int = 1
     """Torch threads per process (run independent trainings side by side, one thread each)."""
+    state_noise: float = 0.0
+    """Beyond the paper: std of Gaussian noise added to the normalised state and proprio inputs of every training
+    batch, targets untouched (0: off, the paper's). Motion-planned demos never leave their path; the noise shows
+    the policy states near it, a cheap stand-in for recovery data against closed-loop drift."""
     ema: bool = True
     """Evaluate an exponential moving average of the weights (decay 1 - (1 + step)^-0.75, capped at 0.9999: the
     schedule of ManiSkill's diffusion-policy baseline). The checkpoint's weights are the average; the raw weights
@@ -76,6 +80,8 @@ class TrainBaseConfig:
     def __post_init__(self):
         if not resolve_tasks(self.task):  # an unknown task fails here, in one line
             raise ScvlaError(f"--task {self.task!r}: name at least one task")
+        if not (self.state_noise >= 0.0 and np.isfinite(self.state_noise)):
+            raise ScvlaError(f"--state-noise {self.state_noise}: must be a finite std >= 0 (0: off)")
         checks.at_least("--steps", self.steps, 1)
         checks.at_least("--batch-size", self.batch_size, 1)
         checks.positive("--lr", self.lr)
@@ -147,6 +153,17 @@ def _collate(ds: DemoDataset, idx) -> dict[str, torch.Tensor]:
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
+def augment_states(batch: dict[str, torch.Tensor], std: float, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """`TrainBaseConfig.state_noise`: N(0, std^2) on the (normalised) state and proprio inputs, nothing else.
+    std 0 returns the batch as it is and draws nothing, so runs without it keep their random streams."""
+    if std == 0:
+        return batch
+    out = dict(batch)
+    for k in (keys.STATE, keys.PROPRIO):
+        out[k] = batch[k] + std * torch.randn(batch[k].shape, generator=gen, dtype=batch[k].dtype)
+    return out
+
+
 @torch.no_grad()
 def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int, seed: int) -> dict[str, float]:
     """Errors of sampled actions, p_hat and ds_hat on held-out frames (env units)."""
@@ -177,11 +194,20 @@ def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int
     return res
 
 
+def _with_defaults(recorded: dict, defaults: dict) -> dict:
+    """`recorded` with every entry it lacks (an option added after it was written) at its default."""
+    return {**defaults, **{k: _with_defaults(v, defaults[k]) if isinstance(v, dict) and isinstance(defaults.get(k), dict)
+                           else v for k, v in recorded.items()}}
+
+
 def _comparable(record: dict | None) -> dict | None:
-    """A run's identity: its config without the switches that don't change the result."""
+    """A run's identity: its config without the switches that don't change the result; options the run predates
+    count at their defaults (what it ran with), so adding an option never strands a run in progress."""
     if record is None:
         return None
-    cfg = {k: v for k, v in record["cfg"].items() if k not in ("progress", "resume", "num_threads", "snapshot_every")}
+    defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
+    cfg = {k: v for k, v in _with_defaults(record["cfg"], defaults).items()
+           if k not in ("progress", "resume", "num_threads", "snapshot_every")}
     return dict(record, cfg=cfg)
 
 
@@ -324,7 +350,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     t0 = time.time()
     for step in range(start, steps):
         idx = train_idx[torch.randint(len(train_idx), (per_rank,), generator=gen).numpy()]
-        batch = _collate(ds, idx)
+        batch = augment_states(_collate(ds, idx), cfg.state_noise, gen)
         losses = train_model(batch)  # forward() is the loss, so DDP syncs the gradients
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
