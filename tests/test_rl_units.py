@@ -5,6 +5,7 @@ Exact values on hand-made inputs; one short SAC learning check on a 7-d bandit. 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -352,6 +353,54 @@ def test_layernorm_critics_and_critic_warmup():
 # ----------------------------------------------------------------------------- replay buffer
 
 
+def test_n_step_targets_by_hand():
+    """Two envs (stride 2). Env 0: rewards 1, 2, 4 then terminated; env 1: rewards 10, 20, then truncated, then a
+    new episode with 30. 3-step targets: sums cut at episode ends, bootstrap from the window's last row."""
+    rb = ReplayBuffer(16, obs_dim=1, act_dim=1, seed=0)
+    rows = [  # (reward, terminated, ended) for env 0, env 1
+        ((1, 0, 0), (10, 0, 0)), ((2, 0, 0), (20, 0, 1)), ((4, 1, 1), (30, 0, 0))]
+    for t, pair in enumerate(rows):
+        r, term, end = (np.array(v, dtype=np.float32) for v in zip(*pair))
+        obs = np.array([[t], [100 + t]], dtype=np.float32)
+        rb.add(obs, np.zeros((2, 1)), np.zeros((2, 1)), r, obs + 0.5, np.zeros((2, 1)), term, lam=0.01, ended=end)
+    g = 0.5
+    b = rb.n_step_batch(np.array([0, 1, 2, 3, 5]), 3, g)
+    # env 0, t=0: 1 + .5*2 + .25*4, terminated at the last row -> no bootstrap; discount .5^3
+    # env 1, t=0: 10 + .5*20, truncated at t=1 -> bootstrap from row 3's next_obs (101.5) with .5^2
+    # env 0, t=1: 2 + .5*4 (terminated); env 1, t=1: 20 (truncated, one step); env 1, t=2: 30 (the newest row)
+    np.testing.assert_allclose(b.reward.numpy(), [3.0, 20.0, 4.0, 20.0, 30.0])
+    np.testing.assert_allclose(b.discount.numpy(), [g ** 3, g ** 2, g ** 2, g, g])
+    np.testing.assert_allclose(b.next_obs[:, 0].numpy(), [2.5, 101.5, 2.5, 101.5, 102.5])
+    np.testing.assert_allclose(b.terminated.numpy(), [1, 0, 1, 0, 0])
+    np.testing.assert_allclose(b.obs[:, 0].numpy(), [0, 100, 1, 101, 102])  # Q's input stays row t's
+    one = rb.n_step_batch(np.array([0, 1]), 1, g)  # n = 1 is the one-step transition
+    np.testing.assert_allclose(one.reward.numpy(), [1, 10]) and np.testing.assert_allclose(one.discount.numpy(), [g, g])
+    # a resume restarts the envs: the newest row of each env becomes an episode end
+    rb.end_episodes_in_flight()
+    assert rb.n_step_batch(np.array([4]), 3, g).reward.item() == 4.0
+    rb.add(np.zeros((3, 1)), np.zeros((3, 1)), np.zeros((3, 1)), 0.0, np.zeros((3, 1)), np.zeros((3, 1)), 0.0,
+           lam=0.0)  # three at once after two at a time: which row follows which is lost
+    with pytest.raises(ValueError, match="the same number"):
+        rb.n_step_batch(np.array([0]), 3, g)
+
+
+def test_n_step_one_samples_exactly_as_before_and_the_update_uses_its_discount():
+    rb = filled_buffer(64)
+    a, b = copy.deepcopy(rb), copy.deepcopy(rb)
+    one, nstep = a.sample(32), b.sample(32, n_step=1, gamma=0.9)
+    assert one.discount is None and all(torch.equal(getattr(one, k), getattr(nstep, k)) for k in
+                                        ("obs", "a_base", "a_res", "lam", "reward", "next_obs", "terminated"))
+    # the learner's target with a per-sample discount equal to gamma is the one-step target
+    cfg = tiny_cfg(autotune_alpha=False)
+    x, y = SACAgent(cfg), SACAgent(cfg)
+    batch = rb.sample(64)
+    mx = x.update(batch, 0.5)
+    my = y.update(dataclasses.replace(batch, discount=torch.full((64,), cfg.algo.gamma)), 0.5)
+    assert mx["losses/target_q"] == pytest.approx(my["losses/target_q"], abs=1e-6)
+    with pytest.raises(ValueError, match="n_step"):
+        tiny_cfg(n_step=0)
+
+
 def test_replay_buffer_wraps_and_round_trips():
     rb = ReplayBuffer(5, obs_dim=16, act_dim=7, seed=3)
 
@@ -445,11 +494,11 @@ def test_config_parts_keep_the_flat_checkpoint_record():
     old = SACConfig.from_record(OLD_RECORD)
     assert (old.schedule.total_steps, old.algo.obs_norm, old.reward.w_guide) == (40000, "base_stats", 0.6)
     assert old.algo.hidden_dims == (256, 256, 256)
-    since = ("critic_layernorm", "critic_warmup")  # options added after that record, written at their defaults
+    since = ("critic_layernorm", "critic_warmup", "n_step")  # options added after that record, at their defaults
     now = old.to_record()
     assert {k: v for k, v in now.items() if k not in since} == OLD_RECORD  # same values ...
     assert [k for k in now if k not in since] == list(OLD_RECORD)  # ... same order
-    assert (now["critic_layernorm"], now["critic_warmup"]) == (False, 0)
+    assert (now["critic_layernorm"], now["critic_warmup"], now["n_step"]) == (False, 0, 1)
     # what `train-residual --budget cpu --obs-norm base_stats` builds today is that same record
     assert sac_config_for("StackCube-v1", "cpu").override(obs_norm="base_stats").to_record() == now
     cfg = tiny_cfg(seed=3, eta_schedule="constant", critic_input="base_res", total_steps=960)
@@ -495,10 +544,11 @@ def test_a_run_recorded_before_an_option_existed_resumes_as_the_same_config():
         sac = cfg.sac_config(action_std=[0.1] * 7).to_record()
         return dict(cfg=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)), sac=sac, base_step=1)
 
-    new = ("critic_layernorm", "critic_warmup")
+    new = ("critic_layernorm", "critic_warmup", "n_step")
     now = record()
     older = dict(now, cfg={k: v for k, v in now["cfg"].items() if k not in new},
                  sac={k: v for k, v in now["sac"].items() if k not in new})
     assert _comparable(older) == _comparable(now)
     assert _comparable(older) != _comparable(record(critic_warmup=100))
     assert _comparable(older) != _comparable(record(critic_layernorm=True))
+    assert _comparable(older) != _comparable(record(n_step=5))

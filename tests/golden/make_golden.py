@@ -57,7 +57,7 @@ def sac_case() -> dict[str, torch.Tensor]:
                   next_obs=torch.randn(B, 16, generator=g), a_base_next=torch.rand(B, 7, generator=g) * 2 - 1,
                   terminated=(torch.rand(B, generator=g) < 0.2).float(), lam=torch.full((B,), 0.01))
     stats = agent.update(batch, lam=0.01)
-    res = {f"in.{k}": getattr(batch, k) for k in Batch.__dataclass_fields__}
+    res = {f"in.{k}": getattr(batch, k) for k in Batch.__dataclass_fields__ if getattr(batch, k) is not None}
     res |= {f"stat.{k}": torch.tensor([v]) for k, v in stats.items()}
     res |= {f"actor.{k}": v for k, v in agent.actor.state_dict().items()}
     return res

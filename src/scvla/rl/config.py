@@ -138,6 +138,9 @@ class SACAlgorithm:
     critic_warmup: int = 0
     """Beyond the paper (ResFiT): the first `critic_warmup` gradient updates train the critics only, so the actor's
     first steps follow a critic that has already seen the base policy's returns (0: off, the paper's)."""
+    n_step: int = 1
+    """Beyond the paper (ResFiT: 5): n-step TD targets, r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n V(o_(t+n)), cut at
+    episode ends; values travel n steps per update through the long, penalised episodes (1: the paper's)."""
     action_low: float = -1.0
     """Lower bound of the executed (normalised) action."""
     action_high: float = 1.0
@@ -159,6 +162,7 @@ class SACAlgorithm:
         _check(self, self.obs_norm in OBS_NORMS, "obs_norm", f"one of {OBS_NORMS}")
         _check(self, isinstance(self.critic_warmup, numbers.Integral) and self.critic_warmup >= 0, "critic_warmup",
                "an int >= 0")
+        _check(self, isinstance(self.n_step, numbers.Integral) and self.n_step >= 1, "n_step", "an int >= 1")
         _check(self, self.action_low < self.action_high, "action_low", f"< action_high ({self.action_high})")
 
     @property

@@ -17,8 +17,9 @@ a unit quaternion, the gripper opening (~0.01 m spread) and p_hat in [0, 1]. Wit
 and critics first map it to O(1) units with fixed statistics from the base policy's own dataset
 (`imagination_obs_stats`), stored as buffers in the networks (so in every checkpoint); "none" is the paper's.
 
-Beyond the paper, both off by default (`SACAlgorithm`): LayerNorm critics (`critic_layernorm`, RLPD) and a critic
-warm-up (`critic_warmup` updates in which only the critics learn, ResFiT).
+Beyond the paper, all off by default (`SACAlgorithm`): LayerNorm critics (`critic_layernorm`, RLPD), a critic
+warm-up (`critic_warmup` updates in which only the critics learn, ResFiT) and n-step targets (`n_step`, ResFiT;
+the buffer builds them, `ReplayBuffer.n_step_batch`).
 The replayed action is rebuilt with the lambda stored with the transition (what ran then); the
 target's next action and the actor's action use the current lambda given to `update`.
 """
@@ -227,7 +228,8 @@ class SACAgent:
             next_res, next_logp, _ = self.actor(b.next_obs, generator=gen)  # (B, A), (B,)
             q1_next, q2_next = self.critic_target(b.next_obs, self.critic_action(b.a_base_next, next_res, lam))
             soft_v_next = torch.min(q1_next, q2_next) - alpha * next_logp  # (B,)
-            target_q = b.reward + algo.gamma * (1.0 - b.terminated) * soft_v_next  # (B,)
+            discount = algo.gamma if b.discount is None else b.discount  # gamma^m for an n-step target
+            target_q = b.reward + discount * (1.0 - b.terminated) * soft_v_next  # (B,)
         q1, q2 = self.critic(b.obs, self.critic_action(b.a_base, b.a_res, b.lam[:, None]))  # action that ran
         qf1_loss, qf2_loss = F.mse_loss(q1, target_q), F.mse_loss(q2, target_q)
         qf_loss = qf1_loss + qf2_loss

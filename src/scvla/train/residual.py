@@ -120,6 +120,8 @@ class TrainResidualConfig:
     critic_warmup: int = 0
     """Beyond the paper (ResFiT): gradient updates that train the critics only before the actor starts
     ('paper' recipe: 0)."""
+    n_step: int = 1
+    """Beyond the paper (ResFiT: 5): n-step TD targets, cut at episode ends ('paper' recipe: 1)."""
     residual_scale: Literal["table8", "spread"] = "table8"
     """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
     eta: str = "reference"
@@ -192,7 +194,8 @@ class TrainResidualConfig:
                                  obs_norm="none" if paper else self.obs_norm,
                                  critic_input="executed" if paper else self.critic_input,
                                  critic_layernorm=self.critic_layernorm and not paper,
-                                 critic_warmup=0 if paper else self.critic_warmup, **over)
+                                 critic_warmup=0 if paper else self.critic_warmup,
+                                 n_step=1 if paper else self.n_step, **over)
         except (KeyError, ValueError) as e:
             # "SACAlgorithm.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
             msg = re.sub(r"SAC\w+\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
@@ -248,6 +251,7 @@ class Transition:
     lam: float
     reward: np.ndarray  # (N,)
     terminated: np.ndarray  # (N,) bool
+    ended: np.ndarray  # (N,) bool: terminated or truncated
 
 
 def _comparable(record: dict) -> dict:
@@ -311,7 +315,8 @@ class OnlineRefinement:
         self.rb.rng.bit_generator.state = state["buffer_rng"]
         self.step, self.updates, self.episodes = state["step"], state["updates"], state["episodes"]
         self.next_train, self.next_eval, self.next_ckpt = state["next_train"], state["next_eval"], state["next_ckpt"]
-        self.ep_index = [k + 1 for k in state["ep_index"]]  # episodes in flight are dropped
+        self.ep_index = [k + 1 for k in state["ep_index"]]  # episodes in flight are dropped ...
+        self.rb.end_episodes_in_flight()  # ... so no n-step window runs from them into the new ones
 
     def open_logs(self, resumed: bool) -> None:
         from tqdm import tqdm
@@ -341,7 +346,7 @@ class OnlineRefinement:
         p = self.pending
         o_w_next, a_base_next = self.policy.next_inputs(self.obs)
         self.rb.add(p.o_w, p.a_base, p.a_res, p.reward, o_w_next, a_base_next, p.terminated.astype(np.float32),
-                    lam=np.full(self.n, p.lam))
+                    lam=np.full(self.n, p.lam), ended=p.ended.astype(np.float32))
         self.pending = None
 
     def evaluate(self) -> None:
@@ -401,7 +406,8 @@ class OnlineRefinement:
         self.ep_guide += terms.guide_term
         self.ep_len += 1
         self.pending = Transition(out.o_w, out.a_base, out.a_res, self.lam,
-                                  np.array([float(x) for x in terms.total]), np.array([bool(x) for x in term]))
+                                  np.array([float(x) for x in terms.total]), np.array([bool(x) for x in term]),
+                                  np.array([bool(a) or bool(b) for a, b in zip(term, trunc)]))
         for i in range(n):
             if term[i] or trunc[i]:
                 self.policy.end_episode(i, infos[i]["final_obs"])
@@ -428,7 +434,8 @@ class OnlineRefinement:
                 continue  # resumed without the buffer: refill first
             round_stats: dict[str, list[float]] = {}
             for _ in range(algo.updates_per_train):
-                stats = self.agent.update(self.rb.sample(algo.batch_size), lam=self.schedule.lam(self.step))
+                stats = self.agent.update(self.rb.sample(algo.batch_size, n_step=algo.n_step, gamma=algo.gamma),
+                                          lam=self.schedule.lam(self.step))
                 for k, v in stats.items():
                     round_stats.setdefault(k, []).append(v)
                 self.updates += 1
@@ -549,7 +556,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
               f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.algo.obs_norm}, "
               f"critic sees {sac.algo.critic_input}" + (", LayerNorm critics" if sac.algo.critic_layernorm else "")
-              + (f", critic warm-up {sac.algo.critic_warmup} updates" if sac.algo.critic_warmup else ""))
+              + (f", critic warm-up {sac.algo.critic_warmup} updates" if sac.algo.critic_warmup else "")
+              + (f", {sac.algo.n_step}-step targets" if sac.algo.n_step > 1 else ""))
 
     # Algorithm 1, one iteration = one step of every env (num_envs transitions).
     try:
