@@ -49,10 +49,13 @@ def test_the_paper_profile_is_the_papers_model_and_step_counts():
 def test_each_command_reads_its_budget_from_the_registry(tmp_path):
     for name, p in PROFILES.items():
         assert TrainBaseConfig(budget=name, out=tmp_path / "b").resolved() == dataclasses.asdict(p.base)
-        assert TrainLeRobotConfig(budget=name, out=tmp_path / "l").total_steps() == p.lerobot.steps
+        for policy in ("diffusion", "act"):
+            lerobot = TrainLeRobotConfig(budget=name, policy=policy, out=tmp_path / "l")
+            assert lerobot.total_steps() == p.lerobot.steps_for(policy)
         res = TrainResidualConfig(base=Path("x"), task="StackCube-v1", budget=name, out=tmp_path / "r")
         assert res.cadence()[:2] == (p.residual.eval_every, p.residual.eval_episodes)
         assert res.sac_config().schedule.total_steps == p.residual.steps_for("StackCube-v1", TABLE8["StackCube-v1"][0])
+    assert [PROFILES["cpu"].lerobot.steps_for(x) for x in ("diffusion", "act")] == [3_000, 2_000]  # equal compute
     demos = [s for s in build_plan(ReproduceConfig(profile="cpu")) if s.argv[0] == "demos"]
     assert {s.argv[s.argv.index("--num") + 1] for s in demos} == {str(PROFILES["cpu"].reproduce.demos)}
 

@@ -96,6 +96,8 @@ def test_each_stage_names_the_settings_its_record_must_show():
     assert stages["train-residual/LiftPegUpright-v1/full/b42"].expect == {"steps": 48_000}
     assert stages["eval-residual/PlaceSphere-v1/constant_eta/b42"].expect == {"policy.steps": 16_000,
                                                                              "policy.budget": "cpu"}
-    assert stages["eval-lerobot/StackCube-v1/dp"].expect == {"policy.steps": 1_500, "policy.budget": "cpu"}
+    # LeRobot at Stage I's compute: DP 3k, ACT 2k steps (the 1.5k-step rows on main are stale and re-run)
+    assert stages["eval-lerobot/StackCube-v1/dp"].expect == {"policy.steps": 3_000, "policy.budget": "cpu"}
+    assert stages["eval-lerobot/all/act/PlaceSphere-v1"].expect == {"policy.steps": 2_000, "policy.budget": "cpu"}
     paper = {s.name: s for s in build_plan(ReproduceConfig(profile="paper", only=("table1",), tasks="PegInsertionSide-v1"))}
     assert paper["eval-residual/PegInsertionSide-v1/full/b42"].expect["policy.steps"] == 3_000_000

@@ -1,7 +1,7 @@
 """The named profiles `paper`, `cpu` and `tiny`: the model and every stage's budget, defined once.
 
     p = get_profile("cpu")
-    p.dit_preset, p.base.steps, p.residual.steps_for("StackCube-v1", 500_000), p.lerobot.steps, p.reproduce.demos
+    p.dit_preset, p.base.steps, p.residual.steps_for("StackCube-v1", 500_000), p.lerobot.steps_for("act"), p.reproduce.demos
 
 `--budget NAME` (train-base, train-residual, train-lerobot, bench rl) and `--profile NAME` (reproduce) look
 NAME up here; `scvla pipeline` runs its stages at the `cpu` profile where it does not set a value itself.
@@ -77,6 +77,11 @@ class LeRobotBudget:
     batch_size: int
     save_every: int
     """Steps between LeRobot's own checkpoints (what a resume restarts from)."""
+    policy_steps: dict[str, int] | None = None
+    """Steps per LeRobot policy type where it differs from `steps` (e.g. equal compute per training)."""
+
+    def steps_for(self, policy: str) -> int:
+        return (self.policy_steps or {}).get(policy, self.steps)
 
 
 @dataclass(frozen=True)
@@ -126,7 +131,11 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
         residual=ResidualBudget(total_steps={"StackCube-v1": 40_000, "PlaceSphere-v1": 40_000,
                                              "LiftPegUpright-v1": 48_000, "PegInsertionSide-v1": 40_000},
                                 other_task_steps=40_000, eval_every=5_000, eval_episodes=10, batch_size=256),
-        lerobot=LeRobotBudget(steps=1_500, batch_size=32, save_every=500),  # smaller nets: train_lerobot.CPU_CHANGES
+        # LeRobot: the same compute per training as Stage I's (smaller nets: train_lerobot.CPU_CHANGES). CPU seconds
+        # per step on one thread, each the slope between a 20- and a longer run of the same command, on this
+        # machine with two other trainings running: Stage I 0.064 (12k steps: ~760 s), DP 0.253, ACT 0.358;
+        # so DP 3k and ACT 2k steps of batch 32 (the rows before this were 1.5k steps of both).
+        lerobot=LeRobotBudget(steps=2_000, batch_size=32, save_every=500, policy_steps={"diffusion": 3_000}),
         reproduce=ReproduceSettings(fig6_steps=16_000),
     ),
     Profile(

@@ -83,7 +83,7 @@ class TrainLeRobotConfig:
     policy: PolicyType = "diffusion"
     """LeRobot policy type: 'diffusion' (Diffusion Policy) or 'act'."""
     budget: Budget = "cpu"
-    """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, 1.5k steps of batch 32), 'tiny' (tests)."""
+    """'paper' (Appendix B: 200k steps, batch 64, LeRobot defaults), 'cpu' (smaller nets, batch 32, DP 3k / ACT 2k steps: Stage I's compute), 'tiny' (tests)."""
     steps: int | None = None
     """Override the budget's number of training steps."""
     batch_size: int | None = None
@@ -116,7 +116,7 @@ class TrainLeRobotConfig:
         return Path(self.out or Path("runs/lerobot") / f"{self.task}__{SHORT[self.policy]}__s{self.seed}")
 
     def total_steps(self) -> int:
-        return PROFILES[self.budget].lerobot.steps if self.steps is None else self.steps
+        return PROFILES[self.budget].lerobot.steps_for(self.policy) if self.steps is None else self.steps
 
 
 def _source_digest(folders: list[Path]) -> str:

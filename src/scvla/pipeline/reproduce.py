@@ -143,7 +143,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             file = f"{t}__{short}.json" if t != "all" else f"all__{short}__{on}.json"
             add(_eval(f"eval-lerobot/{t}/{short}" + (f"/{on}" if t == "all" else ""), name, run / "checkpoint", on,
                       Path(f"results/baselines_{cfg.profile}") / file, prof,
-                      {"policy.steps": profile.lerobot.steps, "policy.budget": budget}))
+                      {"policy.steps": profile.lerobot.steps_for(policy), "policy.budget": budget}))
 
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
