@@ -195,3 +195,10 @@ def load_train_state(folder: str | Path) -> dict | None:
 
 def dataclass_dict(obj) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(obj).items()}
+
+
+def with_defaults(recorded: dict, defaults: dict) -> dict:
+    """A recorded config with every entry it lacks (an option added after it was written) at its default,
+    nested dicts too: what a run made before the option existed ran with (resume identity checks)."""
+    return {**defaults, **{k: with_defaults(v, defaults[k]) if isinstance(v, dict) and isinstance(defaults.get(k), dict)
+                           else v for k, v in recorded.items()}}

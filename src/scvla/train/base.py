@@ -22,7 +22,7 @@ import torch
 from scvla import checks
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
-                              save_checkpoint)
+                              save_checkpoint, with_defaults)
 from scvla.data import keys
 from scvla.data.dataset import DatasetConfig, DemoDataset
 from scvla.data.format import check_manifest
@@ -194,19 +194,13 @@ def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int
     return res
 
 
-def _with_defaults(recorded: dict, defaults: dict) -> dict:
-    """`recorded` with every entry it lacks (an option added after it was written) at its default."""
-    return {**defaults, **{k: _with_defaults(v, defaults[k]) if isinstance(v, dict) and isinstance(defaults.get(k), dict)
-                           else v for k, v in recorded.items()}}
-
-
 def _comparable(record: dict | None) -> dict | None:
     """A run's identity: its config without the switches that don't change the result; options the run predates
     count at their defaults (what it ran with), so adding an option never strands a run in progress."""
     if record is None:
         return None
     defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
-    cfg = {k: v for k, v in _with_defaults(record["cfg"], defaults).items()
+    cfg = {k: v for k, v in with_defaults(record["cfg"], defaults).items()
            if k not in ("progress", "resume", "num_threads", "snapshot_every")}
     return dict(record, cfg=cfg)
 

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.checkpoint import checkpoint_exists, load_train_state, read_meta, require, save_checkpoint
+from scvla.checkpoint import checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, with_defaults
 from scvla.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
@@ -259,7 +259,7 @@ def _comparable(record: dict) -> dict:
     adding an option never strands a run in progress as 'another config'."""
     defaults = {f.name: f.default for f in dataclasses.fields(TrainResidualConfig)
                 if f.default is not dataclasses.MISSING}
-    cfg = json.loads(json.dumps({**defaults, **record["cfg"]}, default=str))
+    cfg = with_defaults(record["cfg"], json.loads(json.dumps(defaults, default=str)))
     cfg = {k: v for k, v in cfg.items() if k not in NOT_IDENTITY}
     sac = {k: v for k, v in SACConfig.from_record(record["sac"]).to_record().items() if k != "total_steps"}
     return dict(record, cfg=cfg, sac=sac)
