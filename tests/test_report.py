@@ -170,3 +170,19 @@ def test_a_row_on_a_recorded_demo_set_drops_legacy_unrecorded_results(tmp_path):
     assert oar["seeds"] == [42] and oar["success_mean"] == 0.5 and oar["demo_hash"] == "sha256:bbbb"
     (c,) = [c for c in summary["comparisons"] if c["a"] == "spi_oar/full"]
     assert c["diff"] == 0.5 and c["pairs"] == 10
+
+
+def test_diagnosis_files_become_a_section(tmp_path):
+    root = tmp_path / "results"
+    (root / "oar_cpu").mkdir(parents=True)
+    (root / "base_cpu").mkdir()
+    (root / "base_cpu" / "StackCube-v1__full.json").write_text(json.dumps(_result("StackCube-v1", "full", [1, 0], [90, 800])))
+    critic = dict(q_std_over_residuals=0.2, td_error_rms=0.5, eval_action_change=[0.002] * 7,
+                  base_action_std=[0.1] * 7, a_res_imagination_cos=0.3, a_base_imagination_cos=0.4)
+    run = dict(run="StackCube-v1__full__b42__s0", steps=40000, critic=critic,
+               reward=dict(share=dict(penalty=0.7, guide_term=0.1, env=0.2)))
+    (root / "oar_cpu" / "diagnosis.json").write_text(json.dumps(dict(kind="diagnosis", runs=[run])))
+    text = write_report(ReportConfig(results=root)).read_text()
+    row = next(l for l in text.splitlines() if l.startswith("| StackCube-v1__full__b42__s0 |"))
+    assert row == ("| StackCube-v1__full__b42__s0 | 40000 | 70% / 10% / 20% | 0.200 / 0.500 | 0.0020 / 0.100 (2.0%) | "
+                   "+0.30 (+0.40) | oar_cpu/diagnosis.json |")

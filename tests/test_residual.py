@@ -314,3 +314,36 @@ def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
     assert check["rule"].startswith("derived") and meta["sac"]["residual_scale_train"] == pytest.approx(
         0.15 * check["base_pos_action_std"], rel=1e-2)
     assert report.exists()
+
+
+def test_diagnose_reads_the_run_and_sees_a_critic_blind_to_the_residual(residual_run, tmp_path):
+    from scvla.rl.diagnose import DiagnoseConfig, _buffer, _load, critic_report, diagnose, findings, run_diagnose
+
+    out = tmp_path / "diagnosis.json"
+    [rep] = run_diagnose(DiagnoseConfig(runs=(str(residual_run["out"]),), out=str(out), samples=64))
+    assert json.loads(out.read_text())["runs"][0]["findings"] == rep["findings"]
+    r, c = rep["reward"], rep["critic"]
+    assert rep["task"] == TASK and rep["steps"] == 320 and rep["critic_input"] == "base_raw_res"
+    assert r["guide_term"] + r["env"] + r["penalty"] == pytest.approx(r["total"], abs=1e-5)  # the logged terms add up
+    assert r["penalty"] == -1.0 and sum(r["share"].values()) == pytest.approx(1.0, abs=2e-3)
+    assert c["states"] == 64 and c["q_std_over_residuals"] > 0 and c["td_error_rms"] > 0
+    assert c["eval_action_change"] == pytest.approx([c["lam_eval"] * a for a in c["a_res_abs_mean"]], abs=1e-4)
+
+    # Plant the two failures the report is for: critics whose first layer ignores a_res (inputs 23..29 of
+    # [o_w 16 | a_base 7 | a_res 7]), and an actor whose residual is exactly zero.
+    meta, sac, agent, state = _load(residual_run["out"])
+    with torch.no_grad():
+        for q in (agent.critic.q1, agent.critic.q2):
+            q[0].weight[:, 23:30] = 0.0
+        agent.actor.mean.weight.zero_()
+        agent.actor.mean.bias.zero_()
+    blind = critic_report(agent, sac, _buffer(sac, state), samples=64)
+    assert blind["q_std_over_residuals"] == pytest.approx(0.0, abs=1e-6)
+    assert blind["q_gain_policy_vs_zero"] == pytest.approx(0.0, abs=1e-6)
+    assert blind["eval_action_change"] == [0.0] * 7 and blind["a_res_saturated_frac"] == 0.0
+    assert "below its TD error" in findings(None, blind)[0]
+
+    with pytest.raises(ScvlaError, match="not a Stage II residual run"):
+        diagnose(residual_run["base"].parent)
+    with pytest.raises(ScvlaError, match="no Stage II checkpoint"):
+        diagnose(tmp_path)

@@ -22,6 +22,7 @@ from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.pipeline.main_job import PipelineConfig
 from scvla.pipeline.reproduce import ReproduceConfig
+from scvla.rl.diagnose import DiagnoseConfig
 from scvla.bench.serve_bench import ServeBenchConfig
 from scvla.serve.server import ServeConfig
 from scvla.train.base import TrainBaseConfig
@@ -125,6 +126,17 @@ class Curve(CurveConfig):
 
 
 @dataclass(frozen=True)
+class Diagnose(DiagnoseConfig):
+    """Why a Stage II run does or does not improve its base: reward terms, what the critic learned about the
+    residual, and how far the residual moves actions, read from the run's checkpoint (no simulation)."""
+
+    def run(self) -> None:
+        from scvla.rl.diagnose import run_diagnose
+
+        run_diagnose(self)
+
+
+@dataclass(frozen=True)
 class Serve(ServeConfig):
     """Serve a checkpoint to a robot: openpi's websocket protocol (msgpack + numpy), metadata on connect, /healthz."""
 
@@ -193,6 +205,7 @@ Commands = Union[
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Curve, tyro.conf.subcommand("curve")],
+    Annotated[Diagnose, tyro.conf.subcommand("diagnose")],
     Annotated[Serve, tyro.conf.subcommand("serve")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],

@@ -459,6 +459,39 @@ def dev_comparison_section(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def diagnosis_section(root: Path) -> list[str]:
+    """`scvla diagnose --out <results>/<any>/diagnosis.json`: why each Stage II run does or does not help."""
+    lines = []
+    for path in sorted(root.rglob("diagnosis.json")):
+        try:
+            d = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if not isinstance(d, dict) or d.get("kind") != "diagnosis":
+            continue
+        if not lines:
+            lines = ["", "## Stage II diagnosis: why OAR does or does not move its base (`scvla diagnose`)", "",
+                     "Main phase of each run. Reward shares are of the per-step magnitude; 'Q over residuals' is the "
+                     "std of min(Q1, Q2) over random a_res at replayed states, against the critic's one-step TD "
+                     "error there; 'action change' is lambda_eval |a_res| at evaluation against the spread of the "
+                     "base's own actions; 'cos' is between the residual's position part and the imagined motion "
+                     "R_t ds_hat (the base's own action's in brackets).", "",
+                     "| run | env steps | penalty / guide / env share | Q over residuals / TD error | "
+                     "action change / base spread | cos to imagination | file |", "|---|---|---|---|---|---|---|"]
+        for r in d.get("runs", []):
+            c, w = r["critic"], r.get("reward") or {}
+            sh = w.get("share", {})
+            shares = "-" if not sh else f"{sh['penalty']:.0%} / {sh['guide_term']:.0%} / {sh['env']:.0%}"
+            change = sum(c["eval_action_change"]) / len(c["eval_action_change"])
+            spread = sum(c["base_action_std"]) / len(c["base_action_std"])
+            cos = ("-" if c.get("a_res_imagination_cos") is None else
+                   f"{c['a_res_imagination_cos']:+.2f} ({c['a_base_imagination_cos']:+.2f})")
+            lines.append(f"| {r['run']} | {r['steps']} | {shares} | {c['q_std_over_residuals']:.3f} / "
+                         f"{c['td_error_rms']:.3f} | {change:.4f} / {spread:.3f} ({change / max(spread, 1e-12):.1%}) | "
+                         f"{cos} | {path.relative_to(root)} |")
+    return lines + [""] if lines else []
+
+
 def write_report(cfg: ReportConfig) -> Path:
     results = load_results(cfg.results)
     out = cfg.out_path()
@@ -480,8 +513,8 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        tmp.write_text(head + build_tables(results) + "\n".join(dev_section(cfg.results)
-                                                                   + dev_comparison_section(dev)))
+        sections = diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
+        tmp.write_text(head + build_tables(results) + "\n".join(sections))
     with atomic_path(out.parent / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary(results) | {"dev_comparisons": dev}, indent=2) + "\n")
     print(f"[report] {len(results)} result files, {len(figures)} figures -> {out} (+ summary.json)")
