@@ -474,16 +474,15 @@ def diagnosis_section(root: Path) -> list[str]:
                      "Main phase of each run. Reward shares are of the per-step magnitude; 'Q over residuals' is the "
                      "std of min(Q1, Q2) over random a_res at replayed states, against the critic's one-step TD "
                      "error there; 'action change' is lambda_eval |a_res| at evaluation against the spread of the "
-                     "base's own actions; 'cos' is between the residual's position part and the imagined motion "
+                     "base's own actions (position dimensions); 'cos' is between the residual's position part and the imagined motion "
                      "R_t ds_hat (the base's own action's in brackets).", "",
                      "| run | env steps | penalty / guide / env share | Q over residuals / TD error | "
-                     "action change / base spread | cos to imagination | file |", "|---|---|---|---|---|---|---|"]
+                     "position action change / base spread | cos to imagination | file |", "|---|---|---|---|---|---|---|"]
         for r in d.get("runs", []):
             c, w = r["critic"], r.get("reward") or {}
             sh = w.get("share", {})
             shares = "-" if not sh else f"{sh['penalty']:.0%} / {sh['guide_term']:.0%} / {sh['env']:.0%}"
-            change = sum(c["eval_action_change"]) / len(c["eval_action_change"])
-            spread = sum(c["base_action_std"]) / len(c["base_action_std"])
+            change, spread = sum(c["eval_action_change"][:3]) / 3, sum(c["base_action_std"][:3]) / 3  # position
             cos = ("-" if c.get("a_res_imagination_cos") is None else
                    f"{c['a_res_imagination_cos']:+.2f} ({c['a_base_imagination_cos']:+.2f})")
             lines.append(f"| {r['run']} | {r['steps']} | {shares} | {c['q_std_over_residuals']:.3f} / "

@@ -151,6 +151,12 @@ def reward_report(run: Path, sac: SACConfig) -> dict | None:
             "ds_align_err_m": float(np.nanmean(d["ds_align_err_m"][rows]))}
 
 
+def position_change(critic: dict) -> tuple[float, float]:
+    """(mean lambda_eval |a_res|, mean std of the base's actions) over the 3 position dimensions, the ones the
+    residual-scale rules are set against (gripper and rotation actions spread far wider)."""
+    return float(np.mean(critic["eval_action_change"][:3])), float(np.mean(critic["base_action_std"][:3]))
+
+
 def findings(reward: dict | None, critic: dict) -> list[str]:
     """Plain sentences, each with its number and the threshold that triggered it."""
     out = []
@@ -168,10 +174,10 @@ def findings(reward: dict | None, critic: dict) -> list[str]:
     level = critic["q_mean"] / critic["q_fixed_point"] if critic["q_fixed_point"] else float("nan")
     out.append(f"critic: mean Q {critic['q_mean']:.2f} is {level:.0%} of the mean reward's fixed point "
                f"{critic['q_fixed_point']:.2f} (r / (1 - gamma))" + ("; still converging" if level < 0.8 else ""))
-    change = float(np.mean(critic["eval_action_change"]))
-    spread = float(np.mean(critic["base_action_std"]))
-    out.append(f"residual: at evaluation it moves actions by {change:.4f} on average (lambda_eval "
-               f"{critic['lam_eval']}), {change / max(spread, 1e-12):.1%} of the base actions' spread {spread:.3f}; "
+    change, spread = position_change(critic)
+    out.append(f"residual: at evaluation it moves the position actions by {change:.4f} on average (lambda_eval "
+               f"{critic['lam_eval']}), {change / max(spread, 1e-12):.1%} of the base's position-action spread "
+               f"{spread:.3f}; "
                f"{critic['a_res_saturated_frac']:.0%} of its components are saturated (|a_res| > 0.9)")
     if critic["a_res_imagination_cos"] is not None:
         out.append(f"residual: its position part points along the imagined motion R_t ds_hat with mean cosine "
