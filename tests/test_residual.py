@@ -195,6 +195,18 @@ def test_checkpoint_evaluates_through_the_harness(residual_run):
         build_policy(PolicySpec("residual", str(residual_run["base"])), TASK, "state")
 
 
+def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_path):
+    from scvla.eval.rollout import EvalConfig, run_eval
+
+    kw = dict(task=TASK, episodes=2, workers=1, max_episode_steps=30, progress=False)
+    res = run_eval(EvalConfig(checkpoint=residual_run["ckpt"], residual_scale=0.0, out=tmp_path / "r0.json", **kw))
+    base = run_eval(EvalConfig(checkpoint=residual_run["base"], out=tmp_path / "b.json", **kw))
+    assert res["policy"]["residual_scale_eval"] == 0.0 and res["config"]["residual_scale"] == 0.0
+    assert res["episodes"] == base["episodes"]  # lambda = 0: the base's actions, bit for bit
+    default = run_eval(EvalConfig(checkpoint=residual_run["ckpt"], out=tmp_path / "r.json", **kw))
+    assert default["policy"]["residual_scale_eval"] == 0.005
+
+
 def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):
     out = residual_run["out"]
     train = read_curve(out, "train", window=2)

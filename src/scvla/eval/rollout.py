@@ -11,6 +11,7 @@ against the TCP motion that actually followed.
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import queue
 import sys
@@ -186,6 +187,9 @@ class EvalConfig:
     execute: int | None = None
     """Actions executed from each chunk before re-planning (default: SPI 5 of 16, the reference code's; LeRobot
     policies their own n_action_steps, DP 8, ACT 20)."""
+    residual_scale: float | None = None
+    """Base + residual checkpoints only: lambda at evaluation (default: the checkpoint's `residual_scale_eval`,
+    Table 8's half of the training scale). An evaluation-time choice: pick it on development seeds."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -207,6 +211,8 @@ class EvalConfig:
         checks.at_least("--seed", self.seed, 0)
         checks.at_least("--execute", self.execute, 1)
         checks.at_least("--workers", self.workers, 1)
+        if self.residual_scale is not None and not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
+            raise ScvlaError(f"--residual-scale must be a finite number >= 0, got {self.residual_scale}")
         checks.one_of("--obs", self.obs, ["state", "rgb"])
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.output_path("--out", self.out_path(), "file")
@@ -252,8 +258,13 @@ def run_eval(cfg: EvalConfig) -> dict:
         policy_record = dict(kind="remote", remote=cfg.remote, served=served)
         ds_horizon = served["ds_horizon"]
     else:
-        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint))
+        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
+        if cfg.residual_scale is not None:
+            if spec.kind != "residual":
+                raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
+                                 f"{info.kind!r} checkpoint: drop --residual-scale")
+            policy_record["residual_scale_eval"] = cfg.residual_scale  # what ran, not the checkpoint's default
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     t0 = time.time()
