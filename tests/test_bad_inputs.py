@@ -128,6 +128,7 @@ CASES: dict[str, Case] = {
     "eval-max-episode-steps-0": Case(f"{EV} {BASE} --max-episode-steps 0", "--max-episode-steps 0"),
     "eval-workers-0": Case(f"{EV} {BASE} --workers 0", "--workers 0"),
     "eval-seed-negative": Case(f"{EV} {BASE} --seed -1", "--seed -1"),
+    "eval-gripper-unknown": Case(f"{EV} {BASE} --gripper half", "--gripper 'half'"),
     "eval-residual-scale-negative": Case(f"{EV} {BASE} --residual-scale -0.1", "--residual-scale must be a finite"),
     "eval-residual-scale-on-a-base": Case(f"{EV} {BASE} --residual-scale 0.01", "applies to base + residual"),
     "eval-episodes-not-int": Case(f"{EV} {BASE} --episodes ten", "--episodes", usage=True),

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from scvla.errors import ScvlaError
-from scvla.policies.base import BatchedPolicy, ChunkExecutor, Chunks, PolicyInfo
+from scvla.policies.base import BatchedPolicy, BinaryGripper, ChunkExecutor, Chunks, PolicyInfo
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
 
@@ -146,3 +146,22 @@ def test_next_inputs_at_the_end_of_an_episode():
     np.testing.assert_array_equal(o_w2[:, :7], np.stack([o["tcp_pose"] for o in _obs(2, 2)]))
     with pytest.raises(ValueError, match="all its 2 envs"):
         pol.infer_batch(_obs(1))
+
+
+def test_binary_gripper_snaps_only_the_gripper_and_keeps_the_rest():
+    class Fixed(Numbered):
+        def infer_batch(self, obs, envs=None):
+            c = super().infer_batch(obs, envs)
+            c.actions[..., -1] = np.linspace(-0.9, 0.9, c.actions.shape[1])[None]  # a gripper between the modes
+            c.actions[0, 3, -1] = 0.0
+            return c
+
+    inner, wrapped = Fixed(), BinaryGripper(Fixed())
+    raw, got = inner.infer_batch(_obs(2)), wrapped.infer_batch(_obs(2))
+    assert set(np.unique(got.actions[..., -1])) == {-1.0, 1.0}
+    np.testing.assert_array_equal(got.actions[..., -1], np.where(raw.actions[..., -1] < 0, -1.0, 1.0))
+    assert got.actions[0, 3, -1] == 1.0  # 0 counts as open
+    np.testing.assert_array_equal(got.actions[..., :-1], raw.actions[..., :-1])
+    np.testing.assert_array_equal(got.progress, raw.progress)
+    np.testing.assert_array_equal(got.delta_state, raw.delta_state)
+    assert wrapped.info == inner.info and wrapped.infer(_obs(1)[0])["actions"].shape == (16, 7)

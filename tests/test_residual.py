@@ -205,6 +205,8 @@ def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_
     assert res["episodes"] == base["episodes"]  # lambda = 0: the base's actions, bit for bit
     default = run_eval(EvalConfig(checkpoint=residual_run["ckpt"], out=tmp_path / "r.json", **kw))
     assert default["policy"]["residual_scale_eval"] == 0.005
+    binary = run_eval(EvalConfig(checkpoint=residual_run["base"], gripper="binary", out=tmp_path / "g.json", **kw))
+    assert binary["config"]["gripper"] == "binary" and base["config"]["gripper"] == "continuous"
 
 
 def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):

@@ -30,7 +30,7 @@ from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
-from scvla.policies.base import SPI_EXECUTE, ChunkExecutor, Policy
+from scvla.policies.base import GRIPPER_MODES, SPI_EXECUTE, ChunkExecutor, Policy
 from scvla.policies.factory import PolicySpec, build_policy
 from scvla.provenance import code_version, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
@@ -190,6 +190,9 @@ class EvalConfig:
     residual_scale: float | None = None
     """Base + residual checkpoints only: lambda at evaluation (default: the checkpoint's `residual_scale_eval`,
     Table 8's half of the training scale). An evaluation-time choice: pick it on development seeds."""
+    gripper: str = "continuous"
+    """"binary": execute the gripper command snapped to -1 / +1, the only two values the motion-planned demos use
+    (`scvla.policies.base.BinaryGripper`); "continuous": as the policy outputs it. An execution-time choice."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -214,6 +217,7 @@ class EvalConfig:
         if self.residual_scale is not None and not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
             raise ScvlaError(f"--residual-scale must be a finite number >= 0, got {self.residual_scale}")
         checks.one_of("--obs", self.obs, ["state", "rgb"])
+        checks.one_of("--gripper", self.gripper, list(GRIPPER_MODES))
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.output_path("--out", self.out_path(), "file")
         if self.video:
@@ -254,11 +258,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     execute = next(v for v in (cfg.execute, period, SPI_EXECUTE) if v is not None)
     if cfg.remote is not None:
-        spec = PolicySpec("remote", cfg.remote)
+        spec = PolicySpec("remote", cfg.remote, gripper=cfg.gripper)
         policy_record = dict(kind="remote", remote=cfg.remote, served=served)
         ds_horizon = served["ds_horizon"]
     else:
-        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale)
+        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
         if cfg.residual_scale is not None:
             if spec.kind != "residual":

@@ -110,6 +110,34 @@ class Step:
     delta_state: np.ndarray | None = None  # (N, 7)
 
 
+class BinaryGripper(BatchedPolicy):
+    """Any policy with its gripper command (the last action dimension) snapped to -1 / +1 (sign; 0 -> +1, open).
+
+    Motion-planned demonstrations only ever close (-1) or open (+1) the gripper, but a flow or diffusion policy
+    averages between the two near a decision (-0.4, +0.8, ...): a half-closed command grips with less force and
+    drifts towards release. This executes what the demonstrations did. An execution-time choice, off by default
+    (`scvla eval --gripper binary`); imagination and every other dimension pass through unchanged."""
+
+    def __init__(self, policy: Policy):
+        self.policy, self.info = policy, policy.info
+
+    def reset(self, envs: Sequence[int] | None = None) -> None:
+        self.policy.reset(envs)
+
+    def reseed(self, seed: int) -> None:
+        self.policy.reseed(seed)
+
+    def infer_batch(self, obs: Sequence[Obs], envs: Sequence[int] | None = None) -> Chunks:
+        chunks = self.policy.infer_batch(obs, envs)
+        actions = np.array(chunks.actions, copy=True)
+        actions[..., -1] = np.where(actions[..., -1] < 0, -1.0, 1.0)
+        return Chunks(actions=actions, progress=chunks.progress, delta_state=chunks.delta_state,
+                      planned=chunks.planned)
+
+
+GRIPPER_MODES = ("continuous", "binary")
+
+
 SPI_EXECUTE = 5
 """Actions an SPI policy executes from each 16-action chunk before re-planning (the reference code's 5)."""
 

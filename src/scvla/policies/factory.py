@@ -17,9 +17,22 @@ class PolicySpec:
     """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
     lam: float | None = None
     """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
+    gripper: str = "continuous"
+    """"binary": the gripper command snapped to -1 / +1 (`BinaryGripper`); "continuous": as the policy gives it."""
 
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
+    policy = _build(spec, task, obs_mode)
+    if spec.gripper == "binary":
+        from scvla.policies.base import BinaryGripper
+
+        return BinaryGripper(policy)
+    if spec.gripper != "continuous":
+        raise ScvlaError(f"unknown gripper mode {spec.gripper!r}: use 'continuous' or 'binary'")
+    return policy
+
+
+def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     if spec.kind == "spi":
         from scvla.policies.loading import load_policy
 

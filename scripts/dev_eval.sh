@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# An execution-time option of a Stage I base on development seeds (3,000,000 on), paired by seed with the same
+# base at the defaults -- no re-training. Results go beside dev_execute.sh's, so `scvla report` pairs them.
+#   bash scripts/dev_eval.sh TASK BASE_SEED NAME [scvla eval flags]
+#   e.g. bash scripts/dev_eval.sh StackCube-v1 42 gripper_binary --gripper binary
+set -euo pipefail
+task=${1:?usage: dev_eval.sh TASK BASE_SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
+bin=.venv/bin
+base="runs/base/${task}__full__s${seed}/checkpoint"
+dev=results/dev/execute_${task%-v*}_b${seed}
+mkdir -p "$dev"
+ev() { out=$1; shift; [ -f "$out" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 \
+  --seed 3000000 --workers 1 --no-progress --out "$out" "$@"; }
+ev "$dev/base.json" --execute 5
+ev "$dev/${name}.json" "$@"
