@@ -31,6 +31,7 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
     meta = read_meta(ckpt)
     assert meta["kind"] == "lerobot" and meta["policy_type"] == policy and meta["step"] == 200
     assert meta["n_action_steps"] == execute and meta["tasks"] == ["PlaceSphere-v1"]
+    assert meta["demo_hash"] == json.loads((demo_root / "PlaceSphere-v1" / "manifest.json").read_text())["demo_hash"]
     assert (tmp_path / "exports" / "PlaceSphere-v1" / "scvla_source.json").exists()
 
     # LeRobot's own action queue is what runs: a new chunk exactly every n_action_steps env steps
@@ -55,6 +56,7 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
                               progress=False, out=out))
     stored = json.loads(out.read_text())
     assert stored["policy"]["kind"] == "lerobot" and stored["config"]["execute"] == execute
+    assert stored["policy"]["demo_hash"] == meta["demo_hash"]  # the row is compared on the demo set it was trained on
     assert [e["seed"] for e in stored["episodes"]] == [1_000_000, 1_000_001]
     assert stored["summary"]["episodes"] == 2 and stored["summary"] == res["summary"]
     assert all(e["success"] or e["length"] == 60 for e in stored["episodes"])

@@ -201,6 +201,8 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     if len(tasks) > 1 and cfg.task != "all":
         raise ScvlaError(f"--task {cfg.task!r}: pass one task or 'all' (the paper's four)")
     dataset = ensure_export([cfg.data_root / t for t in tasks], cfg.export_root / cfg.task, tasks)
+    hashes = [load_manifest(cfg.data_root / t).get("demo_hash") for t in tasks]  # what the rows are compared on
+    demo_hash = "+".join(hashes) if all(hashes) else None
     run.mkdir(parents=True, exist_ok=True)
     py = lerobot_python()
     train = str(py.parent / "lerobot-train")
@@ -226,6 +228,7 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
                          "re-run the same command to resume from its last checkpoint")
     done = json.loads((last / "train_config.json").read_text())
     meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=tasks, obs_mode="state", step=done["steps"],
+                demo_hash=demo_hash,
                 n_action_steps=done["policy"]["n_action_steps"], budget=cfg.budget,
                 lerobot_args=_lerobot_args(cfg, dataset, lr_out),
                 budget_changes=CPU_CHANGES[cfg.policy] if cfg.budget == "cpu" else {},
