@@ -474,10 +474,11 @@ def diagnosis_section(root: Path) -> list[str]:
                      "Main phase of each run. Reward shares are of the per-step magnitude; 'Q over residuals' is the "
                      "std of min(Q1, Q2) over random a_res at replayed states, against the critic's one-step TD "
                      "error there; 'action change' is lambda_eval |a_res| at evaluation against the spread of the "
-                     "base's own actions (position dimensions); 'cos' is between the residual's position part and the imagined motion "
-                     "R_t ds_hat (the base's own action's in brackets).", "",
+                     "base's own actions (position dimensions); 'cos' is between the residual's position part and "
+                     "the imagined motion R_t ds_hat (the base's own action's in brackets).", "",
                      "| run | env steps | penalty / guide / env share | Q over residuals / TD error | "
-                     "position action change / base spread | cos to imagination | file |", "|---|---|---|---|---|---|---|"]
+                     "position action change / base spread | cos to imagination | file |",
+                     "|---|---|---|---|---|---|---|"]
         for r in d.get("runs", []):
             c, w = r["critic"], r.get("reward") or {}
             sh = w.get("share", {})

@@ -224,6 +224,6 @@ def run_diagnose(cfg: DiagnoseConfig) -> list[dict]:
             print(f"  - {line}")
         reports.append(report)
     if cfg.out is not None:
-        write_json_atomic(cfg.out, {"kind": "diagnosis", "code": code_version(), "command": "scvla diagnose " + " ".join(cfg.runs)
-                                    + f" --out {cfg.out}", "runs": reports})
+        command = " ".join(["scvla", "diagnose", "--runs", *cfg.runs, "--out", str(cfg.out)])
+        write_json_atomic(cfg.out, {"kind": "diagnosis", "code": code_version(), "command": command, "runs": reports})
     return reports
