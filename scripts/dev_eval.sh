@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # An execution-time option of a Stage I base on development seeds (3,000,000 on), paired by seed with the same
-# base at the defaults -- no re-training. Results go beside dev_execute.sh's, so `scvla report` pairs them.
+# base executing 5 of 16 (the reference code's period) -- no re-training. Results go beside dev_execute.sh's, so `scvla report` pairs them.
 #   bash scripts/dev_eval.sh TASK BASE_SEED NAME [scvla eval flags]
 #   e.g. bash scripts/dev_eval.sh StackCube-v1 42 gripper_binary --gripper binary
 set -euo pipefail

@@ -9,9 +9,16 @@ bin=.venv/bin
 base="runs/base/${task}__full__s${seed}/checkpoint"
 dev=results/dev/oar_${task%-v*}_b${seed}
 mkdir -p "$dev"
+# A study keeps the execution period its base row was made with (the default when it starts), so every option in
+# it refines the very base it is compared with.
+if [ -f "$dev/base.json" ]; then
+  period=$($bin/python -c 'import json, sys; print(json.load(open(sys.argv[1]))["config"]["execute"])' "$dev/base.json")
+else
+  period=$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')
+fi
 [ -f "$dev/base.json" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 --seed 3000000 \
-  --workers 1 --no-progress --out "$dev/base.json"
+  --execute "$period" --workers 1 --no-progress --out "$dev/base.json"
 out="runs/dev/oar_${task%-v*}_b${seed}_${name}"
-$bin/scvla train-residual --base "$base" --task "$task" --budget cpu --out "$out" --no-progress "$@"
+$bin/scvla train-residual --base "$base" --task "$task" --budget cpu --execute "$period" --out "$out" --no-progress "$@"
 $bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --workers 1 \
   --no-progress --out "$dev/${name}.json"

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from scvla.eval.report import ReportConfig, write_report
+from scvla.policies.base import SPI_EXECUTE
 
 pytestmark = pytest.mark.unit
 
@@ -170,6 +171,29 @@ def test_a_row_on_a_recorded_demo_set_drops_legacy_unrecorded_results(tmp_path):
     assert oar["seeds"] == [42] and oar["success_mean"] == 0.5 and oar["demo_hash"] == "sha256:bbbb"
     (c,) = [c for c in summary["comparisons"] if c["a"] == "spi_oar/full"]
     assert c["diff"] == 0.5 and c["pairs"] == 10
+
+
+def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_across(tmp_path):
+    """An OAR row trained when the base re-planned every 5 steps is not compared with a base row re-evaluated at 8."""
+    root = tmp_path / "results"
+    oar = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
+    oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
+    oar["config"]["execute"] = SPI_EXECUTE - 3
+    base = _result("PlaceSphere-v1", "full", [0] * 10, [100] * 10)
+    base["policy"].update(train_seed=42, demo_hash="sha256:bbbb")
+    base["config"]["execute"] = SPI_EXECUTE
+    _write(root, "oar_cpu/PlaceSphere-v1__full__b42.json", oar)
+    _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", base)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    assert not summary["comparisons"]
+    assert any("another execution period" in x for x in summary["refused"])
+    assert f"(per-task, cpu budget, execute {SPI_EXECUTE - 3})" in text  # the stale row shows its own period
+    old_base = dict(base, config=dict(base["config"], execute=SPI_EXECUTE - 3))
+    _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", old_base)  # both under the old period: compared
+    write_report(ReportConfig(results=root))
+    (c,) = json.loads((root / "summary.json").read_text())["comparisons"]
+    assert c["diff"] == 1.0 and c["profile"] == "cpu"
 
 
 def test_diagnosis_files_become_a_section(tmp_path):

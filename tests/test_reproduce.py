@@ -8,6 +8,7 @@ import pytest
 from scvla.errors import ScvlaError
 from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
 from scvla.pipeline.stages import unmet
+from scvla.policies.base import SPI_EXECUTE
 
 pytestmark = pytest.mark.unit
 
@@ -66,16 +67,16 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     cmd[cmd.index("--workers") + 1] = "2"  # workers do not change a result
     policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa", "steps": 12_000, "budget": "cpu"}
     out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy,
-                               "config": {"execute": 5}}))
+                               "config": {"execute": SPI_EXECUTE}}))
     assert not adopt_existing(stage)  # no demo set made yet: its hash is unknown
     manifest = tmp_path / "data/demos/StackCube-v1/manifest.json"
     manifest.parent.mkdir(parents=True)
     manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
     assert adopt_existing(stage) and not unmet(stage)  # the runner adopts it only if its settings match too
     older = dict(policy, steps=6_000)  # made by the same command when `--budget cpu` meant 6k steps: re-run
-    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": older, "config": {"execute": 5}}))
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": older, "config": {"execute": SPI_EXECUTE}}))
     assert unmet(stage) == {"policy.steps": (12_000, 6_000)}
-    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy, "config": {"execute": 5}}))
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy, "config": {"execute": SPI_EXECUTE}}))
     manifest.write_text(json.dumps({"demo_hash": "sha256:bbbb"}))  # trained on another draw of demos: re-run
     assert not adopt_existing(stage)
     manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
@@ -92,10 +93,16 @@ def test_each_stage_names_the_settings_its_record_must_show():
     stages = {s.name: s for s in build_plan(ReproduceConfig(profile="cpu"))}
     assert stages["train-base/StackCube-v1/full/s42"].expect == {"steps": 12_000}
     assert stages["eval-base/StackCube-v1/full/s42"].expect == {"policy.steps": 12_000, "policy.budget": "cpu",
-                                                                 "config.execute": 5}
+                                                                 "config.execute": SPI_EXECUTE}
     assert stages["train-residual/LiftPegUpright-v1/full/b42"].expect == {"steps": 48_000}
     assert stages["eval-residual/PlaceSphere-v1/constant_eta/b42"].expect == {"policy.steps": 16_000,
-                                                                             "policy.budget": "cpu"}
+                                                                             "policy.budget": "cpu",
+                                                                             "config.execute": SPI_EXECUTE}
+    # OAR trains under its base's evaluation period, in a run folder that names it: a run made under another
+    # period is a different run (kept), never resumed as this one
+    train = stages["train-residual/LiftPegUpright-v1/full/b42"]
+    assert train.argv[train.argv.index("--execute") + 1] == str(SPI_EXECUTE)
+    assert f"__e{SPI_EXECUTE}__" in train.argv[train.argv.index("--out") + 1]
     # LeRobot at Stage I's compute: DP 3k, ACT 2k steps (the 1.5k-step rows on main are stale and re-run)
     assert stages["eval-lerobot/StackCube-v1/dp"].expect == {"policy.steps": 3_000, "policy.budget": "cpu"}
     assert stages["eval-lerobot/all/act/PlaceSphere-v1"].expect == {"policy.steps": 2_000, "policy.budget": "cpu"}

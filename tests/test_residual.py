@@ -21,7 +21,7 @@ from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.plots import plot_learning_curves, read_curve
 from scvla.eval.rollout import EVAL_SEED_START, evaluate, residual_variant, run_episode
-from scvla.policies.base import ChunkExecutor
+from scvla.policies.base import SPI_EXECUTE, ChunkExecutor
 from scvla.policies.factory import PolicySpec, build_policy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
@@ -47,8 +47,8 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
     env = ScvlaEnv(EnvConfig(task=TASK, max_episode_steps=40))
     try:
         actor = _nonzero_actor()
-        res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0)
-        res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5)
+        res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0, execute=5)
+        res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5)
         ref = ChunkExecutor(load_policy(tiny_base, TASK), execute=5)
         for p in (res0, res_on, ref):
             p.reset()
@@ -68,7 +68,8 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
         assert planned_steps == [0, 5, 10, 15, 20, 25]  # same re-planning rule as the base
 
         # Through the shared harness: the same episode record as the plain SPI policy.
-        rec_res = run_episode(env, ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0), 11, execute=5)
+        rec_res = run_episode(env, ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0, execute=5), 11,
+                              execute=5)
         rec_base = run_episode(env, load_policy(tiny_base, TASK), 11, execute=5)
         assert rec_res == rec_base
         with pytest.raises(ScvlaError, match="re-plans every 5"):
@@ -144,7 +145,9 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     assert int(upd[0]["env_step"]) == 80 and all(float(r["qf_loss"]) >= 0 for r in upd)
     for r in diag:
         assert float(r["a_res_abs_max"]) >= float(r["a_res_abs_mean"]) >= 0
-        assert 0 <= float(r["lam"]) <= 0.01 + 1e-12 and float(r["ds_align_err_m"]) >= 0
+        assert 0 <= float(r["lam"]) <= 0.01 + 1e-12
+        assert r["ds_align_err_m"] == "" or float(r["ds_align_err_m"]) >= 0  # empty: no chunk ended in the window
+    assert sum(r["ds_align_err_m"] != "" for r in diag) >= len(diag) // 2
     assert float(diag[0]["lam"]) == 0.0  # warm-up: the residual is not executed yet
     assert (out / "diagnostics.png").stat().st_size > 10_000
 
@@ -184,7 +187,7 @@ def test_config_ablations_and_errors(tiny_base, tmp_path):
 def test_checkpoint_evaluates_through_the_harness(residual_run):
     ckpt = residual_run["ckpt"]
     policy = build_policy(PolicySpec("residual", str(ckpt)), TASK, "state")
-    assert policy.lam == 0.005 and policy.execute == 5  # the eval residual scale of Table 8
+    assert policy.lam == 0.005 and policy.execute == SPI_EXECUTE  # Table 8's eval scale; the base's period
     torch.testing.assert_close(policy.actor.mean.weight, load_file(str(ckpt / WEIGHTS))["mean.weight"], rtol=0, atol=0)
     assert build_policy(PolicySpec("residual", str(ckpt), lam=0.0), TASK, "state").lam == 0.0
     summary, records = evaluate(PolicySpec("residual", str(ckpt)), EnvConfig(task=TASK, max_episode_steps=40),

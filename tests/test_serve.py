@@ -31,7 +31,7 @@ from scvla.errors import ScvlaError
 from scvla.eval.rollout import EVAL_SEED_START, EvalConfig, run_eval
 from scvla.policies.loading import load_policy
 from scvla.serve import codec
-from scvla.policies.base import PolicyInfo
+from scvla.policies.base import SPI_EXECUTE, PolicyInfo
 from scvla.serve.client import RemotePolicy, connect
 from scvla.serve.server import ServeConfig, ServerConfig, ServerThread
 from scvla.serve.sessions import load_served
@@ -86,7 +86,7 @@ def test_openpi_client_gets_metadata_and_the_in_process_chunk(tiny_base, server,
     client = WebsocketClientPolicy(server.uri)
     meta = client.get_server_metadata()
     assert meta["task"] == TASK and meta["control_mode"] == "pd_ee_delta_pose" and meta["policy_kind"] == "spi"
-    assert (meta["chunk_length"], meta["action_dim"], meta["execute"]) == (16, 7, 5)
+    assert (meta["chunk_length"], meta["action_dim"], meta["execute"]) == (16, 7, SPI_EXECUTE)
     state_dim = obs["state"].shape[0]
     assert {k: (v["shape"], v["dtype"]) for k, v in meta["observation"].items()} == {
         "state": ([state_dim], "float32"), "tcp_pose": ([7], "float32"), "gripper": ([1], "float32")}
@@ -121,7 +121,7 @@ def test_remote_eval_equals_in_process_for_the_base_policy(tiny_base, server, tm
     remote = run_eval(EvalConfig(remote=server.uri, out=tmp_path / "remote.json", **common))
     assert [r["seed"] for r in remote["episodes"]] == [EVAL_SEED_START, EVAL_SEED_START + 1]
     assert remote["episodes"] == local["episodes"]  # success, length, imagination errors: exactly equal
-    assert remote["summary"] == local["summary"] and remote["config"]["execute"] == 5
+    assert remote["summary"] == local["summary"] and remote["config"]["execute"] == SPI_EXECUTE
     assert remote["policy"]["kind"] == "remote" and remote["policy"]["served"]["kind"] == "spi"
     assert "ds_pos_err_m" in remote["episodes"][0]
 
@@ -131,7 +131,7 @@ def test_remote_eval_equals_in_process_for_base_plus_residual(tiny_residual, tmp
     local = run_eval(EvalConfig(checkpoint=tiny_residual, out=tmp_path / "local.json", **common))
     with _serve(tiny_residual) as s:
         policy = connect(s.uri)
-        assert policy.info == PolicyInfo(chunk_length=1, execute=5)  # re-plans its base every 5 steps itself
+        assert policy.info == PolicyInfo(chunk_length=1, execute=SPI_EXECUTE)  # re-plans its base itself
         assert (policy.metadata["chunk_length"], policy.metadata["execute"]) == (1, 1)  # one action per step
         policy.close()
         remote = run_eval(EvalConfig(remote=s.uri, out=tmp_path / "remote.json", **common))

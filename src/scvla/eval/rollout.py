@@ -185,7 +185,7 @@ class EvalConfig:
     """First evaluation seed; seeds seed .. seed + episodes - 1. 1,000,000 on: the test seeds, for final rows only;
     choose recipes, steps and variants on the development seeds from 3,000,000 (`scvla.seeds`)."""
     execute: int | None = None
-    """Actions executed from each chunk before re-planning (default: SPI 5 of 16, the reference code's; LeRobot
+    """Actions executed from each chunk before re-planning (default: SPI 8 of 16, SPI_EXECUTE; LeRobot
     policies their own n_action_steps, DP 8, ACT 20)."""
     residual_scale: float | None = None
     """Base + residual checkpoints only: lambda at evaluation (default: the checkpoint's `residual_scale_eval`,

@@ -120,17 +120,20 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
         trained = base(t, "full", seed)
-        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__s0"
+        # The run folder names the base's execution period: OAR trained under another one is another run (kept on
+        # disk), not one to resume; its evaluation row is re-made from the new run.
+        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__e{SPI_EXECUTE}__s0"
         extra = ["--total-steps", str(steps)] if steps else []
         env_steps = steps or profile.residual.steps_for(t, TABLE8[t][0])
         add(Stage(f"train-residual/{t}/{variant}/b{seed}",
                   ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s{seed}" / "checkpoint"), "--task",
-                   t, "--budget", budget, "--out", str(run), "--no-progress", *extra, *flags],
+                   t, "--budget", budget, "--execute", str(SPI_EXECUTE), "--out", str(run), "--no-progress", *extra,
+                   *flags],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False,
                   expect={"steps": env_steps}))
         add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
                   t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof,
-                  {"policy.steps": env_steps, "policy.budget": budget}))
+                  {"policy.steps": env_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE}))
 
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]

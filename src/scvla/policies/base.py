@@ -138,8 +138,10 @@ class BinaryGripper(BatchedPolicy):
 GRIPPER_MODES = ("continuous", "binary")
 
 
-SPI_EXECUTE = 5
-"""Actions an SPI policy executes from each 16-action chunk before re-planning (the reference code's 5)."""
+SPI_EXECUTE = 8
+"""Actions an SPI policy executes from each 16-action chunk before re-planning. The reference code executes 5;
+8 was chosen on development seeds (results/dev/execute_*: LiftPegUpright +0.19 [+0.07, +0.31] over three base
+seeds, no task worse). `--execute 5` runs the reference code's period."""
 
 
 @dataclass

@@ -28,7 +28,7 @@ import torch
 from scvla.checkpoint import load_weights
 from scvla.checkpoint_info import RESIDUAL, describe
 from scvla.errors import ScvlaError
-from scvla.policies.base import BatchedPolicy, ChunkExecutor, Chunks, Obs, Plan, Policy, PolicyInfo
+from scvla.policies.base import SPI_EXECUTE, BatchedPolicy, ChunkExecutor, Chunks, Obs, Plan, Policy, PolicyInfo
 from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
 
 KIND = RESIDUAL  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
@@ -56,7 +56,7 @@ class ResidualPolicy(BatchedPolicy):
     deterministic: a_res = tanh(mean) (evaluation); otherwise sampled with `generator` (training collection).
     """
 
-    def __init__(self, base: Policy, actor: ResidualActor, lam: float, execute: int = 5,
+    def __init__(self, base: Policy, actor: ResidualActor, lam: float, execute: int = SPI_EXECUTE,
                  action_low: float = -1.0, action_high: float = 1.0, num_envs: int = 1,
                  deterministic: bool = True, generator: torch.Generator | None = None):
         if not lam >= 0:

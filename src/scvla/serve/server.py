@@ -31,6 +31,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from scvla.errors import ScvlaError
+from scvla.policies.base import SPI_EXECUTE
 from scvla.serve import codec
 from scvla.serve import protocol as P
 from scvla.serve.sessions import ServedPolicy, Session
@@ -99,7 +100,7 @@ class ServeConfig(ServerConfig):
     """SPI base (`scvla train-base`) or residual (`scvla train-residual`) checkpoint folder."""
     task: str | None = None
     """Task to serve (default: the checkpoint's only task)."""
-    execute: int = 5
+    execute: int = SPI_EXECUTE
     """SPI only: actions a client should execute from each 16-action chunk before re-planning (in the metadata)."""
     lam: float | None = None
     """Residual only: residual scale (default: the checkpoint's evaluation scale)."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from scvla.checkpoint_info import RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.errors import ScvlaError
-from scvla.policies.base import Policy
+from scvla.policies.base import SPI_EXECUTE, Policy
 from scvla.serve import protocol as P
 
 ACTION_DIM = 7  # pd_ee_delta_pose: 3 position + 3 rotation (axis-angle) deltas + gripper, in [-1, 1]
@@ -115,7 +115,7 @@ def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> S
                         lambda: SPIPolicy(model, task))
 
 
-def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 5,
+def load_served(checkpoint: str | Path, task: str | None = None, execute: int = SPI_EXECUTE,
                 lam: float | None = None) -> ServedPolicy:
     """An SPI base checkpoint (`scvla train-base`) or a residual one (`scvla train-residual`), ready to serve.
 

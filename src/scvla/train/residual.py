@@ -49,6 +49,7 @@ from scvla.eval.rollout import run_episode, summarize
 from scvla.seeds import DEV_SEED_START, RL_SEEDS_PER_RUN, RL_TRAIN_SEED_START
 from scvla.io import write_json_atomic
 from scvla.policies.loading import load_policy
+from scvla.policies.base import SPI_EXECUTE
 from scvla.policies.residual import KIND, ResidualPolicy, plan_imagination
 from scvla.policies.spi import SPIPolicy
 from scvla.profiles import PROFILES, Budget
@@ -134,8 +135,9 @@ class TrainResidualConfig:
     """c, subtracted from the reward every step."""
     guide_origin: Literal["step", "chunk"] = "step"
     """Guidance vectors from the current TCP position ('step', reference code) or from the plan's ('chunk')."""
-    execute: int = 5
-    """Base actions executed from each 16-step chunk before re-planning (reference code: 5)."""
+    execute: int = SPI_EXECUTE
+    """Base actions executed from each 16-step chunk before re-planning: the base's own evaluation period
+    (SPI_EXECUTE; the reference code's 5 with --execute 5), so OAR refines the base as it is evaluated."""
     max_episode_steps: int | None = None
     """Episode limit for training and evaluation (default: the paper's limit for the task)."""
     eval_every: int | None = None
