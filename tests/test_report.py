@@ -87,6 +87,13 @@ def test_report_fig6_from_embedded_curves(tmp_path):
     # the 40k run is the cpu budget's default: no steps suffix; 24k runs get their own rows in Table 1
     assert any(l.startswith("| ours: SC-VLA (SPI, OAR) (per-task, cpu budget) |") for l in text.splitlines())
     assert any("(per-task, cpu budget, 24k RL steps)" in l for l in text.splitlines())
+    # a variant run under another execution period says so, and is set beside no full run of today's period
+    old = _residual("PlaceSphere-v1", "constant_eta", 16000, [1, 0], curve)
+    old["config"]["execute"] = SPI_EXECUTE - 3
+    (root / "oar" / "d.json").write_text(json.dumps(old))
+    fig6 = [l for l in write_report(ReportConfig(results=root)).read_text().splitlines() if l.startswith("| PlaceSphere |")]
+    (row,) = [l for l in fig6 if f"execute {SPI_EXECUTE - 3} | 16000" in l]
+    assert "| — |" in row
 
 
 def _write(root, name, r):

@@ -364,9 +364,19 @@ def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
             for t, g in sorted(groups.items()) if len(g) >= 2}
 
 
+def _execute_of(r: dict) -> int | None:
+    return r.get("config", {}).get("execute")
+
+
+def _period_note(r: dict) -> str:
+    """', execute N' for a run made under another execution period than today's (blank for today's)."""
+    ex = _execute_of(r)
+    return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
+
+
 def _fig6_label(r: dict) -> str:
     pol = r["policy"]
-    return f"{FIG6_LABELS.get(pol['variant'], pol['variant'])}, {pol['steps'] // 1000}k"
+    return f"{FIG6_LABELS.get(pol['variant'], pol['variant'])}, {pol['steps'] // 1000}k{_period_note(r)}"
 
 
 def fig6_section(results: list[dict]) -> list[str]:
@@ -377,8 +387,9 @@ def fig6_section(results: list[dict]) -> list[str]:
              "| task | variant | RL steps | eval success (50 ep.) | completion length | full OAR run at the same "
              "step (its periodic eval) | figure |", "|---|---|---|---|---|---|---|"]
     for task, group in groups.items():
-        full = next((r for r in group if r["policy"]["variant"] == "full"), None)
         for r in group:
+            full = next((f for f in group if f["policy"]["variant"] == "full" and _execute_of(f) == _execute_of(r)),
+                        None)  # the full run under the same execution period
             s = r["summary"]
             ml = "—" if s["mean_length_success"] is None else f"{s['mean_length_success']:.0f}"
             fig = f"![](figures/fig6_{task}.png)" if r is group[0] else ""
@@ -387,7 +398,8 @@ def fig6_section(results: list[dict]) -> list[str]:
                 before = [row for row in full["policy"]["curves"]["eval"]["rows"] if row[0] <= r["policy"]["steps"]]
                 if before:
                     same = f"{before[-1][1]:.2f} at {before[-1][0]:.0f} steps"
-            lines.append(f"| {SHORT.get(task, task)} | {FIG6_LABELS.get(r['policy']['variant'], r['policy']['variant'])} "
+            lines.append(f"| {SHORT.get(task, task)} | {FIG6_LABELS.get(r['policy']['variant'], r['policy']['variant'])}"
+                         f"{_period_note(r)} "
                          f"| {r['policy']['steps']} | {s['success_rate']:.2f} [{s['success_ci95'][0]:.2f}, "
                          f"{s['success_ci95'][1]:.2f}] | {ml} | {same} | {fig} |")
     return lines
