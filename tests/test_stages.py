@@ -61,6 +61,15 @@ def test_cached_then_only_downstream_of_a_change_reruns(setup):
     assert ran()[-3:] == ["a1", "b3", "c2"]
 
 
+def test_a_stage_another_runner_finished_meanwhile_is_not_run_again(setup):
+    tmp, plan, runner, ran = setup
+    first, second = runner(), runner()  # both read the (empty) record now
+    assert second.run(plan()) == {"a": "ran", "b": "ran", "c": "ran"}
+    assert first.run(plan()) == {"a": "cached", "b": "cached", "c": "cached"}  # it re-reads before starting each
+    assert ran() == ["a1", "b1", "c1"]
+    assert runner().run(plan(c_tag="c2")) == {"a": "cached", "b": "cached", "c": "ran"}  # a change still re-runs
+
+
 def test_failure_stops_keeps_finished_stages_and_resumes(setup):
     tmp, plan, runner, ran = setup
     with pytest.raises(ScvlaError, match="stage 'b' failed .exit code 3.*re-run"):

@@ -158,6 +158,14 @@ class StageRunner:
             return True
         return st == "done"
 
+    def _done_by_another(self, s: Stage) -> bool:
+        """Another runner on this state file (e.g. on overlapping --tasks) finished `s` after this one planned."""
+        rec = self._load().get(s.name)
+        if not rec or rec == self.state.get(s.name) or rec.get("key") != s.key:
+            return False
+        self.state[s.name] = rec
+        return self.status(s) == "done"
+
     def needed(self, stages: list[Stage]) -> set[str]:
         """Stages to run: not done, and some stage downstream (or the stage itself, at the end) is not done.
         A training stage whose every evaluation is done is not run again even if its run folder is gone."""
@@ -218,6 +226,10 @@ class StageRunner:
                     if any(d not in outcome for d in s.needs):
                         continue
                     pending.remove(s)
+                    if s.name in needed and self._done_by_another(s):
+                        outcome[s.name] = "cached"
+                        say(index[s.name], n, s, "cached (finished by another runner meanwhile)")
+                        continue
                     if s.name not in needed:
                         outcome[s.name] = "cached" if self.status(s) == "done" else "skipped"
                         say(index[s.name], n, s, "cached" if outcome[s.name] == "cached"
