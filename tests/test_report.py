@@ -178,6 +178,12 @@ def test_a_row_on_a_recorded_demo_set_drops_legacy_unrecorded_results(tmp_path):
     assert oar["seeds"] == [42] and oar["success_mean"] == 0.5 and oar["demo_hash"] == "sha256:bbbb"
     (c,) = [c for c in summary["comparisons"] if c["a"] == "spi_oar/full"]
     assert c["diff"] == 0.5 and c["pairs"] == 10
+    # made under another execution period, the legacy result does not come back as a row of its own either
+    legacy["config"]["execute"] = SPI_EXECUTE - 3
+    _write(root, "oar_cpu/PlaceSphere-v1__full.json", legacy)
+    write_report(ReportConfig(results=root))
+    rows = json.loads((root / "summary.json").read_text())["rows"]
+    assert [r["seeds"] for r in rows if r["method"] == "spi_oar"] == [[42]]
 
 
 def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_across(tmp_path):

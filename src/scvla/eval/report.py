@@ -184,6 +184,15 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
         for row in per_task.values():
             if any(x["policy"].get("demo_hash") for x in row.results):
                 row.results = [x for x in row.results if x["policy"].get("demo_hash")]
+    # ... and so does the same method under another execution period: a legacy row never resurfaces as its own
+    recorded = {(k, v, sc.split(", execute ")[0], t) for (k, v, sc), per_task in rows.items()
+                for t, row in per_task.items() if any(x["policy"].get("demo_hash") for x in row.results)}
+    for (k, v, sc), per_task in list(rows.items()):
+        for t in [t for t, row in per_task.items() if not any(x["policy"].get("demo_hash") for x in row.results)
+                  and (k, v, sc.split(", execute ")[0], t) in recorded]:
+            del per_task[t]
+        if not per_task:
+            del rows[(k, v, sc)]
     return rows
 
 
