@@ -13,6 +13,7 @@ import numpy as np
 
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.policies.loading import load_policy
+from scvla.rl.rewards import guidance_reward
 from scvla.seeds import DEV_SEED_START
 from scvla.train.residual import chunk_goal
 
@@ -32,9 +33,10 @@ def main(task: str, ckpt: str, episodes: int, execute: int = 8) -> None:
                     p0 = obs["tcp_pose"][:3].astype(np.float64)
                     obs, _, term, trunc, _ = env.step(chunk.actions[0][k])
                     t += 1
-                    d, g = obs["tcp_pose"][:3] - p0, goal.point - p0
-                    if np.linalg.norm(d) > 1e-4 and np.linalg.norm(g) > 1e-4:
-                        cos[k].append(float(d @ g / np.linalg.norm(d) / np.linalg.norm(g)))
+                    # the training loop's own call (guide_origin "step"): 0 where either vector is too short
+                    r = guidance_reward(p0[None], obs["tcp_pose"][None, :3], np.zeros((1, 4)), (goal.point - p0)[None],
+                                        local_frame=False)
+                    cos[k].append(float(r[0]))
                     if term or trunc:
                         done = True
                         break

@@ -81,6 +81,16 @@ def load_results(root: Path) -> list[dict]:
     return out
 
 
+def _execute_of(r: dict) -> int | None:
+    return r.get("config", {}).get("execute")
+
+
+def _period_note(r: dict) -> str:
+    """', execute N' for a run made under another execution period than today's (blank for today's)."""
+    ex = _execute_of(r)
+    return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
+
+
 def _row_key(r: dict) -> tuple[str, str, str]:
     pol = r["policy"]
     kind = pol.get("kind", "spi")
@@ -92,9 +102,8 @@ def _row_key(r: dict) -> tuple[str, str, str]:
         default = PROFILES["cpu"].residual.total_steps.get(r["task"]) if pol.get("budget") == "cpu" else None
         if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
             scope += f", {pol.get('steps') // 1000}k RL steps"
-    execute = r.get("config", {}).get("execute")
-    if kind in ("spi", "residual") and execute is not None and execute != SPI_EXECUTE:
-        scope += f", execute {execute}"  # made under another execution period: its own row, compared only within it
+    if kind in ("spi", "residual"):
+        scope += _period_note(r)  # made under another execution period: its own row, compared only within it
     return kind, variant, scope
 
 
@@ -180,16 +189,19 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
                 row.results[row.results.index(same[0])] = r
             continue
         row.results.append(r)
+    def recorded(row: Row) -> bool:
+        return any(x["policy"].get("demo_hash") for x in row.results)
+
     for per_task in rows.values():  # a row with results on a recorded demo set drops the legacy, unrecorded ones
         for row in per_task.values():
-            if any(x["policy"].get("demo_hash") for x in row.results):
+            if recorded(row):
                 row.results = [x for x in row.results if x["policy"].get("demo_hash")]
     # ... and so does the same method under another execution period: a legacy row never resurfaces as its own
-    recorded = {(k, v, sc.split(", execute ")[0], t) for (k, v, sc), per_task in rows.items()
-                for t, row in per_task.items() if any(x["policy"].get("demo_hash") for x in row.results)}
+    any_period = {(k, v, sc.split(", execute ")[0], t) for (k, v, sc), per_task in rows.items()
+                  for t, row in per_task.items() if recorded(row)}
     for (k, v, sc), per_task in list(rows.items()):
-        for t in [t for t, row in per_task.items() if not any(x["policy"].get("demo_hash") for x in row.results)
-                  and (k, v, sc.split(", execute ")[0], t) in recorded]:
+        for t in [t for t, row in per_task.items()
+                  if not recorded(row) and (k, v, sc.split(", execute ")[0], t) in any_period]:
             del per_task[t]
         if not per_task:
             del rows[(k, v, sc)]
@@ -371,16 +383,6 @@ def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
     return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],
                                         r["policy"]["steps"]))
             for t, g in sorted(groups.items()) if len(g) >= 2}
-
-
-def _execute_of(r: dict) -> int | None:
-    return r.get("config", {}).get("execute")
-
-
-def _period_note(r: dict) -> str:
-    """', execute N' for a run made under another execution period than today's (blank for today's)."""
-    ex = _execute_of(r)
-    return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
 
 
 def _fig6_label(r: dict) -> str:
