@@ -1,9 +1,10 @@
-"""Mean guidance cosine by step within a base chunk, as Stage II computes it (development seeds, no training).
+"""Mean guidance cosine by step within a base chunk, for each guidance geometry (development seeds, no training).
 
-Stage II rewards cos(TCP motion this step, P_goal - TCP), with P_goal = the TCP at planning + R ds_hat: the
-position the delta-state head imagines `ds_horizon` (5) steps after the plan, fixed for the chunk. This prints
-that cosine for the base's OWN actions at each step k of an 8-step execution period, to show what steps past
-the imagination horizon are rewarded for.
+Stage II rewards a step's TCP move by its cosine with the chunk's imagined goal P_goal = the TCP at planning +
+R ds_hat: the position the delta-state head imagines `ds_horizon` (5) steps after the plan, fixed for the chunk.
+This prints, for the base's OWN actions, that cosine at each step k of an execution period under each
+`--guide-origin` (`scvla.train.residual.guidance_of`), to show what steps past the imagination horizon are
+rewarded for (a geometry under which following the plan scores below 0 punishes the base's own motion).
     PYTHONPATH=src .venv/bin/python scripts/dev_guide_phase.py TASK BASE_CHECKPOINT EPISODES [EXECUTE]
 """
 
@@ -13,14 +14,13 @@ import numpy as np
 
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.policies.loading import load_policy
-from scvla.rl.rewards import guidance_reward
 from scvla.seeds import DEV_SEED_START
-from scvla.train.residual import chunk_goal
+from scvla.train.residual import GUIDE_ORIGINS, chunk_goal, guidance_of
 
 
 def main(task: str, ckpt: str, episodes: int, execute: int = 8) -> None:
     env, policy = ScvlaEnv(EnvConfig(task=task)), load_policy(ckpt, task)
-    cos: dict[int, list[float]] = {k: [] for k in range(execute)}
+    cos = {kind: {k: [] for k in range(execute)} for kind in GUIDE_ORIGINS}
     try:
         for ep in range(episodes):
             obs, _ = env.reset(seed=DEV_SEED_START + ep)
@@ -33,16 +33,17 @@ def main(task: str, ckpt: str, episodes: int, execute: int = 8) -> None:
                     p0 = obs["tcp_pose"][:3].astype(np.float64)
                     obs, _, term, trunc, _ = env.step(chunk.actions[0][k])
                     t += 1
-                    # the training loop's own call (guide_origin "step"): 0 where either vector is too short
-                    r = guidance_reward(p0[None], obs["tcp_pose"][None, :3], np.zeros((1, 4)), (goal.point - p0)[None],
-                                        local_frame=False)
-                    cos[k].append(float(r[0]))
+                    for kind in GUIDE_ORIGINS:  # the training loop's own reward: 0 where a vector is too short
+                        r = guidance_of(kind, p0[None], obs["tcp_pose"][None, :3].astype(np.float64), [goal])
+                        cos[kind][k].append(float(r[0]))
                     if term or trunc:
                         done = True
                         break
     finally:
         env.close()
-    print(task, " ".join(f"k{k}:{np.mean(v):+.2f}(n={len(v)})" for k, v in cos.items()))
+    for kind, by_step in cos.items():
+        print(f"{task} {kind:8s}", " ".join(f"k{k + 1}:{np.mean(v):+.2f}" for k, v in by_step.items()),
+              f"(n={len(by_step[0])} chunks)")
 
 
 if __name__ == "__main__":

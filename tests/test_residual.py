@@ -299,6 +299,8 @@ def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
     assert cfg.sac_config().algo.obs_norm == "base_stats" and cfg.sac_config().algo.critic_input == "base_raw_res"
     paper = dataclasses.replace(cfg, recipe="paper", obs_norm="base_stats", critic_input="base_raw_res")
     assert paper.sac_config().algo.obs_norm == "none" and paper.sac_config().algo.critic_input == "executed"
+    assert dataclasses.replace(paper, guide_origin="heading").guidance == "step"  # the reference code's geometry
+    assert dataclasses.replace(cfg, guide_origin="heading").guidance == "heading"
     std = np.array([0.06, 0.05, 0.08, 0.01, 0.02, 0.3, 1.0])
     assert spread_scales(std) == (0.00950, 0.00475)
     spread = dataclasses.replace(cfg, residual_scale="spread").sac_config(action_std=std).schedule

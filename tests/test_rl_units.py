@@ -75,6 +75,31 @@ def test_guidance_reward_rotates_the_local_goal_into_the_world():
     np.testing.assert_allclose(guidance_reward(p0, p1, q, ds, local_frame=False), [0.0, 1.0], atol=1e-12)
 
 
+def test_guidance_geometries_past_the_imagination_horizon():
+    """A chunk plans at the origin and imagines +2 cm in x. The base walks +1 cm per step along x. At the goal's
+    far side 'step' aims back at the goal (punishing the plan), 'heading' keeps the imagined direction, 'chunk'
+    scores the whole move since the plan. Off-line steps, a standing TCP and a bad name are checked too."""
+    from scvla.train.residual import Goal, guidance_of
+
+    goal = [Goal(np.zeros(3), np.array([0.02, 0.0, 0.0]))]
+
+    def r(kind, p0, p1):
+        return float(guidance_of(kind, np.array([p0], float), np.array([p1], float), goal)[0])
+
+    before, after = ([0.0, 0, 0], [0.01, 0, 0]), ([0.02, 0, 0], [0.03, 0, 0])  # steps 1 and 3 of the walk
+    assert [r(k, *before) for k in ("step", "chunk", "heading")] == pytest.approx([1.0, 1.0, 1.0])
+    assert [r(k, *after) for k in ("step", "chunk", "heading")] == pytest.approx([0.0, 1.0, 1.0])  # at P_goal
+    past = ([0.03, 0, 0], [0.04, 0, 0])
+    assert [r(k, *past) for k in ("step", "chunk", "heading")] == pytest.approx([-1.0, 1.0, 1.0])
+    # a sideways step from (0.01, 0, 0): 'step' and 'heading' see the step alone, 'chunk' the path since the plan
+    side = ([0.01, 0, 0], [0.01, 0.01, 0])
+    assert r("step", *side) == pytest.approx(0.0, abs=1e-12) and r("heading", *side) == pytest.approx(0.0, abs=1e-12)
+    assert r("chunk", *side) == pytest.approx(1 / math.sqrt(2))
+    assert r("heading", [0.01, 0, 0], [0.01, 0, 0]) == 0.0  # no move, no direction
+    with pytest.raises(ValueError, match="unknown guidance geometry"):
+        guidance_of("goal", np.zeros((1, 3)), np.ones((1, 3)), goal)
+
+
 # ----------------------------------------------------------------------------- eta and final reward
 
 

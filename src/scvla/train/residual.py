@@ -16,7 +16,11 @@ environments by one step (num_envs transitions), Algorithm 1 line by line:
 Guidance (reference code, `guide_origin="step"`): each base chunk fixes a goal point
 P_goal = P_plan + R_plan ds_hat_pos (the local-frame prediction rotated into the world), and
 r_guide_t = cos(P_{t+1} - P_t, P_goal - P_t). `guide_origin="chunk"` measures both vectors
-from P_plan instead (the paper's P_{t+n} - P_t, n steps after the plan).
+from P_plan instead (the paper's P_{t+n} - P_t, n steps after the plan). Both aim at a point `ds_horizon` (5)
+steps ahead, so with an execution period longer than that the base's own steps 6-8 of a chunk, having reached
+it, are punished for going on. `guide_origin="heading"` (beyond the paper) compares each step's move with the
+chunk's imagined heading P_goal - P_plan instead, which says the same as "step" while the TCP is on its way and
+does not flip sign past the imagination horizon (`guidance_of`).
 
 Resume: a checkpoint holds the SAC agent (networks, optimisers, alpha, sampling generator),
 the schedule step, every random stream and (with `save_buffer`) the replay buffer. A resumed
@@ -133,8 +137,10 @@ class TrainResidualConfig:
     """ManiSkill reward mode of r_env (reference code: normalized_dense)."""
     time_penalty: float = 1.0
     """c, subtracted from the reward every step."""
-    guide_origin: Literal["step", "chunk"] = "step"
-    """Guidance vectors from the current TCP position ('step', reference code) or from the plan's ('chunk')."""
+    guide_origin: Literal["step", "chunk", "heading"] = "step"
+    """Guidance reward geometry (`guidance_of`): the step's move against the goal as seen from the TCP now ('step',
+    reference code), the move since the plan against the goal from the plan ('chunk', the paper's formula), or the
+    step's move against the chunk's imagined heading ('heading', beyond the paper; 'paper' recipe: 'step')."""
     execute: int = SPI_EXECUTE
     """Base actions executed from each 16-step chunk before re-planning: the base's own evaluation period
     (SPI_EXECUTE; the reference code's 5 with --execute 5), so OAR refines the base as it is evaluated."""
@@ -159,7 +165,7 @@ class TrainResidualConfig:
         checks.at_least("--num-envs", self.num_envs, 1)
         checks.in_range("--execute", self.execute, 1, 16, hi_open=False)  # 16: the chunk length
         checks.one_of("--r-env", self.r_env, ["normalized_dense", "sparse"])
-        checks.one_of("--guide-origin", self.guide_origin, ["step", "chunk"])
+        checks.one_of("--guide-origin", self.guide_origin, list(GUIDE_ORIGINS))
         for f in ("eval_every", "eval_episodes", "ckpt_every", "max_episode_steps", "num_threads"):
             checks.at_least(_flag(f), getattr(self, f), 1)
         checks.at_least("--seed", self.seed, 0)
@@ -177,6 +183,11 @@ class TrainResidualConfig:
     @property
     def variant(self) -> str:
         return reward_variant(self.use_guidance, self.eta, self.r_env)
+
+    @property
+    def guidance(self) -> str:
+        """The guidance geometry this run trains with: the 'paper' recipe keeps the reference code's."""
+        return "step" if self.recipe == "paper" else self.guide_origin
 
     def run_dir(self) -> Path:
         if self.out is not None:
@@ -241,6 +252,26 @@ def chunk_goal(obs: dict, ds_hat: np.ndarray, local_frame: bool) -> Goal:
     pos, quat = obs["tcp_pose"][:3].astype(np.float64), obs["tcp_pose"][3:]
     offset = rotate_to_world(quat, ds_hat[:3]) if local_frame else ds_hat[:3].astype(np.float64)
     return Goal(pos, pos + offset)
+
+
+GUIDE_ORIGINS = ("step", "chunk", "heading")
+
+
+def guidance_of(kind: str, pos_t: np.ndarray, pos_next: np.ndarray, goals: list[Goal],
+                min_norm: float = 1e-4) -> np.ndarray:
+    """r_guide (N,) of one step from P_t to P_{t+1} under the chunks' goals, by `TrainResidualConfig.guide_origin`:
+
+        step     cos(P_{t+1} - P_t,    P_goal - P_t)      reference code
+        chunk    cos(P_{t+1} - P_plan, P_goal - P_plan)   the paper's P_{t+n} - P_t
+        heading  cos(P_{t+1} - P_t,    P_goal - P_plan)   beyond the paper: never aims back once P_goal is passed
+    """
+    if kind not in GUIDE_ORIGINS:
+        raise ValueError(f"unknown guidance geometry {kind!r}; known: {list(GUIDE_ORIGINS)}")
+    origin = np.stack([g.origin for g in goals])
+    point = np.stack([g.point for g in goals])
+    start = origin if kind == "chunk" else pos_t
+    target = point - (pos_t if kind == "step" else origin)
+    return guidance_reward(start, pos_next, np.zeros((len(goals), 4)), target, min_norm=min_norm, local_frame=False)
 
 
 @dataclass
@@ -390,10 +421,7 @@ class OnlineRefinement:
         # r = eta(p_hat) * w_guide * r_guide + r_env - c (p_hat, P_goal of the chunk in force at t).
         last_obs = [info["final_obs"] if (term[i] or trunc[i]) else next_obs[i] for i, info in enumerate(infos)]
         pos_next = np.stack([o["tcp_pose"][:3] for o in last_obs]).astype(np.float64)
-        origin = pos_t if self.cfg.guide_origin == "step" else np.stack([g.origin for g in self.goals])
-        goal = np.stack([g.point for g in self.goals])
-        r_guide = guidance_reward(origin, pos_next, np.zeros((n, 4)), goal - origin,
-                                  min_norm=reward.guide_min_norm, local_frame=False)
+        r_guide = guidance_of(self.cfg.guidance, pos_t, pos_next, self.goals, min_norm=reward.guide_min_norm)
         terms = final_reward(r_guide, p_hat, r_env, w_guide=reward.w_guide, time_penalty=reward.time_penalty,
                              eta=reward.eta_schedule, use_guidance=reward.use_guidance)
         for k, v in terms.as_dict().items():
