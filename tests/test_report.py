@@ -94,6 +94,22 @@ def test_report_fig6_from_embedded_curves(tmp_path):
     fig6 = [l for l in write_report(ReportConfig(results=root)).read_text().splitlines() if l.startswith("| PlaceSphere |")]
     (row,) = [l for l in fig6 if f"execute {SPI_EXECUTE - 3} | 16000" in l]
     assert "| — |" in row
+    # full runs on two bases are two rows and two lines of the figure, each ablation beside its own base's run
+    from scvla.eval.report import _fig6_groups, _fig6_label
+
+    runs = []
+    for name, seed, variant in (("e", 42, "full"), ("f", 43, "full"), ("g", 43, "constant_eta")):
+        r = _residual("StackCube-v1", variant, 40000 if variant == "full" else 16000, [1, 0], curve)
+        r["policy"]["train_seed"] = seed
+        if seed == 43:
+            r["policy"]["curves"]["eval"]["rows"][0] = [0.0, 0.25, 300.0]
+        (root / "oar" / f"{name}.json").write_text(json.dumps(r))
+        runs.append(r)
+    assert len({_fig6_label(r) for r in runs}) == 3
+    assert len(_fig6_groups(runs)["StackCube-v1"]) == 3
+    lines = [l for l in write_report(ReportConfig(results=root)).read_text().splitlines() if l.startswith("| StackCube |")]
+    (g,) = [l for l in lines if "constant" in l.lower()]
+    assert "base s43" in g and "| 0.25 at 0 steps |" in g
 
 
 def _write(root, name, r):

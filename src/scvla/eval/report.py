@@ -385,9 +385,15 @@ def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
             for t, g in sorted(groups.items()) if len(g) >= 2}
 
 
-def _fig6_label(r: dict) -> str:
+def _fig6_name(r: dict) -> str:
+    """Variant, execution period and base seed: two full runs on the seed-42 and seed-43 bases are two lines."""
     pol = r["policy"]
-    return f"{FIG6_LABELS.get(pol['variant'], pol['variant'])}, {pol['steps'] // 1000}k{_period_note(r)}"
+    seed = f", base s{pol['train_seed']}" if pol.get("train_seed") is not None else ""
+    return f"{FIG6_LABELS.get(pol['variant'], pol['variant'])}{_period_note(r)}{seed}"
+
+
+def _fig6_label(r: dict) -> str:
+    return f"{_fig6_name(r)}, {r['policy']['steps'] // 1000}k"
 
 
 def fig6_section(results: list[dict]) -> list[str]:
@@ -399,8 +405,9 @@ def fig6_section(results: list[dict]) -> list[str]:
              "step (its periodic eval) | figure |", "|---|---|---|---|---|---|---|"]
     for task, group in groups.items():
         for r in group:
-            full = next((f for f in group if f["policy"]["variant"] == "full" and _execute_of(f) == _execute_of(r)),
-                        None)  # the full run under the same execution period
+            full = next((f for f in group if f["policy"]["variant"] == "full" and _execute_of(f) == _execute_of(r)
+                         and f["policy"].get("train_seed") == r["policy"].get("train_seed")),
+                        None)  # the full run under the same execution period, on the same base
             s = r["summary"]
             ml = "—" if s["mean_length_success"] is None else f"{s['mean_length_success']:.0f}"
             fig = f"![](figures/fig6_{task}.png)" if r is group[0] else ""
@@ -409,8 +416,7 @@ def fig6_section(results: list[dict]) -> list[str]:
                 before = [row for row in full["policy"]["curves"]["eval"]["rows"] if row[0] <= r["policy"]["steps"]]
                 if before:
                     same = f"{before[-1][1]:.2f} at {before[-1][0]:.0f} steps"
-            lines.append(f"| {SHORT.get(task, task)} | {FIG6_LABELS.get(r['policy']['variant'], r['policy']['variant'])}"
-                         f"{_period_note(r)} "
+            lines.append(f"| {SHORT.get(task, task)} | {_fig6_name(r)} "
                          f"| {r['policy']['steps']} | {s['success_rate']:.2f} [{s['success_ci95'][0]:.2f}, "
                          f"{s['success_ci95'][1]:.2f}] | {ml} | {same} | {fig} |")
     return lines
