@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from scvla.eval.compare import SeedResult, paired_comparison, paired_length
+from scvla.eval.report import same_base_weights
 from scvla.io import write_json_atomic
 
 
@@ -31,6 +32,13 @@ def main(args: list[str]) -> None:
     report = []
     for name in options:
         have = [s for s in studies if (s / f"{name}.json").exists()]
+        other = [s for s in have if not same_base_weights(*(json.loads((s / f).read_text()) for f in
+                                                            (f"{name}.json", "base.json")))]
+        for s in other:
+            print(f"{name}: {s} refines other base weights than its base.json evaluated: left out")
+        have = [s for s in have if s not in other]
+        if not have:
+            continue
         base = [seed_result(s / "base.json", base_seed[s]) for s in have]
         opt = [seed_result(s / f"{name}.json", base_seed[s]) for s in have]
         cmp_, ln = paired_comparison(opt, base), paired_length(opt, base) or {}

@@ -8,7 +8,7 @@ import os
 import pytest
 import torch
 
-from scvla.checkpoint import (META, TRAIN_STATE, WEIGHTS, checkpoint_exists, load_train_state, load_weights,
+from scvla.checkpoint import (META, TRAIN_STATE, WEIGHTS, checkpoint_exists, load_train_state, load_weights, weights_hash,
                               read_meta, save_checkpoint)
 from scvla.errors import ScvlaError
 
@@ -74,3 +74,16 @@ def test_bad_meta_and_train_state_are_one_clear_error(tmp_path):
     (ckpt / META).write_text(json.dumps([1, 2]))
     with pytest.raises(ScvlaError, match="JSON list, not an object"):
         read_meta(ckpt)
+
+
+def test_weights_hash_names_the_weights_not_the_folder(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    a = save_checkpoint(tmp_path / "a", model, {"kind": "x"})
+    b = save_checkpoint(tmp_path / "b", model, {"kind": "y"})  # same weights, other folder and config
+    h = weights_hash(a)
+    assert h.startswith("sha256:") and len(h) == len("sha256:") + 16 and weights_hash(b) == h
+    with torch.no_grad():
+        model.weight[0, 0] += 1e-6
+    assert weights_hash(save_checkpoint(tmp_path / "a", model, {"kind": "x"})) != h  # one weight moved
+    assert weights_hash(tmp_path / "none") is None

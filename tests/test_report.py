@@ -239,3 +239,29 @@ def test_diagnosis_files_become_a_section(tmp_path):
     row = next(l for l in text.splitlines() if l.startswith("| StackCube-v1__full__b42__s0 |"))
     assert row == ("| StackCube-v1__full__b42__s0 | 40000 | 70% / 10% / 20% | 0.200 / 0.500 | 0.0020 / 0.100 (2.0%) | "
                    "+0.30 (+0.40) | oar_cpu/diagnosis.json |")
+
+
+def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
+    """An OAR result names the base weights it refined; a base row of the same seed that evaluated other weights
+    (the base was re-trained since) is not its pair, in the tables and in development studies alike."""
+    root = tmp_path / "results"
+    for seed, evaluated, refined in ((42, "sha256:w42", "sha256:w42"), (43, "sha256:new43", "sha256:old43")):
+        base = _result("StackCube-v1", "full", [1, 0] * 10, [100] * 20)
+        base["policy"].update(train_seed=seed, demo_hash="sha256:aaaa", weights_hash=evaluated)
+        _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", base)
+        oar = _result("StackCube-v1", "full", [1] * 20, [90] * 20)
+        oar["policy"] = dict(kind="residual", variant="full", budget="cpu", steps=40000, tasks=["StackCube-v1"],
+                             train_seed=seed, demo_hash="sha256:aaaa", base_weights_hash=refined)
+        _write(root, f"oar_cpu/StackCube-v1__full__b{seed}.json", oar)
+        if seed == 43:  # the same mismatch inside a development study: no comparison is drawn
+            for name, r in (("base", base), ("opt", oar)):
+                r = json.loads(json.dumps(r))
+                r["config"]["seed"] = 3_000_000
+                r["episodes"] = [dict(e, seed=e["seed"] + 2_000_000) for e in r["episodes"]]
+                _write(root, f"dev/oar_StackCube_b43/{name}.json", r)
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    (c,) = [c for c in summary["comparisons"] if c["a"].startswith("spi_oar")]
+    assert c["seeds"] == 1 and c["pairs"] == 20 and abs(c["diff"] - 0.5) < 1e-12  # seed 42 alone
+    assert any("base seed(s) [43]" in x and "other base weights" in x for x in summary["refused"])
+    assert not summary.get("dev_comparisons")

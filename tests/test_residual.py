@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from scvla.checkpoint import WEIGHTS, load_train_state
+from scvla.checkpoint import WEIGHTS, load_train_state, weights_hash
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
 from scvla.eval.plots import plot_learning_curves, read_curve
@@ -167,6 +167,16 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     assert (out / "diagnostics.png").exists() and json.loads((ckpt / "config.json").read_text())["updates"] == 128
     with pytest.raises(ScvlaError, match="another config"):
         train_residual(_cfg(residual_run["base"], out, total_steps=400, use_guidance=False))
+    # a base re-trained in place (same folder, other weights) is refused by name, before anything runs
+    original = (ckpt / "config.json").read_text()
+    meta = json.loads(original)
+    meta["train_config"]["base_weights_hash"] = "sha256:0000000000000000"
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    try:
+        with pytest.raises(ScvlaError, match="refines other weights .* the base was re-trained"):
+            train_residual(_cfg(residual_run["base"], out, total_steps=400))
+    finally:  # the run is shared with the tests below
+        (ckpt / "config.json").write_text(original)
 
 
 def test_config_ablations_and_errors(tiny_base, tmp_path):
@@ -208,6 +218,9 @@ def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_
     assert res["episodes"] == base["episodes"]  # lambda = 0: the base's actions, bit for bit
     default = run_eval(EvalConfig(checkpoint=residual_run["ckpt"], out=tmp_path / "r.json", **kw))
     assert default["policy"]["residual_scale_eval"] == 0.005
+    # both records name the weights: the residual the base weights it refined, the base its own (report pairing)
+    assert default["policy"]["base_weights_hash"] == base["policy"]["weights_hash"] == weights_hash(residual_run["base"])
+    assert default["policy"]["guidance"] == "step"
     binary = run_eval(EvalConfig(checkpoint=residual_run["base"], gripper="binary", out=tmp_path / "g.json", **kw))
     assert binary["config"]["gripper"] == "binary" and base["config"]["gripper"] == "continuous"
 

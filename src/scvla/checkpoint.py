@@ -147,6 +147,22 @@ def require(folder: str | Path, meta: dict, **fields: type) -> None:
                              "edited or written by other code; use another checkpoint or re-train")
 
 
+def weights_hash(folder: str | Path) -> str | None:
+    """Content hash of a checkpoint's weights ("sha256:<16 hex>", as demo hashes), None without a weights file.
+    Results record it, so a Stage II run is paired only with evaluations of the very base weights it refined
+    (a base re-trained on another machine keeps its folder name but may not keep its weights)."""
+    import hashlib
+
+    path = Path(folder) / WEIGHTS
+    if not path.is_file():
+        return None
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()[:16]
+
+
 def weights_shapes(path: Path) -> dict[str, tuple[int, ...]]:
     """Tensor name -> shape, from a safetensors file's header alone (no tensor is read)."""
     with open(path, "rb") as f:

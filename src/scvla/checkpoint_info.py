@@ -79,6 +79,10 @@ class ResidualInfo:
     """The `TrainResidualConfig` it was trained with, as recorded."""
     variant: str
     """Reward variant (`scvla.rl.variants`)."""
+    base_weights_hash: str | None = None
+    """`scvla.checkpoint.weights_hash` of the base when training started (None: recorded before it was hashed)."""
+    guidance: str = "step"
+    """Guidance reward geometry it trained with (`TrainResidualConfig.guidance`; older runs: the reference 'step')."""
 
 
 @dataclass(frozen=True)
@@ -141,7 +145,10 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                               trained=Provenance(train_cfg.get("seed"), None, meta.get("code"),
                                                  train_cfg.get("budget"), meta.get("step")),
                               residual=ResidualInfo(meta["task"], Path(meta["base_checkpoint"]), meta["sac"],
-                                                    train_cfg, variant_of(train_cfg)))
+                                                    train_cfg, variant_of(train_cfg),
+                                                    (meta.get("train_config") or {}).get("base_weights_hash"),
+                                                    "step" if train_cfg.get("recipe") == "paper"
+                                                    else train_cfg.get("guide_origin", "step")))
     return CheckpointInfo(**common, obs_mode=meta.get("obs_mode", "state"), execute=meta["n_action_steps"],
                           ds_horizon=LEGACY_DS_HORIZON,
                           trained=Provenance(train_cfg.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),

@@ -229,6 +229,27 @@ def _p(p: float) -> str:
     return "< 0.001" if p < 0.001 else f"= {p:.3f}"
 
 
+def same_base_weights(refined: dict, evaluated: dict) -> bool:
+    """False when result `refined` names the base weights it refined and `evaluated` names other weights."""
+    a = refined["policy"].get("base_weights_hash")
+    b = evaluated["policy"].get("weights_hash")
+    return not (a and b and a != b)
+
+
+def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult], list[int]]:
+    """A's seeds, less those whose result names the base weights it refined (`base_weights_hash`) and B's result
+    of that seed names other weights (`weights_hash`); and those seeds. Unrecorded hashes are not checked."""
+    evaluated = {seed_result(r).train_seed: r["policy"].get("weights_hash") for r in rb.results}
+    keep, mismatch = [], []
+    for r in ra.results:
+        seed = seed_result(r).train_seed
+        if not same_base_weights(r, {"policy": {"weights_hash": evaluated.get(seed)}}):
+            mismatch.append(seed)
+        else:
+            keep.append(seed_result(r))
+    return keep, mismatch
+
+
 def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
     """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
     out, refused = [], []
@@ -257,11 +278,15 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                     refused.append(f"{label}: demo sets differ or are unrecorded "
                                    f"({sorted(map(str, ra.demo_hashes))} vs {sorted(map(str, rb.demo_hashes))})")
                     continue
-                c = paired_comparison(ra.seeds, rb.seeds)
+                sa, mismatch = _refining_the_evaluated_weights(ra, rb)
+                if mismatch:
+                    refused.append(f"{label}, base seed(s) {mismatch}: OAR refined other base weights than the "
+                                   "base row evaluated (the base was re-trained since): re-run that OAR row")
+                c = paired_comparison(sa, rb.seeds)
                 if c is None:
                     refused.append(f"{label}: no training seed and evaluation seed in common")
                     continue
-                lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
+                lengths = paired_length(sa, rb.seeds) or dict(length_diff=None, length_ci95=None,
                                                                      length_p_value=None, length_pairs=0)
                 out.append(dict(a=_name_of(*a), b=_name_of(*b), task=task, profile=profile, claim=claim, **c,
                                 **lengths))
@@ -470,7 +495,7 @@ def dev_comparisons(results: list[dict]) -> list[dict]:
         if base is None:
             continue
         for option, other in sorted(files.items()):
-            if option == "base":
+            if option == "base" or not same_base_weights(other, base):
                 continue
             a, b = seed_result(other), seed_result(base)
             c = paired_comparison([a], [b])

@@ -23,6 +23,7 @@ from typing import Iterator
 import numpy as np
 
 from scvla import checks
+from scvla.checkpoint import weights_hash
 from scvla.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
@@ -308,11 +309,12 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
             base_seed, base_hash = base.seed, base.demo_hash
         return dict(kind="residual", variant=res.variant, checkpoint=ckpt, steps=t.step, budget=t.budget,
                     base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
-                    demo_hash=base_hash,
+                    demo_hash=base_hash, base_weights_hash=res.base_weights_hash,
+                    guidance=res.guidance,
                     residual_scale_eval=res.sac["residual_scale_eval"], train_code=t.code, tasks=info.tasks,
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
-                demo_hash=t.demo_hash, weights=info.spi.weights, steps=t.step, budget=t.budget, train_code=t.code,
+                demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step, budget=t.budget, train_code=t.code,
                 tasks=info.tasks)
 
 

@@ -43,7 +43,8 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.checkpoint import checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, with_defaults
+from scvla.checkpoint import (checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, weights_hash,
+                              with_defaults)
 from scvla.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
@@ -295,7 +296,8 @@ def _comparable(record: dict) -> dict:
     cfg = with_defaults(record["cfg"], json.loads(json.dumps(defaults, default=str)))
     cfg = {k: v for k, v in cfg.items() if k not in NOT_IDENTITY}
     sac = {k: v for k, v in SACConfig.from_record(record["sac"]).to_record().items() if k != "total_steps"}
-    return dict(record, cfg=cfg, sac=sac)
+    # (the base's weights hash is checked on its own, with its own message: `train_residual`)
+    return dict({k: v for k, v in record.items() if k != "base_weights_hash"}, cfg=cfg, sac=sac)
 
 
 def evaluate_live(env: ScvlaEnv, policy: ResidualPolicy, episodes: int, execute: int, ds_horizon: int) -> dict:
@@ -537,7 +539,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                                       base_norm.delta_state.std)
     scale_note = scale_report(sac, base_norm.action.std)
     record = dict(cfg=dataclasses.asdict(cfg), sac=sac.to_record(), base_checkpoint=str(base_ckpt),
-                  base_step=base_info.trained.step)
+                  base_step=base_info.trained.step, base_weights_hash=weights_hash(base_ckpt))
     record = json.loads(json.dumps(record, default=str))  # exactly as the checkpoint meta will hold it
 
     state = None
@@ -549,6 +551,11 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             require(ckpt, meta, train_config=dict, step=int)
         if meta.get("kind") != KIND or _comparable(meta["train_config"]) != _comparable(record):
             raise ScvlaError(f"{run} holds a run with another config: use another --out (or delete {run})")
+        was = meta["train_config"].get("base_weights_hash")  # None: recorded before weights were hashed
+        if was is not None and was != record["base_weights_hash"]:
+            raise ScvlaError(f"{run} refines other weights than {base_ckpt} holds now ({was}, now "
+                             f"{record['base_weights_hash']}): the base was re-trained; use another --out (or delete "
+                             f"{run})")
         if meta["step"] >= total and (run / "train_summary.json").exists():
             print(f"[train-residual] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
