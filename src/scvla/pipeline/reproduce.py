@@ -222,8 +222,31 @@ def adopt_existing(s: Stage) -> bool:
     return expected is not None and policy.get("demo_hash") == expected
 
 
+def demo_set_notes(tasks: list[str], results: Path = Path("results")) -> list[str]:
+    """One line per task whose demo set here differs from the one the committed results name (results/demos/).
+
+    Motion planning is a pure function of (task, seed, settings) on one machine, but not across machines: on
+    another CPU the same seeds give demos of the same lengths whose states differ in their last bits (measured:
+    StackCube, all 100 lengths equal, another hash). Every row trained on the recorded set is then re-run here
+    rather than compared with rows trained on this one, so say it before the first stage starts."""
+    notes = []
+    for t in tasks:
+        try:
+            here = json.loads((Path("data/demos") / t / "manifest.json").read_text()).get("demo_hash")
+            recorded = json.loads((results / "demos" / f"{t}.json").read_text()).get("demo_hash")
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            continue
+        if here and recorded and here != recorded:
+            notes.append(f"[reproduce] {t}: the demos here ({here}) are not the set the committed results were trained "
+                         f"on ({recorded}); their rows re-run on this machine's set (demos differ across CPUs in "
+                         "their last bits)")
+    return notes
+
+
 def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     stages = build_plan(cfg)
+    for line in demo_set_notes(resolve_tasks(cfg.tasks)):
+        print(line)
     root = Path(f"runs/reproduce_{cfg.profile}")
     runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt_existing)
     if cfg.dry_run:
@@ -248,4 +271,4 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     return stages
 
 
-__all__ = ["GROUPS", "ReproduceConfig", "adopt_existing", "build_plan", "run_reproduce"]
+__all__ = ["GROUPS", "ReproduceConfig", "adopt_existing", "build_plan", "demo_set_notes", "run_reproduce"]
