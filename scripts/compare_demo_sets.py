@@ -1,0 +1,49 @@
+"""This machine's demo sets against the ones the committed results were trained on (results/demos/).
+
+Demos are byte-identical for a seed on one machine (tests/test_demos.py); this measures whether they are across
+machines: per task, both hashes, seeds in both, equal episode lengths, seeds tried, package versions.
+    PYTHONPATH=src .venv/bin/python scripts/compare_demo_sets.py OUT.json TASK...
+"""
+
+import json
+import platform
+import sys
+from pathlib import Path
+
+from scvla.io import write_json_atomic
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def main(out: str, tasks: list[str]) -> None:
+    report = dict(command="python scripts/compare_demo_sets.py " + " ".join([out, *tasks]), cpu_here=cpu_model(),
+                  tasks={})
+    for t in tasks:
+        here = json.loads((Path("data/demos") / t / "manifest.json").read_text())
+        rec = json.loads((Path("results/demos") / f"{t}.json").read_text())
+        a = {e["seed"]: e["length"] for e in here["episodes"]}
+        b = {e["seed"]: e["length"] for e in rec["episodes"]}
+        both = set(a) & set(b)
+        report["tasks"][t] = dict(recorded_hash=rec["demo_hash"], here_hash=here["demo_hash"],
+                                  same_set=rec["demo_hash"] == here["demo_hash"], seeds_in_both=len(both),
+                                  seeds_only_recorded=len(set(b) - set(a)), seeds_only_here=len(set(a) - set(b)),
+                                  equal_lengths=sum(a[s] == b[s] for s in both),
+                                  seeds_tried=dict(recorded=rec["stats"]["attempts"], here=here["stats"]["attempts"]),
+                                  same_versions=rec.get("versions") == here.get("versions"),
+                                  versions=here.get("versions"))
+        r = report["tasks"][t]
+        print(f"{t}: {r['recorded_hash']} -> {r['here_hash']}  {r['seeds_in_both']} seeds in both, "
+              f"{r['equal_lengths']} of equal length; seeds tried {r['seeds_tried']}; same versions {r['same_versions']}")
+    write_json_atomic(out, report)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2:])
