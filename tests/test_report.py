@@ -265,3 +265,22 @@ def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
     assert c["seeds"] == 1 and c["pairs"] == 20 and abs(c["diff"] - 0.5) < 1e-12  # seed 42 alone
     assert any("base seed(s) [43]" in x and "other base weights" in x for x in summary["refused"])
     assert not summary.get("dev_comparisons")
+
+
+def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp_path):
+    from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS
+
+    other = next(g for g in GUIDE_ORIGINS if g != DEFAULT_GUIDANCE)
+    root = tmp_path / "results"
+    base = _result("StackCube-v1", "full", [1, 0] * 10, [100] * 20)
+    base["policy"].update(train_seed=42, demo_hash="sha256:aaaa")
+    _write(root, "base_cpu/StackCube-v1__full__s42.json", base)
+    for name, guidance in (("a", DEFAULT_GUIDANCE), ("b", other)):
+        oar = _result("StackCube-v1", "full", [1] * 20, [90] * 20)
+        oar["policy"] = dict(kind="residual", variant="full", budget="cpu", steps=40000, tasks=["StackCube-v1"],
+                             train_seed=42, demo_hash="sha256:aaaa", guidance=guidance)
+        _write(root, f"oar_cpu/{name}.json", oar)
+    text = write_report(ReportConfig(results=root)).read_text()
+    assert f"(per-task, cpu budget, {other} guidance)" in text
+    summary = json.loads((root / "summary.json").read_text())
+    assert len([c for c in summary["comparisons"] if c["a"].startswith("spi_oar")]) == 1  # today's geometry only

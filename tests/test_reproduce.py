@@ -9,6 +9,7 @@ from scvla.errors import ScvlaError
 from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
 from scvla.pipeline.stages import unmet
 from scvla.policies.base import SPI_EXECUTE
+from scvla.rl.variants import DEFAULT_GUIDANCE
 
 pytestmark = pytest.mark.unit
 
@@ -104,16 +105,36 @@ def test_each_stage_names_the_settings_its_record_must_show():
     assert stages["eval-base/StackCube-v1/full/s42"].expect == {"policy.steps": 12_000, "policy.budget": "cpu",
                                                                  "config.execute": SPI_EXECUTE}
     assert stages["train-residual/LiftPegUpright-v1/full/b42"].expect == {"steps": 48_000}
-    assert stages["eval-residual/PlaceSphere-v1/constant_eta/b42"].expect == {"policy.steps": 16_000,
-                                                                             "policy.budget": "cpu",
-                                                                             "config.execute": SPI_EXECUTE}
+    res = stages["eval-residual/PlaceSphere-v1/constant_eta/b42"]
+    assert res.expect == {"policy.steps": 16_000, "policy.budget": "cpu", "config.execute": SPI_EXECUTE,
+                          "policy.guidance": DEFAULT_GUIDANCE}
+    # a row recorded before runs named their guidance geometry trained with the reference code's
+    assert res.assume == {"policy.guidance": "step"}
     # OAR trains under its base's evaluation period, in a run folder that names it: a run made under another
     # period is a different run (kept), never resumed as this one
     train = stages["train-residual/LiftPegUpright-v1/full/b42"]
     assert train.argv[train.argv.index("--execute") + 1] == str(SPI_EXECUTE)
     assert f"__e{SPI_EXECUTE}__" in train.argv[train.argv.index("--out") + 1]
+    assert ("__g" in train.argv[train.argv.index("--out") + 1]) == (DEFAULT_GUIDANCE != "step")
     # LeRobot at Stage I's compute: DP 3k, ACT 2k steps (the 1.5k-step rows on main are stale and re-run)
     assert stages["eval-lerobot/StackCube-v1/dp"].expect == {"policy.steps": 3_000, "policy.budget": "cpu"}
     assert stages["eval-lerobot/all/act/PlaceSphere-v1"].expect == {"policy.steps": 2_000, "policy.budget": "cpu"}
     paper = {s.name: s for s in build_plan(ReproduceConfig(profile="paper", only=("table1",), tasks="PegInsertionSide-v1"))}
     assert paper["eval-residual/PegInsertionSide-v1/full/b42"].expect["policy.steps"] == 3_000_000
+
+
+def test_a_record_made_before_an_expected_entry_existed_stands_for_its_assumed_value(tmp_path):
+    from scvla.pipeline.stages import Stage
+
+    out = tmp_path / "r.json"
+    s = Stage("eval-residual/x", ["eval"], [out], expect={"policy.guidance": "heading"},
+              assume={"policy.guidance": "step"})
+    out.write_text(json.dumps({"policy": {}}))  # made before runs named their geometry: it trained with "step"
+    assert unmet(s) == {"policy.guidance": ("heading", "step")}
+    out.write_text(json.dumps({"policy": {"guidance": "heading"}}))
+    assert unmet(s) == {}
+    s = Stage("eval-residual/y", ["eval"], [out], expect={"policy.guidance": "step"}, assume={"policy.guidance": "step"})
+    out.write_text(json.dumps({"policy": {}}))
+    assert unmet(s) == {}
+    out.unlink()  # no record at all is never taken for an old one
+    assert unmet(s) == {"policy.guidance": ("step", None)}

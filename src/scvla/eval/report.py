@@ -17,6 +17,7 @@ from scvla import checks
 from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
 from scvla.io import atomic_path
 from scvla.policies.base import SPI_EXECUTE
+from scvla.rl.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
 from scvla.rl.variants import LABELS as VARIANT_LABELS
 from scvla.seeds import TEST_SEED_START, seed_range
 from scvla.profiles import PROFILES
@@ -102,6 +103,9 @@ def _row_key(r: dict) -> tuple[str, str, str]:
         default = PROFILES["cpu"].residual.total_steps.get(r["task"]) if pol.get("budget") == "cpu" else None
         if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
             scope += f", {pol.get('steps') // 1000}k RL steps"
+        guidance = pol.get("guidance", REFERENCE_GUIDANCE)  # unrecorded: made before the option, the reference's
+        if guidance != DEFAULT_GUIDANCE:  # another guidance geometry than today's: its own row, not compared
+            scope += f", {guidance} guidance"
     if kind in ("spi", "residual"):
         scope += _period_note(r)  # made under another execution period: its own row, compared only within it
     return kind, variant, scope
@@ -255,7 +259,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
     out, refused = [], []
     by_kv = defaultdict(dict)  # (kind, variant, "cpu budget[, execute N]") -> task -> Row
     for (kind, variant, scope), by_task in rows.items():
-        if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope:
+        if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope and " guidance" not in scope:
             by_kv[(kind, variant, scope.split(", ", 1)[1])].update(by_task)
     for (a, b, claim) in COMPARISONS:
         for (kind, variant, setting), by_task in sorted(by_kv.items()):

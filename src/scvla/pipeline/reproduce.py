@@ -38,7 +38,7 @@ from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
 from scvla.rl.config import TABLE8
-from scvla.rl.variants import FIG6_VARIANTS, file_name
+from scvla.rl.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 
 GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
@@ -72,10 +72,10 @@ class ReproduceConfig:
 
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
-          expect: dict[str, object]) -> Stage:
+          expect: dict[str, object], assume: dict[str, object] | None = None) -> Stage:
     return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
                         "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False,
-                 expect=expect)
+                 expect=expect, assume=assume or {})
 
 
 def build_plan(cfg: ReproduceConfig) -> list[Stage]:
@@ -122,7 +122,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         trained = base(t, "full", seed)
         # The run folder names the base's execution period: OAR trained under another one is another run (kept on
         # disk), not one to resume; its evaluation row is re-made from the new run.
-        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__e{SPI_EXECUTE}__s0"
+        # ... and its guidance geometry, where it is not the reference code's (whose runs keep their folders).
+        geometry = "" if DEFAULT_GUIDANCE == REFERENCE_GUIDANCE else f"__g{DEFAULT_GUIDANCE}"
+        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__e{SPI_EXECUTE}{geometry}__s0"
         extra = ["--total-steps", str(steps)] if steps else []
         env_steps = steps or profile.residual.steps_for(t, TABLE8[t][0])
         add(Stage(f"train-residual/{t}/{variant}/b{seed}",
@@ -133,7 +135,8 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   expect={"steps": env_steps}))
         add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
                   t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof,
-                  {"policy.steps": env_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE}))
+                  {"policy.steps": env_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
+                   "policy.guidance": DEFAULT_GUIDANCE}, assume={"policy.guidance": REFERENCE_GUIDANCE}))
 
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]

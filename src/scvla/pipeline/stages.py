@@ -57,6 +57,8 @@ class Stage:
     """Its outputs belong to this plan alone and may be deleted when its config changes."""
     expect: dict[str, object] = field(default_factory=dict)
     """Dotted keys and the values the stage's record (`outputs[-1]`, JSON) must hold, e.g. {"policy.steps": 12000}."""
+    assume: dict[str, object] = field(default_factory=dict)
+    """For an `expect` key a record lacks: the value a record made before that entry existed stands for."""
     key: str = ""
 
     @property
@@ -78,6 +80,8 @@ def unmet(s: Stage) -> dict[str, tuple[object, object]]:
         got = record
         for part in dotted.split("."):
             got = got.get(part, missing) if isinstance(got, dict) else missing
+        if got is missing and record is not None and dotted in s.assume:
+            got = s.assume[dotted]
         if got != want:
             out[dotted] = (want, None if got is missing else got)
     return out

@@ -14,6 +14,11 @@ FIG6_VARIANTS: dict[str, list[str]] = {
     f"{NO_GUIDANCE}+sparse": ["--no-use-guidance", "--r-env", "sparse"],
     CONSTANT_ETA: ["--eta", "constant"],
 }
+# The guidance reward's geometry (`scvla.train.residual.guidance_of`); "step" is the reference code's, and the
+# geometry a run recorded before the option existed trained with.
+GUIDE_ORIGINS = ("step", "chunk", "heading")
+REFERENCE_GUIDANCE = "step"
+DEFAULT_GUIDANCE = "step"
 LABELS = {FULL: "SC-VLA (OAR)", f"{NO_GUIDANCE}+sparse": "w/o guidance reward (sparse r_env)",
           NO_GUIDANCE: "w/o guidance reward", CONSTANT_ETA: "constant guidance weight"}
 

@@ -62,7 +62,7 @@ from scvla.provenance import code_version
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
                       guidance_reward, rotate_to_world, sac_config_for)
 from scvla.rl.config import TABLE8
-from scvla.rl.variants import file_name, reward_variant
+from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, REFERENCE_GUIDANCE, file_name, reward_variant
 from scvla.train.diagnostics import Diagnostics, plot_diagnostics
 from scvla.train.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
@@ -138,7 +138,7 @@ class TrainResidualConfig:
     """ManiSkill reward mode of r_env (reference code: normalized_dense)."""
     time_penalty: float = 1.0
     """c, subtracted from the reward every step."""
-    guide_origin: Literal["step", "chunk", "heading"] = "step"
+    guide_origin: Literal["step", "chunk", "heading"] = DEFAULT_GUIDANCE
     """Guidance reward geometry (`guidance_of`): the step's move against the goal as seen from the TCP now ('step',
     reference code), the move since the plan against the goal from the plan ('chunk', the paper's formula), or the
     step's move against the chunk's imagined heading ('heading', beyond the paper; 'paper' recipe: 'step')."""
@@ -188,7 +188,7 @@ class TrainResidualConfig:
     @property
     def guidance(self) -> str:
         """The guidance geometry this run trains with: the 'paper' recipe keeps the reference code's."""
-        return "step" if self.recipe == "paper" else self.guide_origin
+        return REFERENCE_GUIDANCE if self.recipe == "paper" else self.guide_origin
 
     def run_dir(self) -> Path:
         if self.out is not None:
@@ -253,9 +253,6 @@ def chunk_goal(obs: dict, ds_hat: np.ndarray, local_frame: bool) -> Goal:
     pos, quat = obs["tcp_pose"][:3].astype(np.float64), obs["tcp_pose"][3:]
     offset = rotate_to_world(quat, ds_hat[:3]) if local_frame else ds_hat[:3].astype(np.float64)
     return Goal(pos, pos + offset)
-
-
-GUIDE_ORIGINS = ("step", "chunk", "heading")
 
 
 def guidance_of(kind: str, pos_t: np.ndarray, pos_next: np.ndarray, goals: list[Goal],
