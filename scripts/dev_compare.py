@@ -28,7 +28,13 @@ def main(args: list[str]) -> None:
         out, args = Path(args[i + 1]), args[:i] + args[i + 2:]
     studies = [Path(a) for a in args]
     base_seed = {s: int(s.name.split("_b")[-1].split("_")[0]) for s in studies}
-    options = sorted({p.stem for s in studies for p in s.glob("*.json")} - {"base", "comparison"})
+    def is_eval(p: Path) -> bool:  # a study folder also holds its diagnosis and comparison JSON
+        try:
+            return json.loads(p.read_text()).get("kind") == "eval"
+        except (OSError, ValueError, AttributeError):
+            return False
+
+    options = sorted({p.stem for s in studies for p in s.glob("*.json") if is_eval(p)} - {"base"})
     report = []
     for name in options:
         have = [s for s in studies if (s / f"{name}.json").exists()]

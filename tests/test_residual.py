@@ -26,6 +26,7 @@ from scvla.policies.factory import PolicySpec, build_policy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
+from scvla.rl.variants import DEFAULT_GUIDANCE
 from scvla.train.residual import TrainResidualConfig, train_residual
 from scvla.train.runlog import training_curves
 
@@ -220,7 +221,7 @@ def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_
     assert default["policy"]["residual_scale_eval"] == 0.005
     # both records name the weights: the residual the base weights it refined, the base its own (report pairing)
     assert default["policy"]["base_weights_hash"] == base["policy"]["weights_hash"] == weights_hash(residual_run["base"])
-    assert default["policy"]["guidance"] == "step"
+    assert default["policy"]["guidance"] == DEFAULT_GUIDANCE
     binary = run_eval(EvalConfig(checkpoint=residual_run["base"], gripper="binary", out=tmp_path / "g.json", **kw))
     assert binary["config"]["gripper"] == "binary" and base["config"]["gripper"] == "continuous"
 
