@@ -1,24 +1,34 @@
 """Paired comparison of Stage II options against their base on development seeds (scripts/dev_oar.sh studies).
 
 Each option is paired with its study's base.json episode by episode (same base seed, same evaluation seed);
-studies of several base seeds of one task are pooled the way `scvla report` pools training seeds:
+studies of several base seeds of one task are pooled the way `scvla report` pools training seeds (the report's
+own dev section compares within one study):
     PYTHONPATH=src .venv/bin/python scripts/dev_compare.py results/dev/oar_StackCube_b42_e8 [more studies ...]
 Prints, per option: success per base seed, option - base with its 95% interval, sign-flip p and verdict, and
 the completion-length difference on episodes both succeed in. --json FILE also writes it (atomically).
+An option that refined other base weights than its study's base.json evaluated is left out.
 """
 
 import json
 import sys
 from pathlib import Path
 
-from scvla.eval.compare import SeedResult, paired_comparison, paired_length
-from scvla.eval.report import same_base_weights
+from scvla.eval.compare import paired_comparison, paired_length
+from scvla.eval.report import same_base_weights, seed_result
 from scvla.io import write_json_atomic
 
 
-def seed_result(path: Path, seed: int) -> SeedResult:
-    eps = json.loads(path.read_text())["episodes"]
-    return SeedResult(seed, {e["seed"]: bool(e["success"]) for e in eps}, {e["seed"]: int(e["length"]) for e in eps})
+def evaluations(study: Path) -> dict[str, dict]:
+    """name -> evaluation result of one study folder (it also holds its diagnosis and comparison JSON)."""
+    out = {}
+    for p in sorted(study.glob("*.json")):
+        try:
+            r = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(r, dict) and r.get("kind") == "eval":
+            out[p.stem] = r
+    return out
 
 
 def main(args: list[str]) -> None:
@@ -26,29 +36,24 @@ def main(args: list[str]) -> None:
     if "--json" in args:
         i = args.index("--json")
         out, args = Path(args[i + 1]), args[:i] + args[i + 2:]
-    studies = [Path(a) for a in args]
-    base_seed = {s: int(s.name.split("_b")[-1].split("_")[0]) for s in studies}
-    def is_eval(p: Path) -> bool:  # a study folder also holds its diagnosis and comparison JSON
-        try:
-            return json.loads(p.read_text()).get("kind") == "eval"
-        except (OSError, ValueError, AttributeError):
-            return False
-
-    options = sorted({p.stem for s in studies for p in s.glob("*.json") if is_eval(p)} - {"base"})
+    studies = {Path(a): evaluations(Path(a)) for a in args}
+    options = sorted({name for files in studies.values() for name in files} - {"base"})
     report = []
     for name in options:
-        have = [s for s in studies if (s / f"{name}.json").exists()]
-        other = [s for s in have if not same_base_weights(*(json.loads((s / f).read_text()) for f in
-                                                            (f"{name}.json", "base.json")))]
-        for s in other:
-            print(f"{name}: {s} refines other base weights than its base.json evaluated: left out")
-        have = [s for s in have if s not in other]
-        if not have:
+        pairs = []  # (option, base) of each study that has both and pairs them on the same base weights
+        for study, files in studies.items():
+            if name not in files or "base" not in files:
+                continue
+            if same_base_weights(files[name], files["base"]):
+                pairs.append((files[name], files["base"]))
+            else:
+                print(f"{name}: {study} refines other base weights than its base.json evaluated: left out")
+        if not pairs:
             continue
-        base = [seed_result(s / "base.json", base_seed[s]) for s in have]
-        opt = [seed_result(s / f"{name}.json", base_seed[s]) for s in have]
+        opt = [seed_result(o) for o, _ in pairs]
+        base = [seed_result(b) for _, b in pairs]
         cmp_, ln = paired_comparison(opt, base), paired_length(opt, base) or {}
-        row = dict(option=name, base_seeds=[base_seed[s] for s in have],
+        row = dict(option=name, base_seeds=[b.train_seed for b in base],
                    base=[round(sum(b.success.values()) / len(b.success), 3) for b in base],
                    option_success=[round(sum(o.success.values()) / len(o.success), 3) for o in opt], **cmp_, **ln)
         report.append(row)

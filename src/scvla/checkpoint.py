@@ -4,6 +4,7 @@ renamed into place, so a crash never leaves a half checkpoint that loads."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -151,8 +152,6 @@ def weights_hash(folder: str | Path) -> str | None:
     """Content hash of a checkpoint's weights ("sha256:<16 hex>", as demo hashes), None without a weights file.
     Results record it, so a Stage II run is paired only with evaluations of the very base weights it refined
     (a base re-trained on another machine keeps its folder name but may not keep its weights)."""
-    import hashlib
-
     path = Path(folder) / WEIGHTS
     if not path.is_file():
         return None

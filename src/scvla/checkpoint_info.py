@@ -134,7 +134,7 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                                                  train_cfg.get("budget"), meta.get("step")),
                               spi=_spi_base(folder, meta))
     if kind == RESIDUAL:
-        from scvla.rl.variants import REFERENCE_GUIDANCE, variant_of
+        from scvla.rl.variants import trained_guidance, variant_of
 
         missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]
         if missing:
@@ -147,8 +147,8 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                               residual=ResidualInfo(meta["task"], Path(meta["base_checkpoint"]), meta["sac"],
                                                     train_cfg, variant_of(train_cfg),
                                                     (meta.get("train_config") or {}).get("base_weights_hash"),
-                                                    REFERENCE_GUIDANCE if train_cfg.get("recipe") == "paper"
-                                                    else train_cfg.get("guide_origin", REFERENCE_GUIDANCE)))
+                                                    trained_guidance(train_cfg.get("recipe"),
+                                                                     train_cfg.get("guide_origin"))))
     return CheckpointInfo(**common, obs_mode=meta.get("obs_mode", "state"), execute=meta["n_action_steps"],
                           ds_horizon=LEGACY_DS_HORIZON,
                           trained=Provenance(train_cfg.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),

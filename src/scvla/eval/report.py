@@ -243,14 +243,14 @@ def same_base_weights(refined: dict, evaluated: dict) -> bool:
 def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult], list[int]]:
     """A's seeds, less those whose result names the base weights it refined (`base_weights_hash`) and B's result
     of that seed names other weights (`weights_hash`); and those seeds. Unrecorded hashes are not checked."""
-    evaluated = {seed_result(r).train_seed: r["policy"].get("weights_hash") for r in rb.results}
+    evaluated = {seed_result(r).train_seed: r for r in rb.results}
     keep, mismatch = [], []
     for r in ra.results:
-        seed = seed_result(r).train_seed
-        if not same_base_weights(r, {"policy": {"weights_hash": evaluated.get(seed)}}):
-            mismatch.append(seed)
+        s = seed_result(r)
+        if s.train_seed in evaluated and not same_base_weights(r, evaluated[s.train_seed]):
+            mismatch.append(s.train_seed)
         else:
-            keep.append(seed_result(r))
+            keep.append(s)
     return keep, mismatch
 
 

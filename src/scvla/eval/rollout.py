@@ -314,8 +314,8 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     residual_scale_eval=res.sac["residual_scale_eval"], train_code=t.code, tasks=info.tasks,
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
-                demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step, budget=t.budget, train_code=t.code,
-                tasks=info.tasks)
+                demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,
+                budget=t.budget, train_code=t.code, tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:

@@ -19,6 +19,11 @@ FIG6_VARIANTS: dict[str, list[str]] = {
 GUIDE_ORIGINS = ("step", "chunk", "heading")
 REFERENCE_GUIDANCE = "step"
 DEFAULT_GUIDANCE = "step"
+
+
+def trained_guidance(recipe: str | None, guide_origin: str | None) -> str:
+    """The geometry a run trains with: the 'paper' recipe keeps the reference code's; unrecorded: the reference."""
+    return REFERENCE_GUIDANCE if recipe == "paper" else (guide_origin or REFERENCE_GUIDANCE)
 LABELS = {FULL: "SC-VLA (OAR)", f"{NO_GUIDANCE}+sparse": "w/o guidance reward (sparse r_env)",
           NO_GUIDANCE: "w/o guidance reward", CONSTANT_ETA: "constant guidance weight"}
 

@@ -62,7 +62,7 @@ from scvla.provenance import code_version
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
                       guidance_reward, rotate_to_world, sac_config_for)
 from scvla.rl.config import TABLE8
-from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, REFERENCE_GUIDANCE, file_name, reward_variant
+from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, file_name, reward_variant, trained_guidance
 from scvla.train.diagnostics import Diagnostics, plot_diagnostics
 from scvla.train.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
@@ -188,7 +188,7 @@ class TrainResidualConfig:
     @property
     def guidance(self) -> str:
         """The guidance geometry this run trains with: the 'paper' recipe keeps the reference code's."""
-        return REFERENCE_GUIDANCE if self.recipe == "paper" else self.guide_origin
+        return trained_guidance(self.recipe, self.guide_origin)
 
     def run_dir(self) -> Path:
         if self.out is not None:
