@@ -1,8 +1,10 @@
-"""This machine's demo sets against the ones the committed results were trained on (results/demos/).
+"""This machine's demo sets (data/demos/) against another machine's manifests.
 
 Demos are byte-identical for a seed on one machine (tests/test_demos.py); this measures whether they are across
 machines: per task, both hashes, seeds in both, equal episode lengths, seeds tried, package versions.
-    PYTHONPATH=src .venv/bin/python scripts/compare_demo_sets.py OUT.json TASK...
+REFERENCE holds `<task>.json` or `<task>/manifest.json`: results/demos/first_machine (the sets the first tables
+were trained on) or datasets (the shipped sets).
+    PYTHONPATH=src .venv/bin/python scripts/compare_demo_sets.py OUT.json REFERENCE TASK...
 """
 
 import json
@@ -23,12 +25,17 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def main(out: str, tasks: list[str]) -> None:
-    report = dict(command="python scripts/compare_demo_sets.py " + " ".join([out, *tasks]), cpu_here=cpu_model(),
-                  tasks={})
+def reference_manifest(reference: Path, task: str) -> dict:
+    path = reference / f"{task}.json"
+    return json.loads((path if path.exists() else reference / task / "manifest.json").read_text())
+
+
+def main(out: str, reference: str, tasks: list[str]) -> None:
+    report = dict(command="python scripts/compare_demo_sets.py " + " ".join([out, reference, *tasks]),
+                  cpu_here=cpu_model(), reference=reference, tasks={})
     for t in tasks:
         here = json.loads((Path("data/demos") / t / "manifest.json").read_text())
-        rec = json.loads((Path("results/demos") / f"{t}.json").read_text())
+        rec = reference_manifest(Path(reference), t)
         a = {e["seed"]: e["length"] for e in here["episodes"]}
         b = {e["seed"]: e["length"] for e in rec["episodes"]}
         both = set(a) & set(b)
@@ -46,4 +53,6 @@ def main(out: str, tasks: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2:])
+    if len(sys.argv) < 4:
+        sys.exit("usage: compare_demo_sets.py OUT.json REFERENCE TASK... (REFERENCE: e.g. results/demos/first_machine)")
+    main(sys.argv[1], sys.argv[2], sys.argv[3:])

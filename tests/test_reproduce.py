@@ -89,11 +89,12 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     # a demo set made here that is not the one the committed results name is said, in one line per task
     from scvla.pipeline.reproduce import demo_set_notes
 
-    (tmp_path / "results/demos").mkdir(parents=True)
-    (tmp_path / "results/demos/StackCube-v1.json").write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
-    assert demo_set_notes(["StackCube-v1", "PlaceSphere-v1"]) == []  # the same set; no PlaceSphere demos yet
+    (tmp_path / "datasets/StackCube-v1").mkdir(parents=True)
+    (tmp_path / "datasets/StackCube-v1/manifest.json").write_text(json.dumps({"demo_hash": "sha256:aaaa"}))
+    shipped = tmp_path / "datasets"
+    assert demo_set_notes(["StackCube-v1", "PlaceSphere-v1"], shipped) == []  # the same set; no PlaceSphere demos yet
     manifest.write_text(json.dumps({"demo_hash": "sha256:cccc"}))
-    (note,) = demo_set_notes(["StackCube-v1"])
+    (note,) = demo_set_notes(["StackCube-v1"], shipped)
     assert "StackCube-v1" in note and "sha256:cccc" in note and "sha256:aaaa" in note and "re-run" in note
 
 

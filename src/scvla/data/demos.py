@@ -40,6 +40,7 @@ from scvla.data.format import (
     save_episode_file,
     write_episode,
 )
+from scvla.data.shipped import install_shipped, planned_note, shipped_folder
 from scvla.envs.factory import EnvConfig, ScvlaEnv, make_maniskill_env
 from scvla.envs.tasks import get_task, motion_planning_solutions
 from scvla.errors import ScvlaError
@@ -66,6 +67,9 @@ class DemoConfig:
     """Worker processes (one simulator each)."""
     max_attempts: int | None = None
     """Stop after this many attempted seeds (default: 20 x num)."""
+    plan: bool = False
+    """Plan on this machine even where the repository ships this very set (`datasets/<task>/`, what the committed
+    results train on; planning on another CPU gives other last bits, see `scvla.data.shipped`)."""
 
     def __post_init__(self):
         get_task(self.task)  # unknown task -> one line with the supported ones
@@ -309,6 +313,15 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         raise ScvlaError(f"cannot create {folder / 'episodes'}: {e.strerror}; choose another --out") from None
     _check_settings(folder, cfg)
     log_path = folder / "attempts.jsonl"
+    shipped = shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
+    if shipped is not None:
+        planned_here = log_path.exists() or any((folder / "episodes").glob("*.h5"))
+        if not cfg.plan and not planned_here:
+            return install_shipped(shipped, folder)
+        if planned_here and not cfg.plan:
+            note = planned_note(folder, shipped)
+            if note:
+                print(note, file=sys.stderr)
     attempts = {r["seed"]: r for r in read_jsonl(log_path)}
     # An attempt logged as successful counts only if its episode file is intact.
     for seed, r in list(attempts.items()):

@@ -225,24 +225,25 @@ def adopt_existing(s: Stage) -> bool:
     return expected is not None and policy.get("demo_hash") == expected
 
 
-def demo_set_notes(tasks: list[str], results: Path = Path("results")) -> list[str]:
-    """One line per task whose demo set here differs from the one the committed results name (results/demos/).
+def demo_set_notes(tasks: list[str], shipped: Path | None = None) -> list[str]:
+    """One line per task whose demo set here is not the one the repository ships (`scvla.data.shipped`).
 
-    Motion planning is a pure function of (task, seed, settings) on one machine, but not across machines: on
-    another CPU the same seeds give demos of the same lengths whose states differ in their last bits (measured:
-    StackCube, all 100 lengths equal, another hash). Every row trained on the recorded set is then re-run here
-    rather than compared with rows trained on this one, so say it before the first stage starts."""
+    Motion planning is a pure function of (task, seed, settings) on one machine, but not across machines, so the
+    committed rows train on the shipped sets; a set planned here (`scvla demos --plan`) re-runs every row rather
+    than being compared with them. Say it before the first stage starts."""
+    from scvla.data.shipped import SHIPPED_ROOT
+
     notes = []
     for t in tasks:
         try:
             here = json.loads((Path("data/demos") / t / "manifest.json").read_text()).get("demo_hash")
-            recorded = json.loads((results / "demos" / f"{t}.json").read_text()).get("demo_hash")
+            recorded = json.loads(((shipped or SHIPPED_ROOT) / t / "manifest.json").read_text()).get("demo_hash")
         except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
             continue
         if here and recorded and here != recorded:
-            notes.append(f"[reproduce] {t}: the demos here ({here}) are not the set the committed results were trained "
-                         f"on ({recorded}); their rows re-run on this machine's set (demos differ across CPUs in "
-                         "their last bits)")
+            notes.append(f"[reproduce] {t}: the demos here ({here}) are not the shipped set the committed results "
+                         f"train on ({recorded}); their rows re-run on this set (demos planned on another CPU differ "
+                         "in their last bits; delete data/demos/" + t + " to install the shipped set)")
     return notes
 
 

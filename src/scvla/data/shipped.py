@@ -1,0 +1,91 @@
+"""The demonstration sets this repository ships (`datasets/<task>/`): one fixed set per task, on any machine.
+
+Motion planning is a pure function of (task, seed, settings) on one machine but not across CPUs: another machine
+with the same packages made the same seeds with other last float bits, and PlaceSphere's planner kept 5 other
+seeds (`results/demos/cross_machine.json`). Rows trained on different bytes cannot be paired or pooled, so a
+table made over several machines needs one set of bytes: `scvla demos` installs the shipped set wherever it is
+exactly what was asked for (state observations, seeds from 0, the shipped number of demos) and plans only
+otherwise, or with `--plan`. The shipped set is verified against its manifest's content hash when installed.
+
+    datasets/<task>/trajectories.h5   the demos, as `scvla demos` wrote them on the machine that planned them
+    datasets/<task>/manifest.json     that run's manifest (command, versions, planner stats, demo_hash)
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from scvla.data.format import MANIFEST_FILE, TRAJ_FILE, DemoHasher, load_dataset_episodes
+from scvla.errors import ScvlaError
+from scvla.io import atomic_path, write_json_atomic
+
+SHIPPED_ROOT = Path(__file__).resolve().parents[3] / "datasets"
+"""The repository's `datasets/` (absent in an installed wheel: then every set is planned)."""
+SHIPPED_KEY = "shipped_from"
+"""The manifest entry that marks an installed set (a path relative to the repository)."""
+
+
+def shipped_folder(task: str, num: int, obs: str, seed_start: int, root: Path | None = None) -> Path | None:
+    """The shipped set that is exactly this request, or None (a set is shipped for state observations only)."""
+    src = (root or SHIPPED_ROOT) / task
+    if obs != "state" or seed_start != 0 or not (src / MANIFEST_FILE).exists():
+        return None
+    try:
+        manifest = json.loads((src / MANIFEST_FILE).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ScvlaError(f"{src / MANIFEST_FILE} is unreadable ({e}): restore it with `git checkout datasets/`, "
+                         "or make the demos here with `scvla demos --plan`") from None
+    return src if manifest.get("num_episodes") == num else None
+
+
+def verified_hash(folder: Path) -> str:
+    """The content hash of a finished set, checked against the one its manifest records."""
+    manifest, episodes = load_dataset_episodes(folder)
+    hasher = DemoHasher()
+    for ep in episodes:
+        hasher.update(ep)
+    if hasher.hexdigest() != manifest.get("demo_hash"):
+        raise ScvlaError(f"{folder / TRAJ_FILE} hashes to {hasher.hexdigest()}, not the {manifest.get('demo_hash')} "
+                         "its manifest records: restore it with `git checkout datasets/`, or plan the demos here "
+                         "with `scvla demos --plan`")
+    return hasher.hexdigest()
+
+
+def install_shipped(src: Path, folder: Path) -> Path:
+    """Copy a shipped set into `folder` (verified, atomically: the manifest is written last); returns `folder`.
+
+    A folder that already holds this set is left as it is, so re-running `scvla demos` costs nothing."""
+    shipped = json.loads((src / MANIFEST_FILE).read_text())
+    try:
+        here = json.loads((folder / MANIFEST_FILE).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        here = None
+    if here is not None and here.get("demo_hash") == shipped["demo_hash"] and (folder / TRAJ_FILE).exists():
+        return folder
+    demo_hash = verified_hash(src)
+    with atomic_path(folder / TRAJ_FILE) as tmp:
+        shutil.copyfile(src / TRAJ_FILE, tmp)
+    try:
+        where = str(src.relative_to(SHIPPED_ROOT.parent))
+    except ValueError:
+        where = f"datasets/{src.name}"
+    write_json_atomic(folder / MANIFEST_FILE, {**shipped, SHIPPED_KEY: where})
+    print(f"[demos] {shipped['task']}: installed the shipped set {demo_hash} ({where}, {shipped['num_episodes']} "
+          "demos); `--plan` plans them on this machine instead", file=sys.stderr)
+    return folder
+
+
+def planned_note(folder: Path, src: Path) -> str | None:
+    """One line when a folder holds demos planned here that are not the shipped set of the same request."""
+    try:
+        here = json.loads((folder / MANIFEST_FILE).read_text()).get("demo_hash")
+        shipped = json.loads((src / MANIFEST_FILE).read_text()).get("demo_hash")
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return None
+    if here and shipped and here != shipped:
+        return (f"[demos] {folder} holds demos planned on this machine ({here}), not the shipped set ({shipped}) "
+                "the committed results train on: delete the folder to install the shipped set")
+    return None

@@ -1,0 +1,120 @@
+"""The demonstration sets the repository ships (`datasets/`): verified, installed instead of planned, and real."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+import scvla.data.demos as demos_mod
+import scvla.data.shipped as shipped_mod
+from scvla.cli import main
+from scvla.data.demos import DemoConfig, make_demos
+from scvla.data.format import load_dataset_episodes, load_manifest
+from scvla.data.shipped import SHIPPED_ROOT, planned_note, shipped_folder, verified_hash
+from scvla.envs import EnvConfig, make_env
+from scvla.errors import ScvlaError
+from scvla.profiles import get_profile
+
+pytestmark = pytest.mark.sim  # one test replays a shipped demo in ManiSkill
+
+SHIPPED = sorted(p.name for p in SHIPPED_ROOT.iterdir() if (p / "manifest.json").exists())
+
+
+class _Planned(Exception):
+    pass
+
+
+@pytest.fixture
+def no_planning(monkeypatch):
+    """Planning would start a worker pool: make that raise, so a test knows whether it planned."""
+    class NoPool:
+        @staticmethod
+        def get_context(*_a, **_k):
+            raise _Planned("planned")
+    monkeypatch.setattr(demos_mod, "mp", NoPool)  # the demos module's name only, not multiprocessing itself
+
+
+def test_the_paper_tasks_ship_what_reproduce_asks_for():
+    assert {"StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1"} <= set(SHIPPED)
+    n = get_profile("cpu").reproduce.demos
+    for task in SHIPPED:
+        m = load_manifest(SHIPPED_ROOT / task)
+        assert (m["task"], m["num_episodes"], m["obs_mode"], m["config"]["seed_start"]) == (task, n, "state", 0)
+        assert shipped_folder(task, n, "state", 0) == SHIPPED_ROOT / task
+        # the dataset is the first N successful seeds: sorted, distinct
+        seeds = [e["seed"] for e in m["episodes"]]
+        assert seeds == sorted(set(seeds))
+
+
+@pytest.mark.parametrize("task", SHIPPED)
+def test_each_shipped_set_hashes_to_its_manifest(task):
+    assert verified_hash(SHIPPED_ROOT / task) == load_manifest(SHIPPED_ROOT / task)["demo_hash"]
+
+
+def test_other_requests_are_planned():
+    assert shipped_folder("StackCube-v1", 5, "state", 0) is None  # another number of demos
+    assert shipped_folder("StackCube-v1", 100, "rgb", 0) is None  # camera frames are not shipped
+    assert shipped_folder("StackCube-v1", 100, "state", 7) is None  # other seeds
+    assert shipped_folder("PickCube-v1", 100, "state", 0) is None  # a task not shipped
+
+
+def test_demos_install_the_shipped_set_without_planning(tmp_path, no_planning, capsys):
+    out = tmp_path / "StackCube-v1"
+    main(["demos", "--task", "StackCube-v1", "--num", "100", "--out", str(out)])
+    said = capsys.readouterr()
+    assert "installed the shipped set" in said.err and "100 demos" in said.out
+    manifest, eps = load_dataset_episodes(out)
+    shipped = load_manifest(SHIPPED_ROOT / "StackCube-v1")
+    assert manifest["demo_hash"] == shipped["demo_hash"] and manifest["shipped_from"] == "datasets/StackCube-v1"
+    assert len(eps) == 100 and not (out / "attempts.jsonl").exists()
+    before = (out / "trajectories.h5").stat().st_mtime_ns
+    make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)  # again: nothing to do
+    assert (out / "trajectories.h5").stat().st_mtime_ns == before
+    # the shipped demos are real on this machine: the first one's actions replay to its recorded end and succeed
+    ep = eps[0]
+    env = make_env(EnvConfig(task="StackCube-v1"))
+    try:
+        env.reset(seed=ep.seed)
+        obs = env.set_state_dict(ep.env_state_init)
+        np.testing.assert_allclose(obs["tcp_pose"], ep.tcp_pose[0], atol=1e-5)
+        for a in ep.actions:
+            obs, _, _, _, info = env.step(a)
+        np.testing.assert_allclose(obs["tcp_pose"][:3], ep.tcp_pose[-1][:3], atol=1e-2)
+        assert info["success"]
+    finally:
+        env.close()
+
+
+def test_plan_plans_even_where_a_set_is_shipped(tmp_path, no_planning):
+    with pytest.raises(_Planned):
+        make_demos(DemoConfig(task="StackCube-v1", num=100, out=tmp_path / "d", plan=True), progress=False)
+
+
+def test_a_tampered_shipped_set_is_refused_in_one_line(tmp_path, monkeypatch, no_planning):
+    root = tmp_path / "datasets"
+    shutil.copytree(SHIPPED_ROOT / "StackCube-v1", root / "StackCube-v1")
+    mpath = root / "StackCube-v1" / "manifest.json"
+    m = json.loads(mpath.read_text())
+    mpath.write_text(json.dumps({**m, "demo_hash": "sha256:0000000000000000"}))
+    monkeypatch.setattr(shipped_mod, "SHIPPED_ROOT", root)
+    out = tmp_path / "out"
+    with pytest.raises(ScvlaError, match="git checkout datasets/") as e:
+        make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)
+    assert "\n" not in str(e.value)
+    assert not (out / "manifest.json").exists()  # nothing half-installed
+    mpath.write_text("{torn")
+    with pytest.raises(ScvlaError, match="unreadable"):
+        make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)
+
+
+def test_a_set_planned_here_is_kept_and_named(tmp_path):
+    folder = tmp_path / "StackCube-v1"
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps({"demo_hash": "sha256:1111111111111111"}))
+    note = planned_note(folder, SHIPPED_ROOT / "StackCube-v1")
+    assert "planned on this machine" in note and "sha256:1111111111111111" in note and "delete" in note
+    (folder / "manifest.json").write_text(json.dumps(load_manifest(SHIPPED_ROOT / "StackCube-v1")))
+    assert planned_note(folder, SHIPPED_ROOT / "StackCube-v1") is None
