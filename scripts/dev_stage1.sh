@@ -3,14 +3,23 @@
 # and without an option, both evaluated on the same 50 dev episodes, paired by seed (`scvla report` compares them).
 #   bash scripts/dev_stage1.sh TASK SEED NAME [extra train-base flags]
 #   e.g. bash scripts/dev_stage1.sh StackCube-v1 42 state_noise_0.1 --state-noise 0.1
+# The base is reproduce's own training of that seed (runs/base/<task>__full__s<seed>, trained first if absent).
+# One study per execution period (EXECUTE=5 ... ; default SPI_EXECUTE): results/dev/stage1_<task>_s<seed>_e<period>/
+# (the study made at the reference code's period 5 before the period was a choice is results/dev/stage1_<task>_s<seed>/).
 set -euo pipefail
 task=${1:?usage: dev_stage1.sh TASK SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
-dev=results/dev/stage1_${task%-v*}_s${seed}
+period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
+dev=results/dev/stage1_${task%-v*}_s${seed}_e${period}
+base="runs/base/${task}__full__s${seed}"
 mkdir -p "$dev"
-[ -f "$dev/base.json" ] || $bin/scvla eval --checkpoint "runs/base/${task}__full__s${seed}/checkpoint" --task "$task" \
-  --episodes 50 --seed 3000000 --workers 1 --no-progress --out "$dev/base.json"
+if [ ! -f "$dev/base.json" ]; then
+  [ -f "$base/train_summary.json" ] || $bin/scvla train-base --task "$task" --policy.ablation full --budget cpu \
+    --seed "$seed" --no-progress
+  $bin/scvla eval --checkpoint "$base/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
+    --workers 1 --no-progress --out "$dev/base.json"
+fi
 out="runs/dev/stage1_${task%-v*}_s${seed}_${name}"
 $bin/scvla train-base --task "$task" --budget cpu --seed "$seed" --out "$out" --no-progress "$@"
-$bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --workers 1 \
-  --no-progress --out "$dev/${name}.json"
+$bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
+  --workers 1 --no-progress --out "$dev/${name}.json"

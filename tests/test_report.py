@@ -284,3 +284,28 @@ def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp
     assert f"(per-task, cpu budget, {other} guidance)" in text
     summary = json.loads((root / "summary.json").read_text())
     assert len([c for c in summary["comparisons"] if c["a"].startswith("spi_oar")]) == 1  # today's geometry only
+
+
+def test_a_row_never_pools_demo_sets_and_keeps_the_shipped_one(tmp_path):
+    """Seeds re-run on the shipped set replace, never join, the seeds trained on another machine's set."""
+    from scvla.data.shipped import shipped_hash
+
+    shipped = shipped_hash(["StackCube-v1"])
+    root = tmp_path / "results"
+    for seed, h, ok in ((42, shipped, [1] * 8 + [0] * 2), (43, "sha256:old0", [1] * 2 + [0] * 8),
+                        (44, "sha256:old0", [1] * 2 + [0] * 8)):
+        r = _result("StackCube-v1", "full", ok, [100] * 10)
+        r["policy"].update(train_seed=seed, demo_hash=h)
+        _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", r)
+    for seed, h in ((42, "sha256:old1"), (43, "sha256:old2"), (44, "sha256:old2")):  # no shipped set among them
+        r = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
+        r["policy"].update(train_seed=seed, demo_hash=h)
+        _write(root, f"base_cpu/PlaceSphere-v1__full__s{seed}.json", r)
+    text = write_report(ReportConfig(results=root)).read_text()
+    rows = {r["task"]: r for r in json.loads((root / "summary.json").read_text())["rows"]}
+    sc, ps = rows["StackCube-v1"], rows["PlaceSphere-v1"]
+    assert sc["seeds"] == [42] and sc["success_mean"] == 0.8 and sc["demo_hash"] == shipped
+    assert [x["source"] for x in sc["left_out"]] == ["base_cpu/StackCube-v1__full__s43.json",
+                                                     "base_cpu/StackCube-v1__full__s44.json"]
+    assert ps["seeds"] == [43, 44] and ps["demo_hash"] == "sha256:old2"  # else the set with the most seeds
+    assert "Left out of their rows" in text and "`base_cpu/PlaceSphere-v1__full__s42.json`: trained on sha256:old1" in text

@@ -41,6 +41,17 @@ def shipped_folder(task: str, num: int, obs: str, seed_start: int, root: Path | 
     return src if manifest.get("num_episodes") == num else None
 
 
+def shipped_hash(tasks: list[str], root: Path | None = None) -> str | None:
+    """The demo hash a policy trained on the shipped sets of `tasks` records ('+'-joined); None: one is not shipped."""
+    hashes = []
+    for t in tasks:
+        try:
+            hashes.append(json.loads(((root or SHIPPED_ROOT) / t / MANIFEST_FILE).read_text()).get("demo_hash"))
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            return None
+    return "+".join(hashes) if hashes and all(hashes) else None
+
+
 def verified_hash(folder: Path) -> str:
     """The content hash of a finished set, checked against the one its manifest records."""
     manifest, episodes = load_dataset_episodes(folder)

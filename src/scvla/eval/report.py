@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from scvla import checks
@@ -160,6 +160,8 @@ class Row:
     scope: str
     task: str
     results: list[dict]
+    left_out: list[dict] = field(default_factory=list)
+    """Results of this method and task trained on another demo set than the row's: never pooled with it."""
 
     @property
     def seeds(self) -> list[SeedResult]:
@@ -209,7 +211,24 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
             del per_task[t]
         if not per_task:
             del rows[(k, v, sc)]
+    for per_task in rows.values():  # a row never pools demo sets: the shipped one's results, else the most seeds'
+        for row in per_task.values():
+            if len(row.demo_hashes) > 1:
+                keep = _row_demo_set(row)
+                row.left_out = [x for x in row.results if x["policy"].get("demo_hash") != keep]
+                row.results = [x for x in row.results if x["policy"].get("demo_hash") == keep]
     return rows
+
+
+def _row_demo_set(row: Row) -> str:
+    """The demo set a row mixing several keeps: the shipped set (`datasets/`), else the one with the most seeds."""
+    from scvla.data.shipped import shipped_hash
+
+    hashes = [x["policy"].get("demo_hash") for x in row.results]
+    shipped = shipped_hash(row.results[0]["policy"].get("tasks") or [row.task])
+    if shipped in hashes:
+        return shipped
+    return max(sorted(set(hashes), key=str), key=hashes.count)
 
 
 def _cell(row: Row) -> str:
@@ -312,7 +331,9 @@ def summary(results: list[dict]) -> dict:
                                  seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
                                  success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
                                  length_mean=st["length_mean"], demo_hash=row.demo_hash,
-                                 sources=[r["_path"] for r in row.results]))
+                                 sources=[r["_path"] for r in row.results],
+                                 left_out=[dict(source=r["_path"], demo_hash=r["policy"].get("demo_hash"))
+                                           for r in row.left_out]))
     comps, refused = comparisons(rows)
     return dict(rows=out_rows, comparisons=comps, refused=refused)
 
@@ -385,6 +406,12 @@ def build_tables(results: list[dict]) -> str:
     if refused:
         lines += ["", "Refused (rows trained on other demonstrations are not compared):", ""]
         lines += [f"- {x}" for x in refused]
+    left = [(row, x) for _, by_task in _sorted_rows(rows) for row in by_task.values() for x in row.left_out]
+    if left:
+        lines += ["", "Left out of their rows (a row never pools demo sets: it keeps the shipped set's seeds, "
+                  "`datasets/`, else the set with the most; `scvla reproduce` re-runs these on it):", ""]
+        lines += [f"- `{x['_path']}`: trained on {x['policy'].get('demo_hash')}, the row on {row.demo_hash}"
+                  for row, x in left]
     lines += fig6_section(results)
     lines += ["", "## Sources", "", "| file | task | policy | budget | train steps | train seed | demo hash | eval seeds "
               "| commit |", "|---|---|---|---|---|---|---|---|---|"]

@@ -585,7 +585,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     if oar.start == 0:
         oar.log.hyperparameters(record)
         print(f"[train-residual] {cfg.task} ({cfg.variant}, recipe {cfg.recipe}): {total} steps, "
-              f"{n_envs} envs, {agent.num_params() / 1e3:.1f}k SAC parameters, base {base_ckpt} -> {run}")
+              f"{n_envs} envs, {agent.num_params() / 1e3:.1f}k SAC parameters, base {cfg.base} -> {run}")
         print(f"[train-residual] residual scale: train {schedule.train_scale}, eval {schedule.eval_scale} "
               f"({scale_note['rule']}); {scale_note['train_over_base_pos_std']:.2f} of the base's position-action "
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.algo.obs_norm}, "
