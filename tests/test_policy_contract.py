@@ -12,6 +12,7 @@ from scvla.errors import ScvlaError
 from scvla.policies.base import BatchedPolicy, BinaryGripper, ChunkExecutor, Chunks, PolicyInfo
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
+from scvla.rl.sac import combine_action
 
 pytestmark = pytest.mark.unit
 
@@ -102,6 +103,22 @@ def test_lam_zero_residual_gives_the_base_actions_bit_for_bit():
         assert out.planned.tolist() == want.planned.tolist() == [t % 4 == 0] * 2
         assert np.abs(out.a_res).max() > 0.1 and np.abs(moved.actions[:, 0] - want.actions).max() > 1e-3
         np.testing.assert_array_equal(out.progress, want.progress)  # the imagination of the chunk in force
+
+
+def test_a_held_residual_is_drawn_where_the_base_plans_and_kept_for_its_chunk():
+    actor = _actor()
+    gen = torch.Generator().manual_seed(5)
+    held = ResidualPolicy(Numbered(), actor, lam=0.5, execute=3, num_envs=2, deterministic=False, generator=gen,
+                          hold=True)
+    free = ResidualPolicy(Numbered(), actor, lam=0.5, execute=3, num_envs=2, deterministic=False,
+                          generator=torch.Generator().manual_seed(5))
+    outs = [(held.infer_batch(_obs(2, t)), free.infer_batch(_obs(2, t))) for t in range(6)]
+    for t, (h, f) in enumerate(outs):
+        assert h.planned.tolist() == [t % 3 == 0] * 2
+        chunk_start = outs[t - t % 3][1].a_res  # what the free policy drew at the chunk's first step
+        np.testing.assert_array_equal(h.a_res, chunk_start)  # the same stream, kept for the chunk
+        np.testing.assert_array_equal(h.actions[:, 0], combine_action(h.a_base, h.a_res, 0.5))
+    assert np.abs(outs[0][0].a_res - outs[3][0].a_res).min() > 0  # a new chunk, a new residual
 
 
 def test_deterministic_and_stochastic_modes():

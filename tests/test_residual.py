@@ -380,3 +380,34 @@ def test_diagnose_reads_the_run_and_sees_a_critic_blind_to_the_residual(residual
         diagnose(residual_run["base"].parent)
     with pytest.raises(ScvlaError, match="no Stage II checkpoint"):
         diagnose(tmp_path)
+
+
+def test_a_chunk_level_residual_trains_records_its_decisions_and_evaluates_held(tiny_base, tmp_path):
+    """`--residual-hold`: the replay marks one decision per base chunk, updates run on them, and the checkpoint's
+    policy (evaluation, the server) holds its residual for the chunk as training did."""
+    from scvla.policies.residual import load_residual_policy
+
+    execute = 4
+    ckpt = train_residual(_cfg(tiny_base, tmp_path / "held", total_steps=192, residual_hold=True, execute=execute))
+    meta, state = json.loads((ckpt / "config.json").read_text()), load_train_state(ckpt)
+    assert meta["sac"]["residual_hold"] is True and meta["updates"] > 0
+    decision = np.asarray(state["buffer"]["decision"])
+    assert 0 < decision.sum() < len(decision)  # held rows between the decisions
+    assert decision.mean() == pytest.approx(1 / execute, abs=0.1)  # ~one per chunk (more where episodes restart)
+    pol = load_residual_policy(ckpt, TASK)
+    assert pol.hold and pol.execute == execute
+    env = ScvlaEnv(EnvConfig(task=TASK, max_episode_steps=12))
+    try:
+        pol.lam = 0.5
+        obs, _ = env.reset(seed=EVAL_SEED_START)
+        got = []
+        for _ in range(8):
+            out = pol.infer_batch([obs])
+            got.append(out.a_res[0].copy())
+            obs, *_ = env.step(out.actions[0, 0])
+        for k in range(8):  # within a chunk the residual is the one drawn at its start
+            np.testing.assert_array_equal(got[k], got[k - k % execute])
+    finally:
+        env.close()
+    with pytest.raises(ScvlaError, match="drop --n-step"):
+        _cfg(tiny_base, tmp_path / "bad", residual_hold=True, n_step=3)

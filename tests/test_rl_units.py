@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from scvla.rl.replay import MAX_HOLD
 from scvla.rl import (ETA_SCHEDULES, OBS_SLICES, TABLE8, Phase, ReplayBuffer, ResidualActor,
                       ResidualSchedule, SACAgent, SACConfig, combine_action, final_reward, get_eta_schedule,
                       guidance_reward, imagination_obs, rotate_to_world, sac_config_for)
@@ -409,6 +410,38 @@ def test_n_step_targets_by_hand():
         rb.n_step_batch(np.array([0]), 3, g)
 
 
+def test_decision_targets_span_the_held_chunk_by_hand():
+    """A residual held per chunk: env 0 decides at t=0 and t=3 (chunks of 3); env 1 at t=0, and its episode is
+    truncated at t=1, a new one decides at t=2. Each decision's target sums its chunk and bootstraps at the row
+    before the next decision (whose next_obs is the next decision's o_w); held rows are never sampled."""
+    rb = ReplayBuffer(16, obs_dim=1, act_dim=1, seed=0)
+    rows = [  # (reward, ended, decision) for env 0, env 1
+        ((1, 0, 1), (10, 0, 1)), ((2, 0, 0), (20, 1, 0)), ((4, 0, 0), (30, 0, 1)), ((8, 0, 1), (40, 0, 0))]
+    for t, pair in enumerate(rows):
+        r, end, dec = (np.array(v, dtype=np.float32) for v in zip(*pair))
+        obs = np.array([[t], [100 + t]], dtype=np.float32)
+        rb.add(obs, np.zeros((2, 1)), np.zeros((2, 1)), r, obs + 0.5, np.zeros((2, 1)), np.zeros(2), lam=0.01,
+               ended=end, decision=dec)
+    g = 0.5
+    b = rb.n_step_batch(np.array([0, 1, 5, 6]), MAX_HOLD, g, until_decision=True)
+    # env 0, t=0: 1 + .5*2 + .25*4, bootstrap at row 4 (t=2)'s next_obs 2.5 = o_w at its next decision, .5^3
+    # env 1, t=0: 10 + .5*20, its episode ended at t=1: bootstrap there (101.5), .5^2
+    # env 1, t=2: 30 + .5*40 (the newest row cuts the window); env 0, t=3: 8 (the newest row)
+    np.testing.assert_allclose(b.reward.numpy(), [3.0, 20.0, 50.0, 8.0])
+    np.testing.assert_allclose(b.discount.numpy(), [g ** 3, g ** 2, g ** 2, g])
+    np.testing.assert_allclose(b.next_obs[:, 0].numpy(), [2.5, 101.5, 103.5, 3.5])
+    sampled = rb.sample_decisions(64, g)
+    assert set(sampled.obs[:, 0].tolist()) == {0.0, 100.0, 102.0, 3.0}  # decision rows only
+    # a buffer saved before decisions were recorded: every row was one
+    state = rb.state_dict()
+    del state["decision"]
+    old = ReplayBuffer(16, obs_dim=1, act_dim=1, seed=0)
+    old.load_state_dict(state)
+    assert old._data["decision"][: old.size].tolist() == [1.0] * 8
+    with pytest.raises(ValueError, match="residual_hold"):
+        tiny_cfg(residual_hold=True, n_step=3)
+
+
 def test_n_step_one_samples_exactly_as_before_and_the_update_uses_its_discount():
     rb = filled_buffer(64)
     a, b = copy.deepcopy(rb), copy.deepcopy(rb)
@@ -519,11 +552,11 @@ def test_config_parts_keep_the_flat_checkpoint_record():
     old = SACConfig.from_record(OLD_RECORD)
     assert (old.schedule.total_steps, old.algo.obs_norm, old.reward.w_guide) == (40000, "base_stats", 0.6)
     assert old.algo.hidden_dims == (256, 256, 256)
-    since = ("critic_layernorm", "critic_warmup", "n_step")  # options added after that record, at their defaults
+    since = ("critic_layernorm", "critic_warmup", "n_step", "residual_hold")  # added after that record, at defaults
     now = old.to_record()
     assert {k: v for k, v in now.items() if k not in since} == OLD_RECORD  # same values ...
     assert [k for k in now if k not in since] == list(OLD_RECORD)  # ... same order
-    assert (now["critic_layernorm"], now["critic_warmup"], now["n_step"]) == (False, 0, 1)
+    assert (now["critic_layernorm"], now["critic_warmup"], now["n_step"], now["residual_hold"]) == (False, 0, 1, False)
     # what `train-residual --budget cpu --obs-norm base_stats` builds today is that same record
     assert sac_config_for("StackCube-v1", "cpu").override(obs_norm="base_stats").to_record() == now
     cfg = tiny_cfg(seed=3, eta_schedule="constant", critic_input="base_res", total_steps=960)

@@ -7,7 +7,8 @@ actions of each 16-step chunk, then a new chunk); a_base_t is the current elemen
 ds_hat come from the chunk in force, and o_w_t = (tcp_pose, gripper, ds_hat, p_hat) (`scvla.rl.imagination_obs`).
 As a `Policy` it returns a new 1-action chunk every step, marked `planned` where the base re-planned.
 Two modes: deterministic (evaluation, serving) and stochastic (Stage II collection, sampled with the SAC
-agent's generator). With lambda = 0 the actions are the base policy's, bit for bit.
+agent's generator). With lambda = 0 the actions are the base policy's, bit for bit. `hold` (a chunk-level
+residual, `SACAlgorithm.residual_hold`): a_res is drawn where the base re-plans and held for the chunk.
 
 Stage II also needs what the critic bootstraps from at the end of an episode: `end_episode` +
 `plan` + `next_inputs` give (o_w', a_base') at the true last observation, the base query for it
@@ -58,13 +59,14 @@ class ResidualPolicy(BatchedPolicy):
 
     def __init__(self, base: Policy, actor: ResidualActor, lam: float, execute: int = SPI_EXECUTE,
                  action_low: float = -1.0, action_high: float = 1.0, num_envs: int = 1,
-                 deterministic: bool = True, generator: torch.Generator | None = None):
+                 deterministic: bool = True, generator: torch.Generator | None = None, hold: bool = False):
         if not lam >= 0:
             raise ValueError(f"ResidualPolicy.lam must be >= 0, got {lam!r}")
         self.base = ChunkExecutor(base, execute, num_envs)
         self.actor, self.lam, self.execute, self.num_envs = actor, float(lam), execute, num_envs
         self.low, self.high = action_low, action_high
-        self.deterministic, self.generator = deterministic, generator
+        self.deterministic, self.generator, self.hold = deterministic, generator, hold
+        self._held = np.zeros((num_envs, 7), dtype=np.float32)  # hold: each env's residual of its chunk in force
         self.info = PolicyInfo(chunk_length=1, execute=execute)
         self.device = next(actor.parameters()).device
         self._final_obs: dict[int, Obs] = {}  # ended episodes whose chunk was spent: base query due at `plan`
@@ -130,6 +132,9 @@ class ResidualPolicy(BatchedPolicy):
         a_res, _, _ = self.actor(torch.as_tensor(o_w, device=self.device), deterministic=self.deterministic,
                                  generator=self.generator)
         a_res = a_res.cpu().numpy()  # (N, 7)
+        if self.hold:  # drawn every step (one generator stream either way), kept only where a chunk starts
+            a_res = np.where(step.planned[:, None], a_res, self._held).astype(np.float32)
+            self._held = a_res
         action = combine_action(step.actions, a_res, self.lam, self.low, self.high)
         return ResidualChunks(actions=action[:, None], progress=step.progress, delta_state=step.delta_state,
                               planned=step.planned, o_w=o_w, a_base=step.actions, a_res=a_res)
@@ -141,6 +146,12 @@ def build_actor(sac: dict) -> ResidualActor:
     norm = ObsNorm(np.zeros(16), np.ones(16)) if sac.get("obs_norm", "none") == "base_stats" else None
     return ResidualActor(hidden=tuple(sac["hidden_dims"]), log_std_min=sac["log_std_min"],
                          log_std_max=sac["log_std_max"], obs_norm=norm)
+
+
+def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execute: int) -> ResidualPolicy:
+    """The deterministic base + residual a checkpoint's SAC record describes (evaluation and the server)."""
+    return ResidualPolicy(base, actor, lam, execute=execute, action_low=sac["action_low"],
+                          action_high=sac["action_high"], hold=bool(sac.get("residual_hold", False)))
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
@@ -162,6 +173,5 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
                          "use another checkpoint or re-train") from None
     sac = res.sac
     lam = sac["residual_scale_eval"] if lam is None else lam
-    low, high = sac["action_low"], sac["action_high"]
     load_weights(folder, actor)
-    return ResidualPolicy(base, actor.eval(), lam, execute=info.execute, action_low=low, action_high=high)
+    return from_record(base, actor.eval(), sac, lam, info.execute)

@@ -141,6 +141,11 @@ class SACAlgorithm:
     n_step: int = 1
     """Beyond the paper (ResFiT: 5): n-step TD targets, r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n V(o_(t+n)), cut at
     episode ends; values travel n steps per update through the long, penalised episodes (1: the paper's)."""
+    residual_hold: bool = False
+    """Beyond the paper (a chunk-level residual): the residual is drawn once per base chunk, where the base re-plans,
+    and held for the chunk's executed actions; the critics and actor learn from those decisions only, with the
+    chunk's discounted reward sum and a bootstrap at the next decision (semi-MDP targets, `ReplayBuffer`). One
+    decision then moves the end effector for `execute` steps, not one (False: a residual every step, the paper's)."""
     action_low: float = -1.0
     """Lower bound of the executed (normalised) action."""
     action_high: float = 1.0
@@ -163,6 +168,8 @@ class SACAlgorithm:
         _check(self, isinstance(self.critic_warmup, numbers.Integral) and self.critic_warmup >= 0, "critic_warmup",
                "an int >= 0")
         _check(self, isinstance(self.n_step, numbers.Integral) and self.n_step >= 1, "n_step", "an int >= 1")
+        _check(self, not (self.residual_hold and self.n_step > 1), "n_step",
+               "1 with residual_hold (a held residual's target already spans its chunk)")
         _check(self, self.action_low < self.action_high, "action_low", f"< action_high ({self.action_high})")
 
     @property

@@ -11,6 +11,7 @@ One transition (Algorithm 1, line "Add ... in D", plus the scale and the termina
     a_base_next (7,)   base action the frozen policy gives at next_obs
     terminated  ()     1.0 if the episode terminated (success/failure) at t+1; truncation is 0
     ended       ()     1.0 if the episode ended at t+1 for any reason (terminated or truncated)
+    decision    ()     1.0 if a_res was drawn at t; 0.0 where it was held from an earlier step (`residual_hold`)
 
 The buffer owns its sampling generator (seeded), and `state_dict()` carries its state,
 so a resumed run samples the same batches.
@@ -18,6 +19,11 @@ so a resumed run samples the same batches.
 n-step returns (`sample(..., n_step=n)`, beyond the paper): rows are added N envs at a time, so an env's next
 transition is N rows on. Row t's target sums r_t .. r_{t+m-1} discounted, m = n or fewer where its episode
 ends or the newest row is reached, and bootstraps from row t+m-1's next_obs with gamma^m (`Batch.discount`).
+
+Decision targets (`sample_decisions`, a residual held per chunk): only decision rows are sampled, and
+each one's window runs to the row before its env's next decision (or its episode's end): the chunk's discounted
+reward sum, bootstrapped at the next decision's o_w with gamma^m. A window the newest row cuts short bootstraps
+from inside its chunk (rare: one chunk per env in flight).
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-FIELDS = ("obs", "a_base", "a_res", "lam", "reward", "next_obs", "a_base_next", "terminated", "ended")
+FIELDS = ("obs", "a_base", "a_res", "lam", "reward", "next_obs", "a_base_next", "terminated", "ended", "decision")
+MAX_HOLD = 64  # longest decision window walked (a chunk holds at most 16 actions)
 
 
 @dataclass(frozen=True)
@@ -60,14 +67,16 @@ class ReplayBuffer:
     def _shapes(self) -> dict[str, tuple[int, ...]]:
         o, a = (self.obs_dim,), (self.act_dim,)
         return {"obs": o, "a_base": a, "a_res": a, "lam": (), "reward": (), "next_obs": o,
-                "a_base_next": a, "terminated": (), "ended": ()}
+                "a_base_next": a, "terminated": (), "ended": (), "decision": ()}
 
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, a_base, a_res, reward, next_obs, a_base_next, terminated, *, lam, ended=None) -> None:
+    def add(self, obs, a_base, a_res, reward, next_obs, a_base_next, terminated, *, lam, ended=None,
+            decision=1.0) -> None:
         """Append N transitions (one per env; n-step targets need the same N every call); N is obs.shape[0].
-        Scalars may be (N,) or float. `ended`: the episode ended at t+1 (terminated or truncated); default: `terminated`."""
+        Scalars may be (N,) or float. `ended`: the episode ended at t+1 (terminated or truncated); default: `terminated`.
+        `decision`: a_res was drawn at t (default), not held."""
         obs = np.asarray(obs, dtype=np.float32)
         n = obs.shape[0]
         if n > self.capacity:
@@ -75,7 +84,7 @@ class ReplayBuffer:
         self.stride = n if self.stride in (0, n) else -1  # -1: adds of different sizes, no n-step windows
         values = dict(obs=obs, a_base=a_base, a_res=a_res, lam=lam, reward=reward, next_obs=next_obs,
                       a_base_next=a_base_next, terminated=terminated,
-                      ended=terminated if ended is None else ended)
+                      ended=terminated if ended is None else ended, decision=decision)
         shapes = self._shapes()
         idx = (self.ptr + np.arange(n)) % self.capacity  # wraps around: oldest rows are overwritten
         for k in FIELDS:
@@ -91,11 +100,22 @@ class ReplayBuffer:
             raise ValueError("ReplayBuffer.sample: the buffer is empty")
         idx = self.rng.integers(0, self.size, size=batch_size)
         if n_step == 1:
-            return Batch(**{k: torch.as_tensor(self._data[k][idx], device=device) for k in FIELDS if k != "ended"})
+            return Batch(**{k: torch.as_tensor(self._data[k][idx], device=device) for k in FIELDS
+                            if k not in ("ended", "decision")})
         return self.n_step_batch(idx, n_step, gamma, device)
 
-    def n_step_batch(self, idx: np.ndarray, n_step: int, gamma: float, device: str | torch.device = "cpu") -> Batch:
-        """Rows `idx` with n-step rewards, bootstrap inputs from the window's last row and discounts gamma^m."""
+    def sample_decisions(self, batch_size: int, gamma: float, device: str | torch.device = "cpu") -> Batch:
+        """Uniform with replacement over the decision rows, each with its chunk's target (module docstring)."""
+        rows = np.flatnonzero(self._data["decision"][: self.size])
+        if len(rows) == 0:
+            raise ValueError("ReplayBuffer.sample_decisions: no decision rows in the buffer")
+        return self.n_step_batch(rows[self.rng.integers(0, len(rows), size=batch_size)], MAX_HOLD, gamma, device,
+                                 until_decision=True)
+
+    def n_step_batch(self, idx: np.ndarray, n_step: int, gamma: float, device: str | torch.device = "cpu",
+                     until_decision: bool = False) -> Batch:
+        """Rows `idx` with n-step rewards, bootstrap inputs from the window's last row and discounts gamma^m;
+        `until_decision`: each window also closes before its env's next decision row."""
         d, stride = self._data, self.stride
         if stride <= 0:
             raise ValueError("ReplayBuffer.n_step_batch: needs rows added the same number (one per env) at a time"
@@ -107,6 +127,8 @@ class ReplayBuffer:
         for k in range(n_step):
             j = (idx + k * stride) % self.capacity
             ok = alive & (k * stride <= newest)
+            if until_decision and k > 0:
+                ok &= d["decision"][j] == 0
             ret += np.where(ok, disc * d["reward"][j], 0.0)
             disc = np.where(ok, disc * gamma, disc)
             last = np.where(ok, j, last)
@@ -139,6 +161,8 @@ class ReplayBuffer:
         self.stride = int(state.get("stride", 0))  # older states: set again by the next add
         for k in FIELDS:
             self._data[k][:] = 0.0
-            # older states have no `ended`: truncations unknown there, their terminations stand in
-            self._data[k][: self.size] = state[k] if k in state else state["terminated"]
+            # older states have no `ended`: truncations unknown there, their terminations stand in,
+            # and no `decision`: every row was one (a residual drawn each step)
+            self._data[k][: self.size] = state[k] if k in state else (
+                1.0 if k == "decision" else state["terminated"])
         self.rng.bit_generator.state = state["rng"]

@@ -137,7 +137,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
         return served_spi(model, task, base_info.obs_mode, execute, record)
 
     from scvla.checkpoint import load_weights
-    from scvla.policies.residual import ResidualPolicy, build_actor
+    from scvla.policies.residual import ResidualPolicy, build_actor, from_record
     from scvla.policies.spi import SPIPolicy
 
     res, t = info.residual, info.trained
@@ -152,7 +152,6 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
                   demo_hash=record["demo_hash"], base=record)
 
     def new_policy() -> ResidualPolicy:
-        return ResidualPolicy(SPIPolicy(model, task), actor, scale, execute=info.execute,
-                              action_low=sac["action_low"], action_high=sac["action_high"])
+        return from_record(SPIPolicy(model, task), actor, sac, scale, info.execute)
 
     return ServedPolicy("residual", task, _fields(model, task, base_info.obs_mode), 1, 1, record, new_policy)

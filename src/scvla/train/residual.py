@@ -128,6 +128,9 @@ class TrainResidualConfig:
     ('paper' recipe: 0)."""
     n_step: int = 1
     """Beyond the paper (ResFiT: 5): n-step TD targets, cut at episode ends ('paper' recipe: 1)."""
+    residual_hold: bool = False
+    """Beyond the paper: one residual per base chunk, held for its executed actions, learned from chunk-level
+    (semi-MDP) targets (`SACAlgorithm.residual_hold`; 'paper' recipe: off)."""
     residual_scale: Literal["table8", "spread"] = "table8"
     """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
     eta: str = "reference"
@@ -176,6 +179,9 @@ class TrainResidualConfig:
         except KeyError as e:
             raise ScvlaError(f"--eta {self.eta!r}: {e.args[0]}") from None
         get_task(self.task)  # an unknown task fails here, in one line
+        if self.residual_hold and self.n_step > 1:
+            raise ScvlaError(f"--residual-hold with --n-step {self.n_step}: a held residual's target already spans "
+                             "its chunk; drop --n-step")
         # Every override and their combination, checked now rather than at the first update; the base's action
         # spread (for derived residual scales) is not read yet, a stand-in of the right shape takes its place.
         self.sac_config(action_std=PARSE_TIME_ACTION_STD)
@@ -209,7 +215,8 @@ class TrainResidualConfig:
                                  critic_input="executed" if paper else self.critic_input,
                                  critic_layernorm=self.critic_layernorm and not paper,
                                  critic_warmup=0 if paper else self.critic_warmup,
-                                 n_step=1 if paper else self.n_step, **over)
+                                 n_step=1 if paper else self.n_step,
+                                 residual_hold=self.residual_hold and not paper, **over)
         except (KeyError, ValueError) as e:
             # "SACAlgorithm.batch_size must be ..." -> "--batch-size must be ...": the option the user typed
             msg = re.sub(r"SAC\w+\.(\w+)", lambda m: _flag(m.group(1)) if m.group(1) in SAC_OVERRIDES
@@ -283,6 +290,7 @@ class Transition:
     reward: np.ndarray  # (N,)
     terminated: np.ndarray  # (N,) bool
     ended: np.ndarray  # (N,) bool: terminated or truncated
+    decision: np.ndarray  # (N,) bool: a_res was drawn at t (always, unless held for a chunk)
 
 
 def _comparable(record: dict) -> dict:
@@ -323,10 +331,11 @@ class OnlineRefinement:
         self.ep_index = [0] * n  # index of the episode running in each env (its seed follows from it)
         # Training collection: the residual sampled with the agent's generator, lambda set per step.
         low, high = sac.algo.action_low, sac.algo.action_high
+        hold = sac.algo.residual_hold
         self.policy = ResidualPolicy(base, agent.actor, 0.0, cfg.execute, low, high,
-                                     num_envs=n, deterministic=False, generator=agent.generator)
+                                     num_envs=n, deterministic=False, generator=agent.generator, hold=hold)
         self.eval_policy = ResidualPolicy(SPIPolicy(base.model, cfg.task), agent.actor, schedule.lam_eval(),
-                                          cfg.execute, low, high)
+                                          cfg.execute, low, high, hold=hold)
         self.goals: list[Goal | None] = [None] * n
         self.pending: Transition | None = None
         self.lam = 0.0
@@ -378,7 +387,8 @@ class OnlineRefinement:
         p = self.pending
         o_w_next, a_base_next = self.policy.next_inputs(self.obs)
         self.rb.add(p.o_w, p.a_base, p.a_res, p.reward, o_w_next, a_base_next, p.terminated.astype(np.float32),
-                    lam=np.full(self.n, p.lam), ended=p.ended.astype(np.float32))
+                    lam=np.full(self.n, p.lam), ended=p.ended.astype(np.float32),
+                    decision=p.decision.astype(np.float32))
         self.pending = None
 
     def evaluate(self) -> None:
@@ -436,7 +446,8 @@ class OnlineRefinement:
         self.ep_len += 1
         self.pending = Transition(out.o_w, out.a_base, out.a_res, self.lam,
                                   np.array([float(x) for x in terms.total]), np.array([bool(x) for x in term]),
-                                  np.array([bool(a) or bool(b) for a, b in zip(term, trunc)]))
+                                  np.array([bool(a) or bool(b) for a, b in zip(term, trunc)]),
+                                  np.asarray(out.planned, dtype=bool) if self.sac.algo.residual_hold else np.ones(n, bool))
         for i in range(n):
             if term[i] or trunc[i]:
                 self.policy.end_episode(i, infos[i]["final_obs"])
@@ -463,7 +474,9 @@ class OnlineRefinement:
                 continue  # resumed without the buffer: refill first
             round_stats: dict[str, list[float]] = {}
             for _ in range(algo.updates_per_train):
-                stats = self.agent.update(self.rb.sample(algo.batch_size, n_step=algo.n_step, gamma=algo.gamma),
+                batch = (self.rb.sample_decisions(algo.batch_size, algo.gamma) if algo.residual_hold
+                         else self.rb.sample(algo.batch_size, n_step=algo.n_step, gamma=algo.gamma))
+                stats = self.agent.update(batch,
                                           lam=self.schedule.lam(self.step))
                 for k, v in stats.items():
                     round_stats.setdefault(k, []).append(v)
@@ -591,7 +604,8 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
               f"std {scale_note['base_pos_action_std']:.4f}; o_w {sac.algo.obs_norm}, "
               f"critic sees {sac.algo.critic_input}" + (", LayerNorm critics" if sac.algo.critic_layernorm else "")
               + (f", critic warm-up {sac.algo.critic_warmup} updates" if sac.algo.critic_warmup else "")
-              + (f", {sac.algo.n_step}-step targets" if sac.algo.n_step > 1 else ""))
+              + (f", {sac.algo.n_step}-step targets" if sac.algo.n_step > 1 else "")
+              + (f", one residual per chunk of {cfg.execute} (chunk-level targets)" if sac.algo.residual_hold else ""))
 
     # Algorithm 1, one iteration = one step of every env (num_envs transitions).
     try:
