@@ -139,3 +139,26 @@ def test_a_record_made_before_an_expected_entry_existed_stands_for_its_assumed_v
     assert unmet(s) == {}
     out.unlink()  # no record at all is never taken for an old one
     assert unmet(s) == {"policy.guidance": ("step", None)}
+
+
+def test_dry_run_says_a_stage_whose_outputs_exist_resumes(tmp_path, monkeypatch):
+    """Demos or a training made by hand with the plan's own command are not listed as work 'to run'."""
+    from scvla.pipeline.reproduce import dry_run_label
+    from scvla.pipeline.stages import StageRunner, assign_keys
+
+    monkeypatch.chdir(tmp_path)
+    stages = build_plan(ReproduceConfig(profile="cpu", only=("table1",), tasks="StackCube-v1"))
+    assign_keys(stages)
+    by = {s.name: s for s in stages}
+    for p in by["demos/StackCube-v1"].outputs:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("{}")
+    runner = StageRunner(tmp_path / "stages.json", adopt=adopt_existing)
+    needed = runner.needed(stages)
+    assert dry_run_label(runner, by["demos/StackCube-v1"], needed) == "resumes"
+    assert dry_run_label(runner, by["train-base/StackCube-v1/full/s42"], needed) == "to run"
+    run = by["train-base/StackCube-v1/full/s42"]
+    for p in run.outputs[:1]:  # a checkpoint without its train_summary: a training cut short, still to run
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("{}")
+    assert dry_run_label(runner, run, needed) == "to run"

@@ -247,6 +247,20 @@ def demo_set_notes(tasks: list[str], shipped: Path | None = None) -> list[str]:
     return notes
 
 
+def dry_run_label(runner: StageRunner, s: Stage, needed: set[str]) -> str:
+    """What `--dry-run` says of a stage. A needed demos or training stage whose outputs already exist (made
+    outside this runner, e.g. by hand with the same command) 'resumes': it finishes at once, it does not redo."""
+    st = runner.status(s)
+    if s.name not in needed:
+        return "not needed"
+    if st in ("done", "stale"):
+        return st
+    if not s.owned and s.argv[0] in ("demos", "train-base", "train-residual") and all(
+            Path(p).exists() for p in s.outputs):
+        return "resumes"
+    return "to run"
+
+
 def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     stages = build_plan(cfg)
     for line in demo_set_notes(resolve_tasks(cfg.tasks)):
@@ -258,13 +272,12 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
         needed = runner.needed(stages)  # records adoptions of earlier results, runs nothing
         counts: dict[str, int] = {}
         for i, s in enumerate(stages, 1):
-            st = runner.status(s)
-            st = "done" if st == "done" else ("stale" if st == "stale" else "to run") if s.name in needed \
-                else "not needed"
+            st = dry_run_label(runner, s, needed)
             counts[st] = counts.get(st, 0) + 1
             print(f"[{i:3d}/{len(stages)}] {st:10s} {s.name:42s} $ {s.command}")
         print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists;"
-              " 'stale': made by the same command at settings that have changed since)")
+              " 'stale': made by the same command at settings that have changed since; 'resumes': its outputs are "
+              "here, it only checks or finishes them)")
         return stages
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)
