@@ -1,9 +1,11 @@
-"""Paired comparison of Stage II options against their base on development seeds (scripts/dev_oar.sh studies).
+"""Paired comparison of options against their base on development seeds (scripts/dev_oar.sh Stage II studies,
+scripts/dev_stage1.sh Stage I studies).
 
 Each option is paired with its study's base.json episode by episode (same base seed, same evaluation seed);
 studies of several base seeds of one task are pooled the way `scvla report` pools training seeds (the report's
 own dev section compares within one study):
     PYTHONPATH=src .venv/bin/python scripts/dev_compare.py results/dev/oar_StackCube_b42_e8 [more studies ...]
+    PYTHONPATH=src .venv/bin/python scripts/dev_compare.py results/dev/stage1_StackCube_s42_e8 results/dev/stage1_StackCube_s43_e8
 Prints, per option: success per base seed, option - base with its 95% interval, sign-flip p and verdict, and
 the completion-length difference on episodes both succeed in. --json FILE also writes it (atomically).
 An option that refined other base weights than its study's base.json evaluated is left out.
