@@ -394,6 +394,10 @@ def test_a_chunk_level_residual_trains_records_its_decisions_and_evaluates_held(
     decision = np.asarray(state["buffer"]["decision"])
     assert 0 < decision.sum() < len(decision)  # held rows between the decisions
     assert decision.mean() == pytest.approx(1 / execute, abs=0.1)  # ~one per chunk (more where episodes restart)
+    from scvla.rl.diagnose import diagnose
+
+    c = diagnose(tmp_path / "held", samples=16)["critic"]  # on decision states, against their chunk targets
+    assert c["states"] == 16 and c["td_error_rms"] > 0 and c["q_std_over_residuals"] > 0
     pol = load_residual_policy(ckpt, TASK)
     assert pol.hold and pol.execute == execute
     env = ScvlaEnv(EnvConfig(task=TASK, max_episode_steps=12))

@@ -30,7 +30,7 @@ from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 from scvla.provenance import code_version
 from scvla.rl.config import SACConfig
-from scvla.rl.replay import ReplayBuffer
+from scvla.rl.replay import MAX_HOLD, ReplayBuffer
 from scvla.rl.rewards import rotate_to_world
 from scvla.rl.sac import OBS_DIM, OBS_SLICES, SACAgent
 from scvla.train.diagnostics import read_diagnostics
@@ -59,13 +59,13 @@ def _load(run: Path) -> tuple[dict, SACConfig, SACAgent, dict]:
     return meta, sac, agent, state
 
 
-def _buffer(sac: SACConfig, state: dict) -> dict[str, np.ndarray]:
+def _buffer(sac: SACConfig, state: dict) -> ReplayBuffer:
     buf = state.get("buffer")
     if not buf or not buf.get("size"):
         raise ScvlaError("the run's training state holds no replay buffer; nothing to diagnose yet")
     rb = ReplayBuffer(int(buf["capacity"]), int(buf["obs_dim"]), int(buf["act_dim"]))
     rb.load_state_dict(buf)
-    return {k: v[: rb.size] for k, v in rb._data.items()}
+    return rb
 
 
 def _min_q(agent: SACAgent, obs, a_base, a_res, lam) -> torch.Tensor:
@@ -74,16 +74,24 @@ def _min_q(agent: SACAgent, obs, a_base, a_res, lam) -> torch.Tensor:
 
 
 @torch.no_grad()
-def critic_report(agent: SACAgent, sac: SACConfig, data: dict[str, np.ndarray], samples: int = 2048,
-                  seed: int = 0) -> dict:
-    """Q's residual-dependent spread vs its TD error, and the residual's size, on main-phase replay states."""
+def critic_report(agent: SACAgent, sac: SACConfig, rb: ReplayBuffer, samples: int = 2048, seed: int = 0) -> dict:
+    """Q's residual-dependent spread vs its TD error, and the residual's size, on main-phase replay states (a
+    held residual: its decision states, with the chunk targets it learns from)."""
+    data = {k: v[: rb.size] for k, v in rb._data.items()}
     lam_train = float(sac.schedule.residual_scale_train)
-    main = np.flatnonzero(np.isclose(data["lam"], lam_train)) if lam_train > 0 else np.arange(len(data["lam"]))
+    main = np.isclose(data["lam"], lam_train) if lam_train > 0 else np.ones(len(data["lam"]), bool)
+    hold = sac.algo.residual_hold
+    main = np.flatnonzero(main & (data["decision"] > 0) if hold else main)
     if len(main) == 0:
         raise ScvlaError("no replayed transition from the main phase (lambda at its training value) yet")
     rng = np.random.default_rng(seed)
     idx = rng.choice(main, size=min(samples, len(main)), replace=False)
     t = {k: torch.as_tensor(v[idx]) for k, v in data.items()}
+    discount = torch.full((len(idx),), sac.algo.gamma)
+    if hold:  # the semi-MDP target of each decision: its chunk's reward sum, bootstrapped at the next decision
+        w = rb.n_step_batch(idx, MAX_HOLD, sac.algo.gamma, until_decision=True)
+        t.update(reward=w.reward, next_obs=w.next_obs, a_base_next=w.a_base_next, terminated=w.terminated)
+        discount = w.discount
     gen = torch.Generator().manual_seed(seed)
     lam = torch.as_tensor(lam_train)
 
@@ -93,11 +101,11 @@ def critic_report(agent: SACAgent, sac: SACConfig, data: dict[str, np.ndarray], 
     q_rand = torch.stack([_min_q(agent, t["obs"], t["a_base"], torch.rand(mu.shape, generator=gen) * 2 - 1, lam)
                           for _ in range(RANDOM_ACTIONS)])  # (K, B)
 
-    # One-step soft TD error of the online critic on the action that ran (what its loss measures).
+    # One-step (held: one-chunk) soft TD error of the online critic on the action that ran (what its loss measures).
     nxt, logp, _ = agent.actor(t["next_obs"], generator=gen)
     q1_next, q2_next = agent.critic_target(t["next_obs"], agent.critic_action(t["a_base_next"], nxt, lam))
     v_next = torch.min(q1_next, q2_next) - agent.alpha * logp
-    target = t["reward"] + sac.algo.gamma * (1.0 - t["terminated"]) * v_next
+    target = t["reward"] + discount * (1.0 - t["terminated"]) * v_next
     q1, q2 = agent.critic(t["obs"], agent.critic_action(t["a_base"], t["a_res"], t["lam"][:, None]))
     td_rms = float(torch.sqrt(0.5 * (((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean())))
 
@@ -122,7 +130,8 @@ def critic_report(agent: SACAgent, sac: SACConfig, data: dict[str, np.ndarray], 
         "q_gain_policy_vs_zero": float((q_policy - q_zero).mean()),
         "td_error_rms": td_rms,
         "reward_mean": float(data["reward"][main].mean()),
-        "q_fixed_point": float(data["reward"][main].mean() / (1.0 - sac.algo.gamma)),
+        "q_fixed_point": float(t["reward"].mean() / (1.0 - float(discount.mean())) if hold
+                               else data["reward"][main].mean() / (1.0 - sac.algo.gamma)),
         "a_res_abs_mean": mean_abs.round(4).tolist(),
         "a_res_saturated_frac": float((np.abs(mu_np) > 0.9).mean()),
         "a_res_bias_index": float(np.abs(mu_np.mean(0)).sum() / max(mean_abs.sum(), 1e-12)),
