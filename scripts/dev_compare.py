@@ -8,6 +8,7 @@ own dev section compares within one study):
     PYTHONPATH=src .venv/bin/python scripts/dev_compare.py results/dev/stage1_StackCube_s42_e8 results/dev/stage1_StackCube_s43_e8
 Prints, per option: success per base seed, option - base with its 95% interval, sign-flip p and verdict, and
 the completion-length difference on episodes both succeed in. --json FILE also writes it (atomically).
+--against NAME compares each option with the study's option NAME (e.g. the current default) instead of base.json.
 An option that refined other base weights than its study's base.json evaluated is left out.
 """
 
@@ -38,16 +39,20 @@ def main(args: list[str]) -> None:
     if "--json" in args:
         i = args.index("--json")
         out, args = Path(args[i + 1]), args[:i] + args[i + 2:]
+    ref = "base"
+    if "--against" in args:
+        i = args.index("--against")
+        ref, args = args[i + 1], args[:i] + args[i + 2:]
     studies = {Path(a): evaluations(Path(a)) for a in args}
-    options = sorted({name for files in studies.values() for name in files} - {"base"})
+    options = sorted({name for files in studies.values() for name in files} - {"base", ref})
     report = []
     for name in options:
         pairs = []  # (option, base) of each study that has both and pairs them on the same base weights
         for study, files in studies.items():
-            if name not in files or "base" not in files:
+            if name not in files or ref not in files:
                 continue
-            if same_base_weights(files[name], files["base"]):
-                pairs.append((files[name], files["base"]))
+            if ref != "base" or same_base_weights(files[name], files["base"]):
+                pairs.append((files[name], files[ref]))
             else:
                 print(f"{name}: {study} refines other base weights than its base.json evaluated: left out")
         if not pairs:
@@ -62,10 +67,10 @@ def main(args: list[str]) -> None:
         lo, hi = cmp_["ci95"]
         length = (f"; length {ln['length_diff']:+.1f} [{ln['length_ci95'][0]:+.1f}, {ln['length_ci95'][1]:+.1f}]"
                   f" ({ln['length_pairs']} pairs)") if ln else ""
-        print(f"{name:24s} base {row['base']} -> {row['option_success']}: {cmp_['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+        print(f"{name:24s} {ref} {row['base']} -> {row['option_success']}: {cmp_['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
               f" p={cmp_['p_value']:.3f} {cmp_['verdict']}{length}")
     if out is not None:
-        write_json_atomic(out, dict(studies=[str(s) for s in studies], comparisons=report))
+        write_json_atomic(out, dict(studies=[str(s) for s in studies], against=ref, comparisons=report))
 
 
 if __name__ == "__main__":
