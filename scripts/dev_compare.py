@@ -12,6 +12,7 @@ the completion-length difference on episodes both succeed in. --json FILE also w
 An option that refined other base weights than its study's base.json evaluated is left out.
 """
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -57,10 +58,12 @@ def main(args: list[str]) -> None:
                 print(f"{name}: {study} refines other base weights than its base.json evaluated: left out")
         if not pairs:
             continue
-        opt = [seed_result(o) for o, _ in pairs]
-        base = [seed_result(b) for _, b in pairs]
+        # Each study is its own pairing unit (two studies may share a base seed, e.g. on two machines' demo sets):
+        # pairs are keyed by study, never matched across studies.
+        opt = [dataclasses.replace(seed_result(o), train_seed=k) for k, (o, _) in enumerate(pairs)]
+        base = [dataclasses.replace(seed_result(b), train_seed=k) for k, (_, b) in enumerate(pairs)]
         cmp_, ln = paired_comparison(opt, base), paired_length(opt, base) or {}
-        row = dict(option=name, base_seeds=[b.train_seed for b in base],
+        row = dict(option=name, base_seeds=[seed_result(b).train_seed for _, b in pairs],
                    base=[round(sum(b.success.values()) / len(b.success), 3) for b in base],
                    option_success=[round(sum(o.success.values()) / len(o.success), 3) for o in opt], **cmp_, **ln)
         report.append(row)
