@@ -13,7 +13,7 @@ import scvla.data.shipped as shipped_mod
 from scvla.cli import main
 from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_dataset_episodes, load_manifest
-from scvla.data.shipped import SHIPPED_ROOT, planned_note, shipped_folder, verified_hash
+from scvla.data.shipped import SHIPPED_ROOT, install_shipped, planned_note, shipped_folder, verified_hash
 from scvla.envs import EnvConfig, make_env
 from scvla.errors import ScvlaError
 from scvla.profiles import get_profile
@@ -50,8 +50,9 @@ def test_the_paper_tasks_ship_what_reproduce_asks_for():
 
 
 @pytest.mark.parametrize("task", SHIPPED)
-def test_each_shipped_set_hashes_to_its_manifest(task):
-    assert verified_hash(SHIPPED_ROOT / task) == load_manifest(SHIPPED_ROOT / task)["demo_hash"]
+def test_each_shipped_set_hashes_to_its_manifest(task, tmp_path):
+    install_shipped(SHIPPED_ROOT / task, tmp_path / task)  # unpacks, and refuses a set that does not verify
+    assert verified_hash(tmp_path / task) == load_manifest(SHIPPED_ROOT / task)["demo_hash"]
 
 
 def test_other_requests_are_planned():
@@ -104,7 +105,7 @@ def test_a_tampered_shipped_set_is_refused_in_one_line(tmp_path, monkeypatch, no
     with pytest.raises(ScvlaError, match="git checkout datasets/") as e:
         make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)
     assert "\n" not in str(e.value)
-    assert not (out / "manifest.json").exists()  # nothing half-installed
+    assert not (out / "manifest.json").exists() and not (out / "trajectories.h5").exists()  # nothing half-installed
     mpath.write_text("{torn")
     with pytest.raises(ScvlaError, match="unreadable"):
         make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)

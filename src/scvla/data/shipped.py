@@ -7,23 +7,28 @@ table made over several machines needs one set of bytes: `scvla demos` installs 
 exactly what was asked for (state observations, seeds from 0, the shipped number of demos) and plans only
 otherwise, or with `--plan`. The shipped set is verified against its manifest's content hash when installed.
 
-    datasets/<task>/trajectories.h5   the demos, as `scvla demos` wrote them on the machine that planned them
-    datasets/<task>/manifest.json     that run's manifest (command, versions, planner stats, demo_hash)
+    datasets/<task>/trajectories.h5.xz  the demos as `scvla demos` wrote them where they were planned, xz-compressed
+                                        (2-3 MB per task instead of 4-6; the content hash does not see the bytes)
+    datasets/<task>/manifest.json       that run's manifest (command, versions, planner stats, demo_hash)
 """
 
 from __future__ import annotations
 
 import json
+import lzma
+import os
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 from scvla.data.format import MANIFEST_FILE, TRAJ_FILE, DemoHasher, load_dataset_episodes
 from scvla.errors import ScvlaError
-from scvla.io import atomic_path, write_json_atomic
+from scvla.io import write_json_atomic
 
 SHIPPED_ROOT = Path(__file__).resolve().parents[3] / "datasets"
 """The repository's `datasets/` (absent in an installed wheel: then every set is planned)."""
+PACKED = TRAJ_FILE + ".xz"
 SHIPPED_KEY = "shipped_from"
 """The manifest entry that marks an installed set (a path relative to the repository)."""
 
@@ -66,9 +71,8 @@ def verified_hash(folder: Path) -> str:
 
 
 def install_shipped(src: Path, folder: Path) -> Path:
-    """Copy a shipped set into `folder` (verified, atomically: the manifest is written last); returns `folder`.
-
-    A folder that already holds this set is left as it is, so re-running `scvla demos` costs nothing."""
+    """Unpack a shipped set into `folder`, verified before it lands there (the manifest is written last);
+    returns `folder`. A folder that already holds this set is left as it is, so re-running `scvla demos` is free."""
     shipped = json.loads((src / MANIFEST_FILE).read_text())
     try:
         here = json.loads((folder / MANIFEST_FILE).read_text())
@@ -76,9 +80,18 @@ def install_shipped(src: Path, folder: Path) -> Path:
         here = None
     if here is not None and here.get("demo_hash") == shipped["demo_hash"] and (folder / TRAJ_FILE).exists():
         return folder
-    demo_hash = verified_hash(src)
-    with atomic_path(folder / TRAJ_FILE) as tmp:
-        shutil.copyfile(src / TRAJ_FILE, tmp)
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".shipped-", dir=folder) as tmp:  # same filesystem: one rename
+        staged = Path(tmp)
+        try:
+            with lzma.open(src / PACKED) as f, open(staged / TRAJ_FILE, "wb") as out:
+                shutil.copyfileobj(f, out)
+        except (OSError, lzma.LZMAError) as e:
+            raise ScvlaError(f"{src / PACKED} is unreadable ({e}): restore it with `git checkout datasets/`, or plan "
+                             "the demos here with `scvla demos --plan`") from None
+        shutil.copyfile(src / MANIFEST_FILE, staged / MANIFEST_FILE)
+        demo_hash = verified_hash(staged)
+        os.replace(staged / TRAJ_FILE, folder / TRAJ_FILE)
     try:
         where = str(src.relative_to(SHIPPED_ROOT.parent))
     except ValueError:
