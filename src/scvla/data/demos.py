@@ -313,15 +313,12 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         raise ScvlaError(f"cannot create {folder / 'episodes'}: {e.strerror}; choose another --out") from None
     _check_settings(folder, cfg)
     log_path = folder / "attempts.jsonl"
-    shipped = shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
+    shipped = None if cfg.plan else shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
     if shipped is not None:
-        planned_here = log_path.exists() or any((folder / "episodes").glob("*.h5"))
-        if not cfg.plan and not planned_here:
+        if not (log_path.exists() or any((folder / "episodes").glob("*.h5"))):  # nothing planned here yet
             return install_shipped(shipped, folder)
-        if planned_here and not cfg.plan:
-            note = planned_note(folder, shipped)
-            if note:
-                print(note, file=sys.stderr)
+        if note := planned_note(folder, shipped):
+            print(note, file=sys.stderr)
     attempts = {r["seed"]: r for r in read_jsonl(log_path)}
     # An attempt logged as successful counts only if its episode file is intact.
     for seed, r in list(attempts.items()):

@@ -231,15 +231,11 @@ def demo_set_notes(tasks: list[str], shipped: Path | None = None) -> list[str]:
     Motion planning is a pure function of (task, seed, settings) on one machine, but not across machines, so the
     committed rows train on the shipped sets; a set planned here (`scvla demos --plan`) re-runs every row rather
     than being compared with them. Say it before the first stage starts."""
-    from scvla.data.shipped import SHIPPED_ROOT
+    from scvla.data.shipped import shipped_hash
 
     notes = []
     for t in tasks:
-        try:
-            here = json.loads((Path("data/demos") / t / "manifest.json").read_text()).get("demo_hash")
-            recorded = json.loads(((shipped or SHIPPED_ROOT) / t / "manifest.json").read_text()).get("demo_hash")
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-            continue
+        here, recorded = current_demo_hash([t]), shipped_hash([t], shipped)
         if here and recorded and here != recorded:
             notes.append(f"[reproduce] {t}: the demos here ({here}) are not the shipped set the committed results "
                          f"train on ({recorded}); their rows re-run on this set (demos planned on another CPU differ "
