@@ -6,6 +6,7 @@
 # The base is reproduce's own training of that seed (runs/base/<task>__full__s<seed>, trained first if absent).
 # One study per execution period (EXECUTE=5 ... ; default SPI_EXECUTE): results/dev/stage1_<task>_s<seed>_e<period>/
 # (the study made at the reference code's period 5 before the period was a choice is results/dev/stage1_<task>_s<seed>/).
+# PART=base or PART=option runs one half only, so the two trainings can go side by side on two cores.
 set -euo pipefail
 task=${1:?usage: dev_stage1.sh TASK SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
@@ -13,12 +14,15 @@ period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE;
 dev=results/dev/stage1_${task%-v*}_s${seed}_e${period}
 base="runs/base/${task}__full__s${seed}"
 mkdir -p "$dev"
-if [ ! -f "$dev/base.json" ]; then
+part=${PART:-both}
+case $part in both|base|option) ;; *) echo "PART=$part: use base, option or leave it unset" >&2; exit 2;; esac
+if [ "$part" != option ] && [ ! -f "$dev/base.json" ]; then
   [ -f "$base/train_summary.json" ] || $bin/scvla train-base --task "$task" --policy.ablation full --budget cpu \
     --seed "$seed" --no-progress
   $bin/scvla eval --checkpoint "$base/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
     --workers 1 --no-progress --out "$dev/base.json"
 fi
+[ "$part" = base ] && exit 0
 out="runs/dev/stage1_${task%-v*}_s${seed}_${name}"
 $bin/scvla train-base --task "$task" --budget cpu --seed "$seed" --out "$out" --no-progress "$@"
 $bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
