@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
-# Stage II evaluation scale lambda_eval on development seeds: one trained residual run evaluated at several scales,
-# paired by seed with its base (dev_oar.sh's base.json) -- an evaluation-time choice, no re-training.
-#   bash scripts/dev_oar_scale.sh TASK BASE_SEED [SCALE ...]     (default scales: 0.01 0.02)
+# Stage II evaluation scale lambda_eval on development seeds: one run of dev_oar.sh evaluated at other scales,
+# paired by seed with its study's base.json -- an evaluation-time choice, no re-training.
+#   bash scripts/dev_oar_scale.sh TASK BASE_SEED NAME [SCALE ...]     (default scales: 0.01 0.02)
+# BASE_LABEL and EXECUTE name the study as in dev_oar.sh.
 set -euo pipefail
-task=${1:?usage: dev_oar_scale.sh TASK BASE_SEED [SCALE...]}; seed=$2; shift 2
+task=${1:?usage: dev_oar_scale.sh TASK BASE_SEED NAME [SCALE...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
-base="runs/base/${task}__full__s${seed}/checkpoint"
-run="runs/residual/${task}__full__b${seed}__s0/checkpoint"
-dev=results/dev/oar_${task%-v*}_b${seed}
-mkdir -p "$dev"
-ev() { [ -f "$2" ] || $bin/scvla eval --checkpoint "$1" --task "$task" --episodes 50 --seed 3000000 --workers 1 \
-  --no-progress --out "$2" "${@:3}"; }
-ev "$base" "$dev/base.json"
-for s in ${@:-0.01 0.02}; do ev "$run" "$dev/lam_eval_$s.json" --residual-scale "$s"; done
+period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
+study=oar_${task%-v*}_b${seed}${BASE_LABEL:+_$BASE_LABEL}_e${period}
+run="runs/dev/${study}_${name}/checkpoint"
+dev=results/dev/$study
+[ -f "$dev/base.json" ] || { echo "$dev/base.json is missing: run scripts/dev_oar.sh for this study first" >&2; exit 2; }
+[ -d "$run" ] || { echo "$run is missing: run scripts/dev_oar.sh $task $seed $name first" >&2; exit 2; }
+for s in ${@:-0.01 0.02}; do
+  [ -f "$dev/${name}_lam_eval_$s.json" ] || $bin/scvla eval --checkpoint "$run" --task "$task" --episodes 50 \
+    --seed 3000000 --workers 1 --no-progress --out "$dev/${name}_lam_eval_$s.json" --residual-scale "$s"
+done
