@@ -3,7 +3,7 @@
 # the base and each Stage II option evaluated on the same 50 dev episodes, paired by seed.
 #   bash scripts/dev_oar.sh TASK BASE_SEED NAME [extra train-residual flags]
 #   e.g. bash scripts/dev_oar.sh StackCube-v1 42 critic_executed --critic-input executed
-# The base is reproduce's runs/base/<task>__full__s<seed>; BASE_RUN=<run folder> BASE_LABEL=<word> refines another
+# The base is reproduce's (train-base's default folder at --budget cpu); BASE_RUN=<run folder> BASE_LABEL=<word> refines another
 # (e.g. a Stage I option's run from dev_stage1.sh), kept as its own study: oar_<task>_b<seed>_<label>_e<period>/.
 # One study per execution period (EXECUTE=5 ... to choose; default SPI_EXECUTE), so every option in a study refines
 # the very base it is compared with: results/dev/oar_<task>_b<seed>_e<period>/ (the study made at the reference
@@ -11,10 +11,13 @@
 set -euo pipefail
 task=${1:?usage: dev_oar.sh TASK BASE_SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
-base="${BASE_RUN:-runs/base/${task}__full__s${seed}}/checkpoint"
+base_run=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
+tag=${base_run##*__s$seed}; tag=${tag//__/_}  # '' or e.g. _noise0.1: a base of another recipe is its own study
+base="${BASE_RUN:-$base_run}/checkpoint"
+[ -n "${BASE_LABEL:-}" ] && tag=""  # a study of another base run is named by its label alone
 if [ -n "${BASE_RUN:-}" ] && [ -z "${BASE_LABEL:-}" ]; then echo "BASE_RUN needs a BASE_LABEL to name its study" >&2; exit 2; fi
 period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
-study=oar_${task%-v*}_b${seed}${BASE_LABEL:+_$BASE_LABEL}_e${period}
+study=oar_${task%-v*}_b${seed}${tag}${BASE_LABEL:+_$BASE_LABEL}_e${period}
 dev=results/dev/$study
 mkdir -p "$dev"
 [ -f "$dev/base.json" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 --seed 3000000 \

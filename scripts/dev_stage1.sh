@@ -3,7 +3,8 @@
 # and without an option, both evaluated on the same 50 dev episodes, paired by seed (`scvla report` compares them).
 #   bash scripts/dev_stage1.sh TASK SEED NAME [extra train-base flags]
 #   e.g. bash scripts/dev_stage1.sh StackCube-v1 42 state_noise_0.1 --state-noise 0.1
-# The base is reproduce's own training of that seed (runs/base/<task>__full__s<seed>, trained first if absent).
+# The base is reproduce's own training of that seed (train-base's default folder at --budget cpu, trained first if
+# absent).
 # One study per execution period (EXECUTE=5 ... ; default SPI_EXECUTE): results/dev/stage1_<task>_s<seed>_e<period>/
 # (the study made at the reference code's period 5 before the period was a choice is results/dev/stage1_<task>_s<seed>/).
 # PART=base or PART=option runs one half only, so the two trainings can go side by side on two cores.
@@ -11,8 +12,9 @@ set -euo pipefail
 task=${1:?usage: dev_stage1.sh TASK SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
 period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
-dev=results/dev/stage1_${task%-v*}_s${seed}_e${period}
-base="runs/base/${task}__full__s${seed}"
+base=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
+tag=${base##*__s$seed}; tag=${tag//__/_}  # '' or e.g. _noise0.1: a base of another recipe is its own study
+dev=results/dev/stage1_${task%-v*}_s${seed}${tag}_e${period}
 mkdir -p "$dev"
 part=${PART:-both}
 case $part in both|base|option) ;; *) echo "PART=$part: use base, option or leave it unset" >&2; exit 2;; esac
@@ -23,7 +25,7 @@ if [ "$part" != option ] && [ ! -f "$dev/base.json" ]; then
     --workers 1 --no-progress --out "$dev/base.json"
 fi
 [ "$part" = base ] && exit 0
-out="runs/dev/stage1_${task%-v*}_s${seed}_${name}"
+out="runs/dev/stage1_${task%-v*}_s${seed}${tag}_${name}"
 $bin/scvla train-base --task "$task" --budget cpu --seed "$seed" --out "$out" --no-progress "$@"
 $bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
   --workers 1 --no-progress --out "$dev/${name}.json"

@@ -74,6 +74,19 @@ def test_old_checkpoints_get_the_defaults_they_were_read_with(spi_ckpt):
     assert (info.trained.seed, info.trained.demo_hash, info.trained.budget, info.spi.batch_size) == (None,) * 4
 
 
+def test_the_state_noise_a_base_trained_with_is_read_from_its_budget_or_its_flag(spi_ckpt):
+    """Since the budget names the noise (`BaseBudget.state_noise`) it is read there; a run made before that trained
+    with its own `--state-noise` flag, and one made before the flag existed with none."""
+    assert describe(spi_ckpt).spi.state_noise == 0.0  # nothing recorded: no noise
+    def with_train_config(**tc):
+        return lambda m: dict(m, train_config=dict(m["train_config"], **tc))
+    _edit(spi_ckpt, with_train_config(cfg=dict(seed=43, budget="tiny", state_noise=0.05)))
+    assert describe(spi_ckpt).spi.state_noise == 0.05
+    _edit(spi_ckpt, with_train_config(cfg=dict(seed=43, budget="tiny", state_noise=None),
+                                      budget=dict(batch_size=8, state_noise=0.1)))
+    assert describe(spi_ckpt).spi.state_noise == 0.1
+
+
 def test_residual_and_lerobot_checkpoints(tmp_path, spi_ckpt):
     res = tmp_path / "res"
     res.mkdir()

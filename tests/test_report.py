@@ -6,17 +6,21 @@ import pytest
 
 from scvla.eval.report import ReportConfig, write_report
 from scvla.policies.base import SPI_EXECUTE
+from scvla.profiles import PROFILES
 
 pytestmark = pytest.mark.unit
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
 
 
+NOISE = PROFILES["cpu"].base.state_noise  # a row made today: its base trained with today's cpu recipe
+
+
 def _result(task, ablation, successes, lengths):
     n = len(successes)
     ok = [l for s, l in zip(successes, lengths) if s]
     return dict(kind="eval", task=task,
-                policy=dict(kind="spi", ablation=ablation, budget="cpu", steps=12000, tasks=[task],
+                policy=dict(kind="spi", ablation=ablation, budget="cpu", steps=12000, tasks=[task], state_noise=NOISE,
                             train_code=dict(commit="abc1234def")),
                 summary=dict(episodes=n, successes=sum(successes), success_rate=sum(successes) / n,
                              success_ci95=[0.1, 0.9], mean_length_success=sum(ok) / len(ok) if ok else None),
@@ -64,7 +68,7 @@ def test_report_lerobot_rows_come_first(tmp_path):
 
 def _residual(task, variant, steps, successes, curve):
     r = _result(task, "full", successes, [100] * len(successes))
-    r["policy"] = dict(kind="residual", variant=variant, budget="cpu", steps=steps, tasks=[task],
+    r["policy"] = dict(kind="residual", variant=variant, budget="cpu", steps=steps, tasks=[task], base_state_noise=NOISE,
                        curves=dict(train=dict(columns=["env_step", "success", "length"], rows=curve),
                                    eval=dict(columns=["env_step", "success_rate", "mean_length"],
                                              rows=[[0.0, 0.5, 300.0], [20000.0, 0.7, 200.0], [30000.0, 0.9, 150.0]])))
@@ -180,9 +184,9 @@ def test_a_row_on_a_recorded_demo_set_drops_legacy_unrecorded_results(tmp_path):
     """A legacy result (no demo hash, other draw) never pools with, or blocks, the rows on the fixed demos."""
     root = tmp_path / "results"
     legacy = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
-    legacy["policy"].update(kind="residual", variant="full", steps=40_000)  # legacy residual results carry no train seed either
+    legacy["policy"].update(kind="residual", base_state_noise=NOISE, variant="full", steps=40_000)  # legacy residual results carry no train seed either
     new = _result("PlaceSphere-v1", "full", [1] * 5 + [0] * 5, [100] * 10)
-    new["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
+    new["policy"].update(kind="residual", base_state_noise=NOISE, variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
     base = _result("PlaceSphere-v1", "full", [0] * 10, [100] * 10)
     base["policy"].update(train_seed=42, demo_hash="sha256:bbbb")
     _write(root, "oar_cpu/PlaceSphere-v1__full.json", legacy)
@@ -206,7 +210,7 @@ def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_a
     """An OAR row trained when the base re-planned every 5 steps is not compared with a base row re-evaluated at 8."""
     root = tmp_path / "results"
     oar = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
-    oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
+    oar["policy"].update(kind="residual", base_state_noise=NOISE, variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
     oar["config"]["execute"] = SPI_EXECUTE - 3
     base = _result("PlaceSphere-v1", "full", [0] * 10, [100] * 10)
     base["policy"].update(train_seed=42, demo_hash="sha256:bbbb")
@@ -216,13 +220,40 @@ def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_a
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert not summary["comparisons"]
-    assert any("another execution period" in x for x in summary["refused"])
+    assert any("under other settings only" in x for x in summary["refused"])
     assert f"(per-task, cpu budget, execute {SPI_EXECUTE - 3})" in text  # the stale row shows its own period
     old_base = dict(base, config=dict(base["config"], execute=SPI_EXECUTE - 3))
     _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", old_base)  # both under the old period: compared
     write_report(ReportConfig(results=root))
     (c,) = json.loads((root / "summary.json").read_text())["comparisons"]
     assert c["diff"] == 1.0 and c["profile"] == "cpu"
+
+
+def test_rows_of_another_stage1_recipe_are_their_own_rows_compared_only_within_it(tmp_path):
+    """Bases trained before the cpu recipe's state noise (none recorded) are kept apart from today's: the table
+    shows them as their own row, and SPI vs plain DiT is compared within each recipe, never across."""
+    root = tmp_path / "results"
+    for noise, tag in ((NOISE, ""), (None, "__old")):  # None: recorded before evaluations named it
+        spi = _result("PlaceSphere-v1", "full", [1] * 10 if tag == "" else [1] * 5 + [0] * 5, [100] * 10)
+        dit = _result("PlaceSphere-v1", "no_both", [0] * 10, [100] * 10)
+        for r in (spi, dit):
+            r["policy"].update(train_seed=42, demo_hash="sha256:bbbb", state_noise=noise)
+            if noise is None:
+                del r["policy"]["state_noise"]
+        _write(root, f"base_cpu/PlaceSphere-v1__full__s42{tag}.json", spi)
+        _write(root, f"base_cpu/PlaceSphere-v1__no_both__s42{tag}.json", dit)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    assert len([r for r in summary["rows"] if r["method"] == "spi"]) == 2  # never pooled into one row
+    assert "(per-task, cpu budget, state noise 0)" in text and "(per-task, cpu budget)" in text
+    assert sorted(c["diff"] for c in summary["comparisons"]) == [0.5, 1.0]  # one comparison within each recipe
+    oar = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
+    oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
+    _write(root, "oar_cpu/PlaceSphere-v1__full__b42.json", oar)  # its base's noise unrecorded: the old recipe
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    (c,) = [c for c in summary["comparisons"] if c["a"].startswith("spi_oar")]
+    assert c["diff"] == 0.5  # against the base row of its own recipe (today's would give 0.0)
 
 
 def test_diagnosis_files_become_a_section(tmp_path):
@@ -251,6 +282,7 @@ def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
         _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", base)
         oar = _result("StackCube-v1", "full", [1] * 20, [90] * 20)
         oar["policy"] = dict(kind="residual", variant="full", budget="cpu", steps=40000, tasks=["StackCube-v1"],
+                             base_state_noise=NOISE,
                              train_seed=seed, demo_hash="sha256:aaaa", base_weights_hash=refined)
         _write(root, f"oar_cpu/StackCube-v1__full__b{seed}.json", oar)
         if seed == 43:  # the same mismatch inside a development study: no comparison is drawn
@@ -278,6 +310,7 @@ def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp
     for name, guidance in (("a", DEFAULT_GUIDANCE), ("b", other)):
         oar = _result("StackCube-v1", "full", [1] * 20, [90] * 20)
         oar["policy"] = dict(kind="residual", variant="full", budget="cpu", steps=40000, tasks=["StackCube-v1"],
+                             base_state_noise=NOISE,
                              train_seed=42, demo_hash="sha256:aaaa", guidance=guidance)
         _write(root, f"oar_cpu/{name}.json", oar)
     text = write_report(ReportConfig(results=root)).read_text()

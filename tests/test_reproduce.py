@@ -9,6 +9,7 @@ from scvla.errors import ScvlaError
 from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
 from scvla.pipeline.stages import unmet
 from scvla.policies.base import SPI_EXECUTE
+from scvla.profiles import PROFILES
 from scvla.rl.variants import DEFAULT_GUIDANCE
 
 pytestmark = pytest.mark.unit
@@ -28,7 +29,9 @@ def test_plan_covers_tables_and_fig6():
     oar = [n for n in names if n.startswith("eval-residual/StackCube-v1/full/")]
     assert oar == ["eval-residual/StackCube-v1/full/b42", "eval-residual/StackCube-v1/full/b43"]
     res = next(s for s in stages if s.name == "train-residual/StackCube-v1/full/b43")
-    assert res.argv[res.argv.index("--base") + 1] == "runs/base/StackCube-v1__full__s43/checkpoint"
+    tag = "__noise0.1"  # the cpu recipe's state noise names the base's folder, and so the residual's
+    assert res.argv[res.argv.index("--base") + 1] == f"runs/base/StackCube-v1__full__s43{tag}/checkpoint"
+    assert res.argv[res.argv.index("--out") + 1].startswith(f"runs/residual/StackCube-v1__full__b43{tag}__e")
     fig6 = {n.split("/")[1] for n in names if "/no_guidance+sparse/" in n or "/constant_eta/" in n}
     assert fig6 == {"PlaceSphere-v1", "PegInsertionSide-v1"}
     assert sum(1 for n in names if n.startswith("eval-base/all/")) == 8  # multi-task, evaluated per task
@@ -66,7 +69,8 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     assert not adopt_existing(stage)  # nothing there yet
     cmd = ["scvla", *stage.argv]
     cmd[cmd.index("--workers") + 1] = "2"  # workers do not change a result
-    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa", "steps": 12_000, "budget": "cpu"}
+    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:aaaa", "steps": 12_000, "budget": "cpu",
+              "state_noise": PROFILES["cpu"].base.state_noise}
     out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy,
                                "config": {"execute": SPI_EXECUTE}}))
     assert not adopt_existing(stage)  # no demo set made yet: its hash is unknown
@@ -103,14 +107,18 @@ def test_each_stage_names_the_settings_its_record_must_show():
     SPI, which execution period) it stands for, so a result from an older budget is re-run, never adopted."""
     stages = {s.name: s for s in build_plan(ReproduceConfig(profile="cpu"))}
     assert stages["train-base/StackCube-v1/full/s42"].expect == {"steps": 12_000}
+    noise = PROFILES["cpu"].base.state_noise
     assert stages["eval-base/StackCube-v1/full/s42"].expect == {"policy.steps": 12_000, "policy.budget": "cpu",
-                                                                 "config.execute": SPI_EXECUTE}
+                                                                 "config.execute": SPI_EXECUTE,
+                                                                 "policy.state_noise": noise}
+    # a row recorded before evaluations named the base's state noise was trained without
+    assert stages["eval-base/StackCube-v1/full/s42"].assume == {"policy.state_noise": 0.0}
     assert stages["train-residual/LiftPegUpright-v1/full/b42"].expect == {"steps": 48_000}
     res = stages["eval-residual/PlaceSphere-v1/constant_eta/b42"]
     assert res.expect == {"policy.steps": 16_000, "policy.budget": "cpu", "config.execute": SPI_EXECUTE,
-                          "policy.guidance": DEFAULT_GUIDANCE}
+                          "policy.guidance": DEFAULT_GUIDANCE, "policy.base_state_noise": noise}
     # a row recorded before runs named their guidance geometry trained with the reference code's
-    assert res.assume == {"policy.guidance": "step"}
+    assert res.assume == {"policy.guidance": "step", "policy.base_state_noise": 0.0}
     # OAR trains under its base's evaluation period, in a run folder that names it: a run made under another
     # period is a different run (kept), never resumed as this one
     train = stages["train-residual/LiftPegUpright-v1/full/b42"]

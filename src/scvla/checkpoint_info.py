@@ -66,6 +66,8 @@ class SPIBaseInfo:
     batch_size: int | None
     """Stage I batch size (training samples = step x batch_size)."""
     train_seconds: float | None
+    state_noise: float = 0.0
+    """Std of the state-noise augmentation it trained with (`TrainBaseConfig.state_noise`; unrecorded: none)."""
 
 
 @dataclass(frozen=True)
@@ -172,9 +174,12 @@ def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise ScvlaError(f"{path}: 'normalizer' is incomplete or malformed ({type(e).__name__}: {e}); use another "
                          "checkpoint or re-train") from None
-    budget = (meta.get("train_config") or {}).get("budget") or {}
+    train_config = meta.get("train_config") or {}
+    budget = train_config.get("budget") or {}
+    # the budget names the noise since it has had a default; before, the run's own flag did (or nothing: none)
+    noise = budget.get("state_noise", (train_config.get("cfg") or {}).get("state_noise") or 0.0)
     return SPIBaseInfo(policy, normalizer, meta["instructions"], meta.get("weights", "raw"), budget.get("batch_size"),
-                       meta.get("train_seconds"))
+                       meta.get("train_seconds"), float(noise))
 
 
 __all__ = ["KINDS", "LEROBOT", "RESIDUAL", "SPI_BASE", "CheckpointInfo", "LeRobotInfo", "Provenance", "ResidualInfo",

@@ -37,6 +37,9 @@ class BaseBudget:
     """Steps between validation passes."""
     ckpt_every: int
     """Steps between checkpoints."""
+    state_noise: float = 0.0
+    """Std of the Gaussian noise on the normalised state inputs of every batch (`TrainBaseConfig.state_noise`;
+    0: off, the paper's recipe). A base trained with another value names it in its run folder (`base_run_tag`)."""
 
 
 @dataclass(frozen=True)
@@ -124,8 +127,10 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
         # Stage I: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32 step on one thread (measured here;
         # reference.md section 4) is 12-22 min per task, so the eight per-task trainings of Tables 1 and 3 fit
         # in an afternoon two at a time.
+        # State noise 0.1: chosen on development seeds by the rule pre-registered in
+        # results/dev/preregistration_2026-12-17_s11.md (the evidence: results/dev/stage1_*_e8/).
         "cpu", dit_preset="cpu",
-        base=BaseBudget(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000),
+        base=BaseBudget(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000, state_noise=0.1),
         # Stage II: one task in well under 30 min (the arithmetic: `scvla.rl.config`); LiftPegUpright gets Table 8's
         # 6:5 ratio to StackCube; learning_starts and exploration_steps keep Table 8's fractions of the total.
         residual=ResidualBudget(total_steps={"StackCube-v1": 40_000, "PlaceSphere-v1": 40_000,

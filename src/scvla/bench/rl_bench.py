@@ -45,7 +45,7 @@ class RLBenchConfig:
 
     task: str = "PlaceSphere-v1"
     base: Path | None = None
-    """SPI base checkpoint (default: runs/base/<task>__full__s42/checkpoint, from `scvla train-base --budget cpu`)."""
+    """SPI base checkpoint (default: the folder `scvla train-base --task <task> --budget cpu` trains into)."""
     budget: str = "cpu"
     """SAC settings whose batch size / UTD / training frequency are timed."""
     steps: int = 2048
@@ -125,9 +125,10 @@ def _update_ms(batch_size: int, iters: int, budget: str, task: str) -> float:
 
 def run_rl_bench(cfg: RLBenchConfig) -> dict:
     from scvla.rl import sac_config_for
+    from scvla.train.base import TrainBaseConfig
 
     torch.set_num_threads(1)
-    base = Path(cfg.base or f"runs/base/{cfg.task}__full__s42/checkpoint")
+    base = Path(cfg.base or TrainBaseConfig(task=cfg.task, budget="cpu").run_dir() / "checkpoint")
     if not (base / "config.json").exists():
         raise ScvlaError(f"no base checkpoint at {base}: train one with `scvla train-base --task {cfg.task} "
                          "--budget cpu` or pass --base")

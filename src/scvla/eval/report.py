@@ -92,6 +92,17 @@ def _period_note(r: dict) -> str:
     return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
 
 
+def _recipe_note(r: dict) -> str:
+    """', state noise S' for a Stage I base (or a residual's base) trained with another state noise than its
+    budget's today (blank for today's): such rows are their own, compared only with rows of the same recipe."""
+    pol = r["policy"]
+    noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
+    noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
+    profile = PROFILES.get(pol.get("budget") or "")
+    default = profile.base.state_noise if profile is not None else 0.0
+    return f", state noise {noise:g}" if noise != default else ""
+
+
 def _row_key(r: dict) -> tuple[str, str, str]:
     pol = r["policy"]
     kind = pol.get("kind", "spi")
@@ -108,6 +119,7 @@ def _row_key(r: dict) -> tuple[str, str, str]:
             scope += f", {guidance} guidance"
     if kind in ("spi", "residual"):
         scope += _period_note(r)  # made under another execution period: its own row, compared only within it
+        scope += _recipe_note(r)  # trained with another Stage I state noise: the same
     return kind, variant, scope
 
 
@@ -292,7 +304,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                 if ra is not None and rb is None and any(
                         task in rows_b for (k, v, st), rows_b in by_kv.items()
                         if (k, v) == b and st != setting and st.split(", ")[0] == setting.split(", ")[0]):
-                    refused.append(f"{label}: {_name_of(*b)} was evaluated under another execution period only "
+                    refused.append(f"{label}: {_name_of(*b)} was evaluated under other settings only "
                                    "(`scvla reproduce` re-makes the stale rows)")
                     continue
                 if ra is None or rb is None:

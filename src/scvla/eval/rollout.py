@@ -303,19 +303,19 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     budget_changes=info.lerobot.budget_changes, train_code=t.code, tasks=info.tasks)
     if info.kind == RESIDUAL:
         res = info.residual
-        base_seed, base_hash = None, None  # the base may be gone: the record still names it
+        base_seed, base_hash, base_noise = None, None, None  # the base may be gone: the record still names it
         if res.base_checkpoint.exists():
-            base = describe(res.base_checkpoint, (SPI_BASE,)).trained
-            base_seed, base_hash = base.seed, base.demo_hash
+            base = describe(res.base_checkpoint, (SPI_BASE,))
+            base_seed, base_hash, base_noise = base.trained.seed, base.trained.demo_hash, base.spi.state_noise
         return dict(kind="residual", variant=res.variant, checkpoint=ckpt, steps=t.step, budget=t.budget,
                     base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
-                    demo_hash=base_hash, base_weights_hash=res.base_weights_hash,
+                    demo_hash=base_hash, base_state_noise=base_noise, base_weights_hash=res.base_weights_hash,
                     guidance=res.guidance,
                     residual_scale_eval=res.sac["residual_scale_eval"], train_code=t.code, tasks=info.tasks,
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,
-                budget=t.budget, train_code=t.code, tasks=info.tasks)
+                budget=t.budget, state_noise=info.spi.state_noise, train_code=t.code, tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:

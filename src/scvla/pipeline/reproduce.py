@@ -39,6 +39,7 @@ from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
 from scvla.rl.config import TABLE8
 from scvla.rl.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
+from scvla.train.base import base_run_dir, base_run_tag
 
 GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
@@ -85,6 +86,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
     # `--budget cpu` is the same command whatever the profile says today, so each stage also names the step count
     # its record must show (`Stage.expect`): results made at an older budget are re-run, not adopted.
     base_steps = profile.base.steps
+    # ... and the base's recipe beyond the paper (the state noise) names its run folder, so a base trained at
+    # another recipe keeps its folder and is never resumed as this one; its rows are re-made from the new run.
+    noise = profile.base.state_noise
     tasks = resolve_tasks(cfg.tasks)
     unknown = [t for t in tasks if t not in PAPER_TASK_SPECS]
     if unknown:
@@ -102,7 +106,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
 
     def base(t: str, ablation: str, seed: int = 42) -> str:
         needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
-        run = Path("runs/base") / f"{t}__{ablation}__s{seed}"
+        run = base_run_dir(t, ablation, seed, noise)
         name = f"train-base/{t}/{ablation}/s{seed}"
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
                          "--seed", str(seed), "--no-progress"],
@@ -115,8 +119,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         on = on or t
         out = res_base / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else ""), trained,
-                  Path("runs/base") / f"{t}__{ablation}__s{seed}" / "checkpoint", on, out, prof,
-                  {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE}))
+                  base_run_dir(t, ablation, seed, noise) / "checkpoint", on, out, prof,
+                  {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
+                   "policy.state_noise": noise}, assume={"policy.state_noise": 0.0}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
         trained = base(t, "full", seed)
@@ -124,11 +129,12 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         # disk), not one to resume; its evaluation row is re-made from the new run.
         # ... and its guidance geometry, where it is not the reference code's (whose runs keep their folders).
         geometry = "" if DEFAULT_GUIDANCE == REFERENCE_GUIDANCE else f"__g{DEFAULT_GUIDANCE}"
-        run = Path("runs/residual") / f"{t}__{file_name(variant)}__b{seed}__e{SPI_EXECUTE}{geometry}__s0"
+        run = (Path("runs/residual") /
+               f"{t}__{file_name(variant)}__b{seed}{base_run_tag(noise)}__e{SPI_EXECUTE}{geometry}__s0")
         extra = ["--total-steps", str(steps)] if steps else []
         env_steps = steps or profile.residual.steps_for(t, TABLE8[t][0])
         add(Stage(f"train-residual/{t}/{variant}/b{seed}",
-                  ["train-residual", "--base", str(Path("runs/base") / f"{t}__full__s{seed}" / "checkpoint"), "--task",
+                  ["train-residual", "--base", str(base_run_dir(t, "full", seed, noise) / "checkpoint"), "--task",
                    t, "--budget", budget, "--execute", str(SPI_EXECUTE), "--out", str(run), "--no-progress", *extra,
                    *flags],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False,
@@ -136,7 +142,8 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         add(_eval(f"eval-residual/{t}/{variant}/b{seed}", f"train-residual/{t}/{variant}/b{seed}", run / "checkpoint",
                   t, res_oar / f"{t}__{file_name(variant)}__b{seed}.json", prof,
                   {"policy.steps": env_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
-                   "policy.guidance": DEFAULT_GUIDANCE}, assume={"policy.guidance": REFERENCE_GUIDANCE}))
+                   "policy.guidance": DEFAULT_GUIDANCE, "policy.base_state_noise": noise},
+                  assume={"policy.guidance": REFERENCE_GUIDANCE, "policy.base_state_noise": 0.0}))
 
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]

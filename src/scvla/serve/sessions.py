@@ -96,7 +96,8 @@ def _spi_record(info: CheckpointInfo) -> dict:
     t = info.trained
     return dict(kind="spi", name=info.folder.parent.name, step=t.step, tasks=info.tasks, obs_mode=info.obs_mode,
                 ablation=info.spi.policy.ablation, budget=t.budget, train_seed=t.seed, demo_hash=t.demo_hash,
-                weights=info.spi.weights, ds_horizon=info.ds_horizon, train_code=t.code)
+                weights=info.spi.weights, state_noise=info.spi.state_noise, ds_horizon=info.ds_horizon,
+                train_code=t.code)
 
 
 def _fields(model, task: str, obs_mode: str) -> list[P.ObsField]:

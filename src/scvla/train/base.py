@@ -60,10 +60,11 @@ class TrainBaseConfig:
     val_frames: int = 256
     num_threads: int = 1
     """Torch threads per process (run independent trainings side by side, one thread each)."""
-    state_noise: float = 0.0
+    state_noise: float | None = None
     """Beyond the paper: std of Gaussian noise added to the normalised state and proprio inputs of every training
-    batch, targets untouched (0: off, the paper's). Motion-planned demos never leave their path; the noise shows
-    the policy states near it, a cheap stand-in for recovery data against closed-loop drift."""
+    batch, targets untouched (0: off, the paper's; None: the budget's, `BaseBudget.state_noise`). Motion-planned
+    demos never leave their path; the noise shows the policy states near it, a cheap stand-in for recovery data
+    against closed-loop drift."""
     ema: bool = True
     """Evaluate an exponential moving average of the weights (decay 1 - (1 + step)^-0.75, capped at 0.9999: the
     schedule of ManiSkill's diffusion-policy baseline). The checkpoint's weights are the average; the raw weights
@@ -80,7 +81,7 @@ class TrainBaseConfig:
     def __post_init__(self):
         if not resolve_tasks(self.task):  # an unknown task fails here, in one line
             raise ScvlaError(f"--task {self.task!r}: name at least one task")
-        if not (self.state_noise >= 0.0 and np.isfinite(self.state_noise)):
+        if self.state_noise is not None and not (self.state_noise >= 0.0 and np.isfinite(self.state_noise)):
             raise ScvlaError(f"--state-noise {self.state_noise}: must be a finite std >= 0 (0: off)")
         checks.at_least("--steps", self.steps, 1)
         checks.at_least("--batch-size", self.batch_size, 1)
@@ -98,15 +99,25 @@ class TrainBaseConfig:
         if self.out is not None:
             return self.out
         name = "all" if self.task == "all" else self.task.replace(",", "+")
-        return Path("runs/base") / f"{name}__{self.policy.ablation}__s{self.seed}"
+        return base_run_dir(name, self.policy.ablation, self.seed, self.resolved()["state_noise"])
 
     def resolved(self) -> dict:
         b = dataclasses.asdict(PROFILES[self.budget].base)
-        if self.steps is not None:
-            b["steps"] = self.steps
-        if self.batch_size is not None:
-            b["batch_size"] = self.batch_size
+        for k in ("steps", "batch_size", "state_noise"):
+            if getattr(self, k) is not None:
+                b[k] = getattr(self, k)
         return b
+
+
+def base_run_tag(state_noise: float) -> str:
+    """What a run folder adds for a recipe beyond the paper's, so a base trained otherwise keeps its own folder
+    (and is never resumed as this one): '' or '__noise0.1'."""
+    return "" if state_noise == 0 else f"__noise{state_noise:g}"
+
+
+def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float) -> Path:
+    """runs/base/<task>__<ablation>__s<seed>[__noise<std>]: the default folder of a Stage I training."""
+    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise)}"
 
 
 EMA_POWER, EMA_MAX = 0.75, 0.9999
@@ -202,7 +213,12 @@ def _comparable(record: dict | None) -> dict | None:
     defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
     cfg = {k: v for k, v in with_defaults(record["cfg"], defaults).items()
            if k not in ("progress", "resume", "num_threads", "snapshot_every")}
-    return dict(record, cfg=cfg)
+    # The noise a run trains with is the budget's entry; a run recorded before the budget named it trained with its
+    # own flag (or none). So `--state-noise 0.1` and a budget default of 0.1 are the same run.
+    budget = dict(record.get("budget") or {})
+    budget.setdefault("state_noise", cfg.get("state_noise") or 0.0)
+    cfg.pop("state_noise", None)
+    return dict(record, cfg=cfg, budget=budget)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -344,7 +360,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     t0 = time.time()
     for step in range(start, steps):
         idx = train_idx[torch.randint(len(train_idx), (per_rank,), generator=gen).numpy()]
-        batch = augment_states(_collate(ds, idx), cfg.state_noise, gen)
+        batch = augment_states(_collate(ds, idx), budget["state_noise"], gen)
         losses = train_model(batch)  # forward() is the loss, so DDP syncs the gradients
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
