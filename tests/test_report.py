@@ -245,7 +245,7 @@ def test_rows_of_another_stage1_recipe_are_their_own_rows_compared_only_within_i
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert len([r for r in summary["rows"] if r["method"] == "spi"]) == 2  # never pooled into one row
-    assert "(per-task, cpu budget, state noise 0)" in text and "(per-task, cpu budget)" in text
+    assert "(per-task, cpu budget, no state noise)" in text and "(per-task, cpu budget)" in text
     assert sorted(c["diff"] for c in summary["comparisons"]) == [0.5, 1.0]  # one comparison within each recipe
     oar = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
     oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")

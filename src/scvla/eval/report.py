@@ -93,14 +93,16 @@ def _period_note(r: dict) -> str:
 
 
 def _recipe_note(r: dict) -> str:
-    """', state noise S' for a Stage I base (or a residual's base) trained with another state noise than its
+    """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
     budget's today (blank for today's): such rows are their own, compared only with rows of the same recipe."""
     pol = r["policy"]
     noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")
     default = profile.base.state_noise if profile is not None else 0.0
-    return f", state noise {noise:g}" if noise != default else ""
+    if noise == default:
+        return ""
+    return ", no state noise" if noise == 0 else f", state noise {noise:g}"
 
 
 def _row_key(r: dict) -> tuple[str, str, str]:
