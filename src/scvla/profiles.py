@@ -124,9 +124,9 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
         reproduce=ReproduceSettings(fig6_steps=None),
     ),
     Profile(
-        # Stage I: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32 step on one thread (measured here;
-        # reference.md section 4) is 12-22 min per task, so the eight per-task trainings of Tables 1 and 3 fit
-        # in an afternoon two at a time.
+        # Stage I: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32 step on one thread (reference.md
+        # section 4); with two trainings side by side on this 2-core machine a training takes 27-32 min (measured
+        # 2026-12-17), so Tables 1 and 3 (48 trainings) are about 12 hours, in resumable pieces.
         # State noise 0.1: chosen on development seeds by the rule pre-registered in
         # results/dev/preregistration_2026-12-17_s11.md (the evidence: results/dev/stage1_*_e8/).
         "cpu", dit_preset="cpu",
