@@ -230,10 +230,11 @@ def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_a
 
 
 def test_rows_of_another_stage1_recipe_are_their_own_rows_compared_only_within_it(tmp_path):
-    """Bases trained before the cpu recipe's state noise (none recorded) are kept apart from today's: the table
-    shows them as their own row, and SPI vs plain DiT is compared within each recipe, never across."""
+    """Bases trained with another state noise than the cpu recipe's are kept apart from today's: the table shows
+    them as their own row, and SPI vs plain DiT (and OAR vs its base) is compared within each recipe, never across."""
     root = tmp_path / "results"
-    for noise, tag in ((NOISE, ""), (None, "__old")):  # None: recorded before evaluations named it
+    other = 0.1 if NOISE == 0 else None  # None: an evaluation made before they named it (so: no noise)
+    for noise, tag in ((NOISE, ""), (other, "__other")):
         spi = _result("PlaceSphere-v1", "full", [1] * 10 if tag == "" else [1] * 5 + [0] * 5, [100] * 10)
         dit = _result("PlaceSphere-v1", "no_both", [0] * 10, [100] * 10)
         for r in (spi, dit):
@@ -245,11 +246,13 @@ def test_rows_of_another_stage1_recipe_are_their_own_rows_compared_only_within_i
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert len([r for r in summary["rows"] if r["method"] == "spi"]) == 2  # never pooled into one row
-    assert "(per-task, cpu budget, no state noise)" in text and "(per-task, cpu budget)" in text
+    label = "state noise 0.1" if NOISE == 0 else "no state noise"
+    assert f"(per-task, cpu budget, {label})" in text and "(per-task, cpu budget)" in text
     assert sorted(c["diff"] for c in summary["comparisons"]) == [0.5, 1.0]  # one comparison within each recipe
     oar = _result("PlaceSphere-v1", "full", [1] * 10, [100] * 10)
-    oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb")
-    _write(root, "oar_cpu/PlaceSphere-v1__full__b42.json", oar)  # its base's noise unrecorded: the old recipe
+    oar["policy"].update(kind="residual", variant="full", steps=40_000, train_seed=42, demo_hash="sha256:bbbb",
+                         base_state_noise=other)
+    _write(root, "oar_cpu/PlaceSphere-v1__full__b42.json", oar)  # refines a base of the other recipe
     write_report(ReportConfig(results=root))
     summary = json.loads((root / "summary.json").read_text())
     (c,) = [c for c in summary["comparisons"] if c["a"].startswith("spi_oar")]

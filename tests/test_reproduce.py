@@ -11,6 +11,7 @@ from scvla.pipeline.stages import unmet
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
 from scvla.rl.variants import DEFAULT_GUIDANCE
+from scvla.train.base import base_run_tag
 
 pytestmark = pytest.mark.unit
 
@@ -29,7 +30,8 @@ def test_plan_covers_tables_and_fig6():
     oar = [n for n in names if n.startswith("eval-residual/StackCube-v1/full/")]
     assert oar == ["eval-residual/StackCube-v1/full/b42", "eval-residual/StackCube-v1/full/b43"]
     res = next(s for s in stages if s.name == "train-residual/StackCube-v1/full/b43")
-    tag = "__noise0.1"  # the cpu recipe's state noise names the base's folder, and so the residual's
+    tag = base_run_tag(PROFILES["cpu"].base.state_noise)  # a recipe's state noise names the base's folder, and so
+    # the residual's (none at today's cpu recipe)
     assert res.argv[res.argv.index("--base") + 1] == f"runs/base/StackCube-v1__full__s43{tag}/checkpoint"
     assert res.argv[res.argv.index("--out") + 1].startswith(f"runs/residual/StackCube-v1__full__b43{tag}__e")
     fig6 = {n.split("/")[1] for n in names if "/no_guidance+sparse/" in n or "/constant_eta/" in n}
@@ -170,3 +172,23 @@ def test_dry_run_says_a_stage_whose_outputs_exist_resumes(tmp_path, monkeypatch)
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text("{}")
     assert dry_run_label(runner, run, needed) == "to run"
+
+
+def test_a_profile_whose_recipe_adds_state_noise_trains_and_refines_bases_in_their_own_folders(monkeypatch):
+    """Were the cpu recipe to add state noise, its bases (and the residuals on them) would train in folders that
+    name it, never resuming the noise-free runs, and its rows would expect the noise in their records."""
+    import dataclasses
+
+    import scvla.pipeline.reproduce as rp
+
+    cpu = PROFILES["cpu"]
+    noisy = dataclasses.replace(cpu, base=dataclasses.replace(cpu.base, state_noise=0.1))
+    monkeypatch.setitem(rp.PROFILES, "cpu", noisy)
+    stages = {s.name: s for s in build_plan(ReproduceConfig(profile="cpu", only=("table1",), tasks="StackCube-v1"))}
+    ev = stages["eval-base/StackCube-v1/full/s42"]
+    assert ev.argv[ev.argv.index("--checkpoint") + 1] == "runs/base/StackCube-v1__full__s42__noise0.1/checkpoint"
+    assert ev.expect["policy.state_noise"] == 0.1 and ev.assume == {"policy.state_noise": 0.0}
+    res = stages["train-residual/StackCube-v1/full/b42"]
+    assert res.argv[res.argv.index("--base") + 1] == "runs/base/StackCube-v1__full__s42__noise0.1/checkpoint"
+    assert "__b42__noise0.1__e" in res.argv[res.argv.index("--out") + 1]
+    assert stages["eval-residual/StackCube-v1/full/b42"].expect["policy.base_state_noise"] == 0.1

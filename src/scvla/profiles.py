@@ -127,10 +127,11 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
         # Stage I: 12k steps of the 128 x 4 DiT at 60-110 ms per batch-32 step on one thread (reference.md
         # section 4); with two trainings side by side on this 2-core machine a training takes 27-32 min (measured
         # 2026-12-17), so Tables 1 and 3 (48 trainings) are about 12 hours, in resumable pieces.
-        # State noise 0.1: chosen on development seeds by the rule pre-registered in
-        # results/dev/preregistration_2026-12-17_s11.md (the evidence: results/dev/stage1_*_e8/).
+        # No state noise: `--state-noise 0.1` helped StackCube on development seeds but not LiftPegUpright
+        # (results/dev/stage1_*_e8/), so by the rule fixed beforehand (results/dev/preregistration_2026-12-17_s11.md)
+        # it stays an option.
         "cpu", dit_preset="cpu",
-        base=BaseBudget(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000, state_noise=0.1),
+        base=BaseBudget(steps=12_000, batch_size=32, val_every=2_000, ckpt_every=1_000, state_noise=0.0),
         # Stage II: one task in well under 30 min (the arithmetic: `scvla.rl.config`); LiftPegUpright gets Table 8's
         # 6:5 ratio to StackCube; learning_starts and exploration_steps keep Table 8's fractions of the total.
         residual=ResidualBudget(total_steps={"StackCube-v1": 40_000, "PlaceSphere-v1": 40_000,
