@@ -220,7 +220,7 @@ def test_rows_under_another_execution_period_are_kept_apart_and_never_compared_a
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert not summary["comparisons"]
-    assert any(f"only under other settings (execute {SPI_EXECUTE - 3};" in x for x in summary["refused"])
+    assert any("only under other settings (today's;" in x for x in summary["refused"])
     assert f"(per-task, cpu budget, execute {SPI_EXECUTE - 3})" in text  # the stale row shows its own period
     old_base = dict(base, config=dict(base["config"], execute=SPI_EXECUTE - 3))
     _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", old_base)  # both under the old period: compared

@@ -303,8 +303,9 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
             for task in TASKS:
                 ra, rb = by_task.get(task), other.get(task)
                 label = f"{_name_of(*a)} vs {_name_of(*b)} on {SHORT[task]} ({setting.replace(' budget', ' profile')})"
-                elsewhere = sorted(st.split(", ", 1)[1] for (k, v, st), rows_b in by_kv.items()
-                                   if (k, v) == b and st != setting and ", " in st and task in rows_b
+                elsewhere = sorted(st.split(", ", 1)[1] if ", " in st else "today's"
+                                   for (k, v, st), rows_b in by_kv.items()
+                                   if (k, v) == b and st != setting and task in rows_b
                                    and st.split(", ")[0] == setting.split(", ")[0])
                 if ra is not None and rb is None and elsewhere:
                     refused.append(f"{label}: {_name_of(*b)} has rows only under other settings "
