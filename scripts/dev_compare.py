@@ -14,12 +14,14 @@ An option that refined other base weights than its study's base.json evaluated i
 
 import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 
 from scvla.eval.compare import paired_comparison, paired_length
 from scvla.eval.report import same_base_weights, seed_result
 from scvla.io import write_json_atomic
+from scvla.provenance import code_version
 
 
 def evaluations(study: Path) -> dict[str, dict]:
@@ -73,7 +75,9 @@ def main(args: list[str]) -> None:
         print(f"{name:24s} {ref} {row['base']} -> {row['option_success']}: {cmp_['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
               f" p={cmp_['p_value']:.3f} {cmp_['verdict']}{length}")
     if out is not None:
-        write_json_atomic(out, dict(studies=[str(s) for s in studies], against=ref, comparisons=report))
+        command = shlex.join(["python", "scripts/dev_compare.py", *sys.argv[1:]])
+        write_json_atomic(out, dict(studies=[str(s) for s in studies], against=ref, comparisons=report,
+                                    command=command, code=code_version()))
 
 
 if __name__ == "__main__":
