@@ -6,12 +6,9 @@
 set -euo pipefail
 task=${1:?usage: dev_eval.sh TASK BASE_SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
-base_run=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
-tag=${base_run##*__s$seed}; tag=${tag//__/_}  # '' or e.g. _noise0.1: a base of another recipe is its own study
-base="${BASE_RUN:-$base_run}/checkpoint"
-[ -n "${BASE_LABEL:-}" ] && tag=""  # a study of another base run (BASE_RUN) is named by its label alone
-if [ -n "${BASE_RUN:-}" ] && [ -z "${BASE_LABEL:-}" ]; then echo "BASE_RUN needs a BASE_LABEL to name its study" >&2; exit 2; fi
-dev=results/dev/execute_${task%-v*}_b${seed}${tag}${BASE_LABEL:+_$BASE_LABEL}
+source "$(dirname "$0")/dev_base.sh"  # base_run, tag
+base="$base_run/checkpoint"
+dev=results/dev/execute_${task%-v*}_b${seed}${tag}
 mkdir -p "$dev"
 ev() { out=$1; shift; [ -f "$out" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 \
   --seed 3000000 --workers 1 --no-progress --out "$out" "$@"; }

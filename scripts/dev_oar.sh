@@ -11,13 +11,10 @@
 set -euo pipefail
 task=${1:?usage: dev_oar.sh TASK BASE_SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
-base_run=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
-tag=${base_run##*__s$seed}; tag=${tag//__/_}  # '' or e.g. _noise0.1: a base of another recipe is its own study
-base="${BASE_RUN:-$base_run}/checkpoint"
-[ -n "${BASE_LABEL:-}" ] && tag=""  # a study of another base run is named by its label alone
-if [ -n "${BASE_RUN:-}" ] && [ -z "${BASE_LABEL:-}" ]; then echo "BASE_RUN needs a BASE_LABEL to name its study" >&2; exit 2; fi
+source "$(dirname "$0")/dev_base.sh"  # base_run, tag
+base="$base_run/checkpoint"
 period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
-study=oar_${task%-v*}_b${seed}${tag}${BASE_LABEL:+_$BASE_LABEL}_e${period}
+study=oar_${task%-v*}_b${seed}${tag}_e${period}
 dev=results/dev/$study
 mkdir -p "$dev"
 [ -f "$dev/base.json" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 --seed 3000000 \

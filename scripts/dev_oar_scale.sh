@@ -7,10 +7,8 @@ set -euo pipefail
 task=${1:?usage: dev_oar_scale.sh TASK BASE_SEED NAME [SCALE...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
 period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
-base_run=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
-tag=${base_run##*__s$seed}; tag=${tag//__/_}
-[ -n "${BASE_LABEL:-}" ] && tag=""  # a study of another base run is named by its label alone (dev_oar.sh)
-study=oar_${task%-v*}_b${seed}${tag}${BASE_LABEL:+_$BASE_LABEL}_e${period}
+source "$(dirname "$0")/dev_base.sh"  # tag (the study name, as dev_oar.sh names it)
+study=oar_${task%-v*}_b${seed}${tag}_e${period}
 run="runs/dev/${study}_${name}/checkpoint"
 dev=results/dev/$study
 [ -f "$dev/base.json" ] || { echo "$dev/base.json is missing: run scripts/dev_oar.sh for this study first" >&2; exit 2; }

@@ -12,8 +12,9 @@ set -euo pipefail
 task=${1:?usage: dev_stage1.sh TASK SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin
 period=${EXECUTE:-$($bin/python -c 'from scvla.policies.base import SPI_EXECUTE; print(SPI_EXECUTE)')}
-base=$($bin/python -c "from scvla.train.base import TrainBaseConfig as C; print(C(task='$task', seed=$seed).run_dir())")
-tag=${base##*__s$seed}; tag=${tag//__/_}  # '' or e.g. _noise0.1: a base of another recipe is its own study
+unset BASE_RUN BASE_LABEL  # the base is always reproduce's own
+source "$(dirname "$0")/dev_base.sh"  # base_run, tag
+base=$base_run
 dev=results/dev/stage1_${task%-v*}_s${seed}${tag}_e${period}
 mkdir -p "$dev"
 part=${PART:-both}
