@@ -176,11 +176,16 @@ def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
                          "checkpoint or re-train") from None
     train_config = meta.get("train_config") or {}
     budget = train_config.get("budget") or {}
-    # the budget names the noise since it has had a default; before, the run's own flag did (or nothing: none)
-    noise = budget.get("state_noise", (train_config.get("cfg") or {}).get("state_noise") or 0.0)
     return SPIBaseInfo(policy, normalizer, meta["instructions"], meta.get("weights", "raw"), budget.get("batch_size"),
-                       meta.get("train_seconds"), float(noise))
+                       meta.get("train_seconds"), recorded_state_noise(train_config))
+
+
+def recorded_state_noise(train_config: dict) -> float:
+    """The state noise a Stage I run trained with, from its recorded train config: the budget names it since it has
+    had a default; before, the run's own `--state-noise` flag did (or nothing: none)."""
+    budget = train_config.get("budget") or {}
+    return float(budget.get("state_noise", (train_config.get("cfg") or {}).get("state_noise") or 0.0))
 
 
 __all__ = ["KINDS", "LEROBOT", "RESIDUAL", "SPI_BASE", "CheckpointInfo", "LeRobotInfo", "Provenance", "ResidualInfo",
-           "SPIBaseInfo", "describe"]
+           "SPIBaseInfo", "describe", "recorded_state_noise"]

@@ -23,6 +23,7 @@ from scvla import checks
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
                               save_checkpoint, with_defaults)
+from scvla.checkpoint_info import recorded_state_noise
 from scvla.data import keys
 from scvla.data.dataset import DatasetConfig, DemoDataset
 from scvla.data.format import check_manifest
@@ -213,10 +214,9 @@ def _comparable(record: dict | None) -> dict | None:
     defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
     cfg = {k: v for k, v in with_defaults(record["cfg"], defaults).items()
            if k not in ("progress", "resume", "num_threads", "snapshot_every")}
-    # The noise a run trains with is the budget's entry; a run recorded before the budget named it trained with its
-    # own flag (or none). So `--state-noise 0.1` and a budget default of 0.1 are the same run.
-    budget = dict(record.get("budget") or {})
-    budget.setdefault("state_noise", cfg.get("state_noise") or 0.0)
+    # The noise a run trains with, however it was recorded: `--state-noise 0.1` and a budget default of 0.1 are the
+    # same run.
+    budget = dict(record.get("budget") or {}, state_noise=recorded_state_noise(record))
     cfg.pop("state_noise", None)
     return dict(record, cfg=cfg, budget=budget)
 
