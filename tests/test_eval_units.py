@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from scvla.envs.milestones import milestones_for
 from scvla.eval.rollout import summarize
 from scvla.eval.stats import wilson_interval
 
@@ -23,3 +24,21 @@ def test_summary_counts_lengths_of_successes_only():
     assert s["successes"] == 2 and s["success_rate"] == pytest.approx(2 / 3)
     assert s["mean_length_success"] == 120.0
     assert summarize([dict(seed=0, success=False, length=5)])["mean_length_success"] is None
+
+
+def test_a_task_outside_the_paper_gets_its_progress_flags():
+    info = {"elapsed_steps": 0, "success": False, "is_obj_placed": False, "is_robot_static": True,
+            "is_grasped": np.bool_(False), "reconfigure": False}
+    assert [m.name for m in milestones_for("PickCube-v1", info)] == ["obj_placed", "grasped"]
+    assert milestones_for("PushT-v1", {"success": False}) == ()
+
+
+def test_the_summary_gives_the_fraction_of_episodes_reaching_each_milestone_in_order():
+    recs = [dict(seed=0, success=True, length=90, milestones={"grasped": True, "on_cube_b": True}),
+            dict(seed=1, success=False, length=800, milestones={"grasped": True, "on_cube_b": False}),
+            dict(seed=2, success=False, length=800, milestones={"grasped": False, "on_cube_b": False}),
+            dict(seed=3, success=False, length=800, milestones={"grasped": True, "on_cube_b": False})]
+    reached = summarize(recs)["milestones_reached"]
+    assert list(reached) == ["grasped", "on_cube_b"]
+    assert reached == {"grasped": 0.75, "on_cube_b": 0.25}
+    assert "milestones_reached" not in summarize([dict(seed=0, success=False, length=5)])  # older records

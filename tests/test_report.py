@@ -345,3 +345,32 @@ def test_a_row_never_pools_demo_sets_and_keeps_the_shipped_one(tmp_path):
                                                      "base_cpu/StackCube-v1__full__s44.json"]
     assert ps["seeds"] == [43, 44] and ps["demo_hash"] == "sha256:old2"  # else the set with the most seeds
     assert "Left out of their rows" in text and "`base_cpu/PlaceSphere-v1__full__s42.json`: trained on sha256:old1" in text
+
+
+def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_them(tmp_path):
+    root = tmp_path / "results"
+    reached = {42: {"grasped": 0.9, "on_cube_b": 0.3}, 43: {"grasped": 0.7, "on_cube_b": 0.5}}
+    for seed, m in reached.items():
+        r = _result("StackCube-v1", "full", [1] * 4 + [0] * 6, [100] * 10)
+        r["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+        r["summary"]["milestones_reached"] = m
+        _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", r)
+        r = _result("StackCube-v1", "no_both", [1] * 2 + [0] * 8, [100] * 10)
+        r["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+        if seed == 42:  # one seed evaluated before milestones were recorded: the row shows none
+            r["summary"]["milestones_reached"] = m
+        _write(root, f"base_cpu/StackCube-v1__no_both__s{seed}.json", r)
+    text = write_report(ReportConfig(results=root)).read_text()
+    section = text.split("## Where episodes stop", 1)[1].split("\n## ", 1)[0]
+    (line,) = [x for x in section.splitlines() if x.startswith("| ours")]
+    assert "StackCube | 2 | grasped 0.80, on_cube_b 0.40 | 0.40 |" in line and "SPI" in line
+    rows = json.loads((root / "summary.json").read_text())["rows"]
+    by = {r["method"]: r["milestones_reached"] for r in rows}
+    assert by["spi"] == pytest.approx({"grasped": 0.8, "on_cube_b": 0.4}) and by["dit"] is None
+    (root / "base_cpu/StackCube-v1__full__s43.json").unlink()
+    (root / "base_cpu/StackCube-v1__no_both__s43.json").unlink()
+    for p in (root / "base_cpu").glob("*.json"):
+        d = json.loads(p.read_text())
+        d["summary"].pop("milestones_reached", None)
+        p.write_text(json.dumps(d))
+    assert "Where episodes stop" not in write_report(ReportConfig(results=root)).read_text()

@@ -194,6 +194,14 @@ class Row:
     def stats(self) -> dict:
         return row_stats(self.seeds)
 
+    def milestones(self) -> dict[str, float] | None:
+        """The fraction of episodes reaching each task milestone, mean over seeds (None unless every seed's
+        evaluation recorded them: results made before `scvla.envs.milestones` did not)."""
+        per_seed = [r["summary"].get("milestones_reached") for r in self.results]
+        if not per_seed or any(m is None for m in per_seed):
+            return None
+        return {k: sum(m.get(k, 0.0) for m in per_seed) / len(per_seed) for k in per_seed[0]}
+
 
 def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
     """(kind, variant, scope) -> task -> Row; test-seed results only (development seeds choose, they don't report)."""
@@ -346,7 +354,8 @@ def summary(results: list[dict]) -> dict:
                                  profile=row.results[0]["policy"].get("budget") or "?", scope=scope,
                                  seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
                                  success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
-                                 length_mean=st["length_mean"], demo_hash=row.demo_hash,
+                                 length_mean=st["length_mean"], milestones_reached=row.milestones(),
+                                 demo_hash=row.demo_hash,
                                  sources=[r["_path"] for r in row.results],
                                  left_out=[dict(source=r["_path"], demo_hash=r["policy"].get("demo_hash"))
                                            for r in row.left_out]))
@@ -392,6 +401,7 @@ def build_tables(results: list[dict]) -> str:
                 lens.append(ml)
         avg = f"{sum(lens) / len(lens):.0f}" if len(lens) == len(TASKS) else "—"
         lines.append(f"| ours: {_name(kind, variant)} ({scope}) | " + " | ".join(cells) + f" | {avg} |")
+    lines += milestone_section(rows)
     ablations = {v: by for (k, v, sc), by in rows.items() if k == "spi" and sc.startswith("per-task")}
     if ablations:
         lines += ["", "## Table 3: SPI ablations, success rate per task and average (paper: average only)", "",
@@ -440,6 +450,29 @@ def build_tables(results: list[dict]) -> str:
                      f"{pol.get('demo_hash') or 'not recorded'} | "
                      f"{cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | `{commit}` |")
     return "\n".join(lines) + "\n"
+
+
+def milestone_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
+    """Where episodes stop: per row and task, the fraction of episodes reaching each milestone of the task
+    (`scvla.envs.milestones`), beside the success rate; only rows whose every seed recorded them."""
+    lines = []
+    for (kind, variant, scope), by_task in _sorted_rows(rows):
+        for t in TASKS + sorted(set(by_task) - set(TASKS)):
+            row = by_task.get(t)
+            reached = None if row is None else row.milestones()
+            if reached is None:
+                continue
+            marks = ", ".join(f"{k} {v:.2f}" for k, v in reached.items()) or "-"
+            lines.append(f"| ours: {_name(kind, variant)} ({scope}) | {SHORT.get(t, t)} | {len(row.results)} | "
+                         f"{marks} | {row.stats()['success_mean']:.2f} |")
+    if not lines:
+        return []
+    return ["", "## Where episodes stop: task milestones reached (fraction of episodes, mean over seeds)", "",
+            "Each milestone counts an episode that reached it at any step (`scvla.envs.milestones`): StackCube "
+            "grasped / red cube on green, PlaceSphere grasped / on the target, LiftPegUpright grasped / upright, "
+            "PegInsertionSide grasped / lined up with the hole. A gap between the last milestone and success is "
+            "where the failures stop.", "",
+            "| method | task | seeds | milestones reached | success |", "|---|---|---|---|---|"] + lines
 
 
 FIG6_LABELS = VARIANT_LABELS

@@ -4,7 +4,8 @@ Each worker process builds its own env and policy from a picklable `PolicySpec`,
 runs whole episodes for the seeds it is handed; the policy's noise is re-seeded from the
 episode seed, so results do not depend on which worker ran what. An episode ends at the
 first success (ManiSkill terminates on success) or at the task's step limit. Recorded per
-episode: seed, success, length; for SPI policies also the imagination quality: predicted
+episode: seed, success, length, the task's milestones reached (`scvla.envs.milestones`: where a failure
+stopped); for SPI policies also the imagination quality: predicted
 progress against the realised t / T (successful episodes), and predicted delta-state
 against the TCP motion that actually followed.
 """
@@ -27,6 +28,7 @@ from scvla.checkpoint import weights_hash
 from scvla.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.envs.milestones import MilestoneTracker
 from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
@@ -51,7 +53,8 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
     chunked = ChunkExecutor(policy, execute=execute)
     chunked.reset()
     chunked.reseed(seed)
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
+    milestones = MilestoneTracker(env, env.cfg.task, info)
     tcp, grip, preds = [obs["tcp_pose"]], [obs["gripper"][0]], []
     success, length = False, env.cfg.episode_limit
     for t in range(env.cfg.episode_limit):
@@ -64,12 +67,13 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
         grip.append(obs["gripper"][0])
         if frames is not None:
             frames.append(env.render_frame())
+        milestones.update(info, last=info["success"] or truncated or t + 1 == env.cfg.episode_limit)
         if info["success"]:
             success, length = True, t + 1
             break
         if truncated:
             break
-    rec = dict(seed=seed, success=success, length=length)
+    rec = dict(seed=seed, success=success, length=length, milestones=milestones.reached)
     prog_err, ds_pos_err, ds_rot_err = [], [], []
     steps = len(tcp) - 1
     for t, p_hat, ds_hat in preds:
@@ -141,6 +145,10 @@ def summarize(records: list[dict]) -> dict:
     out = dict(episodes=n, successes=len(succ), success_rate=len(succ) / max(n, 1), success_ci95=[lo, hi],
                mean_length_success=float(np.mean([r["length"] for r in succ])) if succ else None,
                std_length_success=float(np.std([r["length"] for r in succ])) if succ else None)
+    names = [name for r in records for name in r.get("milestones", {})]
+    if names:  # the fraction of episodes that reached each milestone, in the task's order
+        out["milestones_reached"] = {name: float(np.mean([bool(r.get("milestones", {}).get(name)) for r in records]))
+                                     for name in dict.fromkeys(names)}
     for key in ("progress_mae", "ds_pos_err_m", "ds_rot_mae_rad"):
         vals = [r[key] for r in records if key in r]
         if vals:
@@ -289,8 +297,10 @@ def run_eval(cfg: EvalConfig) -> dict:
         save_video(spec, env_cfg, cfg.seed, execute, out.with_suffix(".mp4"))
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
+    reached = "".join(f", {k} {v:.2f}" for k, v in s.get("milestones_reached", {}).items())
     print(f"{cfg.task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
-          f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]  mean length (successes) {ml}  -> {out}")
+          f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]  mean length (successes) {ml}"
+          f"{'  reached: ' + reached[2:] if reached else ''}  -> {out}")
     return result
 
 

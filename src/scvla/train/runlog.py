@@ -87,6 +87,7 @@ class RunLog:
         self.evals.write(dict(env_step=step, episodes=result["episodes"], success_rate=result["success_rate"],
                               mean_length=result["mean_length"], mean_length_success="" if mls is None else mls, lam=lam))
         self.scalars({"eval/success_rate": result["success_rate"], "eval/mean_length": result["mean_length"]}, step)
+        self.scalars({f"eval/reached_{k}": v for k, v in result.get("milestones_reached", {}).items()}, step)
         if mls is not None:
             self.tb.add_scalar("eval/mean_length_success", mls, step)
 
