@@ -360,17 +360,25 @@ def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_the
         if seed == 42:  # one seed evaluated before milestones were recorded: the row shows none
             r["summary"]["milestones_reached"] = m
         _write(root, f"base_cpu/StackCube-v1__no_both__s{seed}.json", r)
+    dev = _result("StackCube-v1", "full", [1] * 3 + [0] * 7, [100] * 10)
+    dev["config"]["seed"] = 3_000_000
+    dev["summary"]["milestones_reached"] = {"grasped": 0.6, "on_cube_b": 0.4}
+    _write(root, "dev/milestones_e8/StackCube-v1__full__s42.json", dev)
     text = write_report(ReportConfig(results=root)).read_text()
+    dev_part = text.split("## Development seeds: where episodes stop", 1)[1]
+    assert ("`dev/milestones_e8/StackCube-v1__full__s42.json` | StackCube | 3000000..3000009 | grasped 0.60, "
+            "on_cube_b 0.40 | 0.30 |") in dev_part
     section = text.split("## Where episodes stop", 1)[1].split("\n## ", 1)[0]
     (line,) = [x for x in section.splitlines() if x.startswith("| ours")]
     assert "StackCube | 2 | grasped 0.80, on_cube_b 0.40 | 0.40 |" in line and "SPI" in line
     rows = json.loads((root / "summary.json").read_text())["rows"]
     by = {r["method"]: r["milestones_reached"] for r in rows}
     assert by["spi"] == pytest.approx({"grasped": 0.8, "on_cube_b": 0.4}) and by["dit"] is None
+    (root / "dev/milestones_e8/StackCube-v1__full__s42.json").unlink()
     (root / "base_cpu/StackCube-v1__full__s43.json").unlink()
     (root / "base_cpu/StackCube-v1__no_both__s43.json").unlink()
     for p in (root / "base_cpu").glob("*.json"):
         d = json.loads(p.read_text())
         d["summary"].pop("milestones_reached", None)
         p.write_text(json.dumps(d))
-    assert "Where episodes stop" not in write_report(ReportConfig(results=root)).read_text()
+    assert "where episodes stop" not in write_report(ReportConfig(results=root)).read_text().lower()

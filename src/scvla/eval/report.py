@@ -561,6 +561,23 @@ def dev_section(root: Path) -> list[str]:
     return lines + [""]
 
 
+def dev_milestone_section(results: list[dict]) -> list[str]:
+    """Development-seed evaluations that recorded task milestones (`scvla.envs.milestones`), one line each."""
+    lines = []
+    for r in sorted(results, key=lambda r: r["_path"]):
+        reached = r.get("summary", {}).get("milestones_reached")
+        if not reached or Path(r["_path"]).parts[0] != "dev":
+            continue
+        marks = ", ".join(f"{k} {v:.2f}" for k, v in reached.items())
+        lo = r.get("config", {}).get("seed", 0)
+        lines.append(f"| `{r['_path']}` | {SHORT.get(r['task'], r['task'])} | {lo}..{lo + r['summary']['episodes'] - 1} "
+                     f"| {marks} | {r['summary']['success_rate']:.2f} |")
+    if not lines:
+        return []
+    return ["", "## Development seeds: where episodes stop (task milestones reached, fraction of episodes)", "",
+            "| file | task | eval seeds | milestones reached | success |", "|---|---|---|---|---|"] + lines + [""]
+
+
 def dev_comparisons(results: list[dict]) -> list[dict]:
     """Design choices made on development seeds: every result in a <results>/dev/<study>/ folder that holds a
     `base.json`, against that base, paired by evaluation seed (e.g. `scripts/dev_oar.sh`'s Stage II options)."""
@@ -658,7 +675,8 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        sections = diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
+        sections = (diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
+                    + dev_milestone_section(results))
         tmp.write_text(head + build_tables(results) + "\n".join(sections))
     with atomic_path(out.parent / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary(results) | {"dev_comparisons": dev}, indent=2) + "\n")
