@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from scvla.errors import ScvlaError
-from scvla.policies.base import BatchedPolicy, BinaryGripper, ChunkExecutor, Chunks, PolicyInfo
+from scvla.policies.base import BatchedPolicy, BinaryGripper, ChunkExecutor, Chunks, GripperLatch, PolicyInfo
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
 from scvla.rl.sac import combine_action
@@ -182,3 +182,37 @@ def test_binary_gripper_snaps_only_the_gripper_and_keeps_the_rest():
     np.testing.assert_array_equal(got.progress, raw.progress)
     np.testing.assert_array_equal(got.delta_state, raw.delta_state)
     assert wrapped.info == inner.info and wrapped.infer(_obs(1)[0])["actions"].shape == (16, 7)
+
+
+def test_gripper_latch_closes_at_once_and_opens_only_after_hold_executed_open_steps():
+    """Over chunks: only the executed part of a chunk advances the latch; a reset env starts open again."""
+    class Scripted(Numbered):
+        def __init__(self, grips):
+            super().__init__()
+            self.grips = list(grips)  # one (16,) gripper column per call
+
+        def infer_batch(self, obs, envs=None):
+            c = super().infer_batch(obs, envs)
+            c.actions[..., -1] = np.asarray(self.grips.pop(0), np.float32)[None]
+            return c
+
+    open_, close = [0.7] * 16, [-0.6] * 16
+    chunk2 = [0.9] * 3 + [-0.2] + [0.8] * 12  # asks to open: 3 steps, a close, then opening to the end
+    inner = Scripted([[0.5] * 5 + close[:11], chunk2, open_, open_])
+    latch = GripperLatch(inner, execute=8, hold=4)
+    ex = ChunkExecutor(latch, execute=8)
+    ex.reset()
+    got = [float(ex.act(_obs(1)).actions[0, -1]) for _ in range(24)]
+    assert got[:5] == [1.0] * 5 and got[5:8] == [-1.0] * 3  # open, then closed the step it was asked to
+    # chunk 2: 3 open commands (fewer than hold), a close resets the count; 4 more open commands then open it
+    assert got[8:16] == [-1.0] * 3 + [-1.0] + [-1.0] * 3 + [1.0]
+    # the unexecuted half of chunk 2 did not count: chunk 3 starts from (open) and stays open
+    assert got[16:24] == [1.0] * 8
+    # the other dimensions pass through, and a reset env starts open with its count cleared
+    np.testing.assert_array_equal(latch.infer_batch(_obs(1)).actions[..., :-1],
+                                  Numbered().infer_batch(_obs(4)).actions[3:4, :, :-1])
+    latch.reset()
+    assert latch.state == {}
+    with pytest.raises(ScvlaError, match="hold"):
+        GripperLatch(Numbered(), execute=8, hold=0)
+    assert GripperLatch(Numbered(), execute=8).hold == 9  # default: more than one chunk's executed part

@@ -382,3 +382,17 @@ def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_the
         d["summary"].pop("milestones_reached", None)
         p.write_text(json.dumps(d))
     assert "where episodes stop" not in write_report(ReportConfig(results=root)).read_text().lower()
+
+
+def test_an_evaluation_under_another_gripper_mode_is_its_own_row(tmp_path):
+    root = tmp_path / "results"
+    for seed in (42, 43):
+        for mode in ("continuous", "latch"):
+            r = _result("StackCube-v1", "full", [1] * 5 + [0] * 5, [100] * 10)
+            r["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+            r["config"]["gripper"] = mode
+            _write(root, f"base_cpu/StackCube-v1__full__s{seed}__{mode}.json", r)
+    write_report(ReportConfig(results=root))
+    rows = json.loads((root / "summary.json").read_text())["rows"]
+    assert sorted(r["scope"] for r in rows) == ["per-task, cpu budget", "per-task, cpu budget, gripper latch"]
+    assert all(r["seeds"] == [42, 43] for r in rows)

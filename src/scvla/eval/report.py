@@ -122,6 +122,9 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     if kind in ("spi", "residual"):
         scope += _period_note(r)  # made under another execution period: its own row, compared only within it
         scope += _recipe_note(r)  # trained with another Stage I state noise: the same
+    gripper = r.get("config", {}).get("gripper", "continuous")  # an execution-time gripper mode: the same
+    if gripper != "continuous":
+        scope += f", gripper {gripper}"
     return kind, variant, scope
 
 

@@ -201,7 +201,9 @@ class EvalConfig:
     Table 8's half of the training scale). An evaluation-time choice: pick it on development seeds."""
     gripper: str = "continuous"
     """"binary": execute the gripper command snapped to -1 / +1, the only two values the motion-planned demos use
-    (`scvla.policies.base.BinaryGripper`); "continuous": as the policy outputs it. An execution-time choice."""
+    (`scvla.policies.base.BinaryGripper`); "latch": binary, closing at once but opening only after the policy has
+    asked to open for execute + 1 consecutive executed steps (`GripperLatch`: one chunk's contrary plan cannot
+    drop what the gripper holds); "continuous": as the policy outputs it. An execution-time choice."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -267,11 +269,12 @@ def run_eval(cfg: EvalConfig) -> dict:
     env_cfg = EnvConfig(task=cfg.task, obs_mode=obs_mode, max_episode_steps=cfg.max_episode_steps)
     execute = next(v for v in (cfg.execute, period, SPI_EXECUTE) if v is not None)
     if cfg.remote is not None:
-        spec = PolicySpec("remote", cfg.remote, gripper=cfg.gripper)
+        spec = PolicySpec("remote", cfg.remote, gripper=cfg.gripper, execute=execute)
         policy_record = dict(kind="remote", remote=cfg.remote, served=served)
         ds_horizon = served["ds_horizon"]
     else:
-        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper)
+        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper,
+                          execute=execute)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
         if cfg.residual_scale is not None:
             if spec.kind != "residual":

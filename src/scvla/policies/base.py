@@ -135,7 +135,55 @@ class BinaryGripper(BatchedPolicy):
                       planned=chunks.planned)
 
 
-GRIPPER_MODES = ("continuous", "binary")
+class GripperLatch(BatchedPolicy):
+    """A binary gripper with hysteresis: it closes as soon as the policy commands closing (< 0), and opens only
+    once the policy has commanded opening for `hold` consecutive executed steps.
+
+    Why: StackCube failures on development seeds (`results/dev/milestones_e8/`) grasp the cube in 94% of episodes
+    but often let it go mid-carry: a new chunk asks to open, the next to close again, so the gripper chatters at
+    the re-planning period and drops what it holds. With `hold` above the executed part of one chunk, a single
+    chunk's contrary plan cannot open the gripper; a deliberate release (every chunk from then on says open) is
+    delayed by `hold` steps. An execution-time choice for evaluation (`scvla eval --gripper latch`): the state is
+    per env and advances through the `execute` actions the executor will run of each chunk, so the wrapped policy
+    must be driven by a `ChunkExecutor` with that period. Every other dimension and the imagination pass through."""
+
+    def __init__(self, policy: Policy, execute: int, hold: int | None = None):
+        self.policy, self.info, self.execute = policy, policy.info, execute
+        self.hold = execute + 1 if hold is None else hold
+        if self.hold < 1:
+            raise ScvlaError(f"gripper latch hold={self.hold}: must be >= 1")
+        self.state: dict[int, tuple[bool, int]] = {}  # env -> (closed, consecutive open commands while closed)
+
+    def reset(self, envs: Sequence[int] | None = None) -> None:
+        self.policy.reset(envs)
+        for env in list(self.state) if envs is None else envs:
+            self.state.pop(env, None)
+
+    def reseed(self, seed: int) -> None:
+        self.policy.reseed(seed)
+
+    def infer_batch(self, obs: Sequence[Obs], envs: Sequence[int] | None = None) -> Chunks:
+        chunks = self.policy.infer_batch(obs, envs)
+        actions = np.array(chunks.actions, copy=True)
+        for k, env in enumerate(range(len(obs)) if envs is None else envs):
+            closed, opens = self.state.get(env, (False, 0))  # episodes start open, as the demonstrations do
+            after_executed = None
+            for j in range(actions.shape[1]):
+                if actions[k, j, -1] < 0:
+                    closed, opens = True, 0
+                elif closed:
+                    opens += 1
+                    if opens >= self.hold:
+                        closed, opens = False, 0
+                actions[k, j, -1] = -1.0 if closed else 1.0
+                if j + 1 == self.execute:
+                    after_executed = (closed, opens)
+            self.state[env] = after_executed or (closed, opens)
+        return Chunks(actions=actions, progress=chunks.progress, delta_state=chunks.delta_state,
+                      planned=chunks.planned)
+
+
+GRIPPER_MODES = ("continuous", "binary", "latch")
 
 
 SPI_EXECUTE = 8

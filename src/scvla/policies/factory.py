@@ -18,7 +18,10 @@ class PolicySpec:
     lam: float | None = None
     """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
     gripper: str = "continuous"
-    """"binary": the gripper command snapped to -1 / +1 (`BinaryGripper`); "continuous": as the policy gives it."""
+    """"binary": the gripper command snapped to -1 / +1 (`BinaryGripper`); "latch": binary with hysteresis
+    (`GripperLatch`); "continuous": as the policy gives it."""
+    execute: int | None = None
+    """"latch" only: the actions executed per chunk (default SPI_EXECUTE)."""
 
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
@@ -27,8 +30,12 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
         from scvla.policies.base import BinaryGripper
 
         return BinaryGripper(policy)
+    if spec.gripper == "latch":
+        from scvla.policies.base import SPI_EXECUTE, GripperLatch
+
+        return GripperLatch(policy, spec.execute or SPI_EXECUTE)
     if spec.gripper != "continuous":
-        raise ScvlaError(f"unknown gripper mode {spec.gripper!r}: use 'continuous' or 'binary'")
+        raise ScvlaError(f"unknown gripper mode {spec.gripper!r}: use 'continuous', 'binary' or 'latch'")
     return policy
 
 
