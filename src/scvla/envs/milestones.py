@@ -16,6 +16,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from scvla.envs.factory import _np  # ManiSkill's torch (or numpy) values as numpy
+
 Probe = Callable[[Any, dict], bool]  # (the unwrapped ManiSkill env, the step's info dict) -> reached now
 
 LINED_UP_DEPTH_M = 0.05  # PegInsertionSide: "lined up" = on the hole's axis, at most this far short of success depth
@@ -33,8 +35,7 @@ class Milestone:
 
 
 def _first(x: Any) -> Any:
-    arr = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
-    return arr.reshape(-1)[0]
+    return _np(x).reshape(-1)[0]
 
 
 def _flag(key: str) -> Probe:
@@ -50,7 +51,7 @@ def _peg_upright(env: Any, info: dict) -> bool:
     Euler angle of the peg's pose within 0.08 rad of +-pi/2, from its quaternion (numpy: a tenth of torch's cost
     on one pose)."""
     q = env.peg.pose.q
-    w, x, y, z = (q.detach().cpu().numpy() if hasattr(q, "detach") else np.asarray(q)).reshape(-1, 4)[0]
+    w, x, y, z = _np(q).reshape(-1, 4)[0]
     yaw = math.atan2(-2 * (x * y - w * z), 1 - 2 * (y * y + z * z))
     return abs(abs(yaw) - math.pi / 2) < UPRIGHT_TOL_RAD
 
