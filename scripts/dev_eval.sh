@@ -5,6 +5,7 @@
 #   bash scripts/dev_eval.sh TASK BASE_SEED NAME [scvla eval flags]
 #   e.g. bash scripts/dev_eval.sh StackCube-v1 42 gripper_binary --gripper binary
 #        EXECUTE=8 bash scripts/dev_eval.sh StackCube-v1 42 gripper_latch --gripper latch
+#        EXECUTE=8 bash scripts/dev_eval.sh StackCube-v1 42 flow_noise_0.5 --flow-noise 0.5
 set -euo pipefail
 task=${1:?usage: dev_eval.sh TASK BASE_SEED NAME [FLAGS...]}; seed=$2; name=$3; shift 3
 bin=.venv/bin

@@ -131,6 +131,9 @@ CASES: dict[str, Case] = {
     "eval-gripper-unknown": Case(f"{EV} {BASE} --gripper half", "--gripper 'half'"),
     "eval-residual-scale-negative": Case(f"{EV} {BASE} --residual-scale -0.1", "--residual-scale must be a finite"),
     "eval-residual-scale-on-a-base": Case(f"{EV} {BASE} --residual-scale 0.01", "applies to base + residual"),
+    "eval-flow-noise-negative": Case(f"{EV} {BASE} --flow-noise -1", "--flow-noise must be a finite number >= 0"),
+    "eval-flow-noise-remote": Case(f"eval --task PlaceSphere-v1 --out {{out}}/e.json --remote ws://127.0.0.1:9 "
+                                   "--flow-noise 0.5", "--flow-noise is set where the policy runs"),
     "eval-episodes-not-int": Case(f"{EV} {BASE} --episodes ten", "--episodes", usage=True),
     "eval-obs-unknown": Case(f"{EV} {BASE} --obs depth", "--obs 'depth'"),
     "eval-obs-mismatch": Case(f"{EV} {BASE} --obs rgb", "trained with obs mode 'state'"),

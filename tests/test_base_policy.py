@@ -90,6 +90,15 @@ def test_train_checkpoint_resume_exact_and_eval(place_sphere_demos, tmp_path):
     a2 = policy2.infer(obs)
     np.testing.assert_array_equal(a1["actions"], a2["actions"])
     assert a1["actions"].shape == (16, 7) and a1["delta_state"].shape == (7,) and a1["progress"].shape == (1,)
+    # --flow-noise 0: one chunk per observation, whatever the noise stream; the default draws another.
+    cold = load_policy(straight, "PlaceSphere-v1", noise_scale=0.0)
+    chunks = []
+    for seed in (3, 4):
+        cold.reseed(seed)
+        chunks.append(cold.infer(obs)["actions"])
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+    policy.reseed(4)
+    assert not np.array_equal(policy.infer(obs)["actions"], a1["actions"])
 
     # Eval harness end to end on real ManiSkill, valid JSON.
     out = tmp_path / "eval.json"

@@ -196,6 +196,29 @@ def test_same_weights_same_noise_same_actions_and_safetensors_round_trip(tmp_pat
 
 
 @pytest.mark.parametrize("spi_mode", ["regression", "flow"])
+def test_noise_scale_is_a_sampling_temperature(spi_mode):
+    """noise_scale s starts the flow from s x the drawn noise: 0 gives one chunk per observation whatever the
+    generator; 1 is the default draw; given noise is used as it is."""
+    cfg = DiTConfig.preset("tiny", num_future_tokens=2, spi_mode=spi_mode)
+    torch.manual_seed(0)
+    model = randomized(DiT(cfg))
+    batch = make_batch(cfg, B=3)
+    run = lambda seed, **kw: model.sample(batch["obs_tokens"], batch["state"],  # noqa: E731
+                                          generator=torch.Generator().manual_seed(seed), **kw)
+    zero_a, zero_b = run(1, noise_scale=0.0), run(2, noise_scale=0.0)
+    zeros = {"action": torch.zeros(3, 16, 7), "progress": torch.zeros(3, 1), "delta_state": torch.zeros(3, cfg.ds_dim)}
+    at_zero = model.sample(batch["obs_tokens"], batch["state"], noise=zeros)
+    for k in ("actions", "progress", "delta_state"):
+        assert torch.equal(zero_a[k], zero_b[k]) and torch.allclose(zero_a[k], at_zero[k], atol=1e-6), k
+    assert torch.equal(run(1)["actions"], run(1, noise_scale=1.0)["actions"])
+    half, full = run(1, noise_scale=0.5)["actions"], run(1)["actions"]
+    assert not torch.allclose(half, full) and not torch.allclose(half, zero_a["actions"])
+    noise = {"action": torch.randn(3, 16, 7), "progress": torch.randn(3, 1), "delta_state": torch.randn(3, cfg.ds_dim)}
+    given = lambda s: model.sample(batch["obs_tokens"], batch["state"], noise=noise, noise_scale=s)  # noqa: E731
+    assert torch.equal(given(0.0)["actions"], given(1.0)["actions"])
+
+
+@pytest.mark.parametrize("spi_mode", ["regression", "flow"])
 def test_cached_sampler_matches_naive_recompute(spi_mode):
     cfg = DiTConfig.preset("tiny", depth=3, num_future_tokens=2, spi_mode=spi_mode, spi_block=2)
     torch.manual_seed(0)

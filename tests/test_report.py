@@ -384,15 +384,18 @@ def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_the
     assert "where episodes stop" not in write_report(ReportConfig(results=root)).read_text().lower()
 
 
-def test_an_evaluation_under_another_gripper_mode_is_its_own_row(tmp_path):
+@pytest.mark.parametrize("key, value, scope", [("gripper", "latch", "gripper latch"),
+                                               ("flow_noise", 0.5, "flow noise 0.5")])
+def test_an_evaluation_under_another_execution_option_is_its_own_row(tmp_path, key, value, scope):
     root = tmp_path / "results"
+    default = {"gripper": "continuous", "flow_noise": 1.0}[key]
     for seed in (42, 43):
-        for mode in ("continuous", "latch"):
+        for i, option in enumerate((default, value)):
             r = _result("StackCube-v1", "full", [1] * 5 + [0] * 5, [100] * 10)
             r["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
-            r["config"]["gripper"] = mode
-            _write(root, f"base_cpu/StackCube-v1__full__s{seed}__{mode}.json", r)
+            r["config"][key] = option
+            _write(root, f"base_cpu/StackCube-v1__full__s{seed}__{i}.json", r)
     write_report(ReportConfig(results=root))
     rows = json.loads((root / "summary.json").read_text())["rows"]
-    assert sorted(r["scope"] for r in rows) == ["per-task, cpu budget", "per-task, cpu budget, gripper latch"]
+    assert sorted(r["scope"] for r in rows) == ["per-task, cpu budget", f"per-task, cpu budget, {scope}"]
     assert all(r["seeds"] == [42, 43] for r in rows)

@@ -125,6 +125,9 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     gripper = r.get("config", {}).get("gripper", "continuous")  # an execution-time gripper mode: the same
     if gripper != "continuous":
         scope += f", gripper {gripper}"
+    flow_noise = r.get("config", {}).get("flow_noise", 1.0)  # a sampling temperature: the same
+    if flow_noise != 1.0:
+        scope += f", flow noise {flow_noise:g}"
     return kind, variant, scope
 
 

@@ -204,6 +204,9 @@ class EvalConfig:
     (`scvla.policies.base.BinaryGripper`); "latch": binary, closing at once but opening only after the policy has
     asked to open for execute + 1 consecutive executed steps (`GripperLatch`: one chunk's contrary plan cannot
     drop what the gripper holds); "continuous": as the policy outputs it. An execution-time choice."""
+    flow_noise: float = 1.0
+    """SPI and base + residual checkpoints: the scale of the flow's starting noise, a sampling temperature (1: the
+    N(0, I) the policy was trained from; 0: one deterministic chunk per observation). An execution-time choice."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -229,6 +232,10 @@ class EvalConfig:
             raise ScvlaError(f"--residual-scale must be a finite number >= 0, got {self.residual_scale}")
         checks.one_of("--obs", self.obs, ["state", "rgb"])
         checks.one_of("--gripper", self.gripper, list(GRIPPER_MODES))
+        if not (math.isfinite(self.flow_noise) and self.flow_noise >= 0):
+            raise ScvlaError(f"--flow-noise must be a finite number >= 0, got {self.flow_noise}")
+        if self.remote is not None and self.flow_noise != 1.0:
+            raise ScvlaError("--flow-noise is set where the policy runs: pass --checkpoint instead of --remote")
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.output_path("--out", self.out_path(), "file")
         if self.video:
@@ -274,13 +281,16 @@ def run_eval(cfg: EvalConfig) -> dict:
         ds_horizon = served["ds_horizon"]
     else:
         spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper,
-                          execute=execute)
+                          execute=execute, flow_noise=cfg.flow_noise)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
         if cfg.residual_scale is not None:
             if spec.kind != "residual":
                 raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
                                  f"{info.kind!r} checkpoint: drop --residual-scale")
             policy_record["residual_scale_eval"] = cfg.residual_scale  # what ran, not the checkpoint's default
+        if cfg.flow_noise != 1.0 and spec.kind not in ("spi", "residual"):
+            raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints; {source} is a "
+                             f"{info.kind!r} checkpoint: drop --flow-noise")
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     t0 = time.time()

@@ -403,20 +403,20 @@ class DiT(nn.Module):
 
     # ---- inference ----------------------------------------------------------------
 
-    def _initial_noise(self, B: int, ref: Tensor, noise, generator) -> dict[str, Tensor]:
+    def _initial_noise(self, B: int, ref: Tensor, noise, generator, scale: float = 1.0) -> dict[str, Tensor]:
         cfg = self.cfg
         given = dict(noise) if isinstance(noise, Mapping) else ({} if noise is None else {"action": noise})
         shapes = {"action": (B, cfg.action_horizon, cfg.action_dim)}
         if self.flow_spi:
             shapes.update({k: (B, d) for k, on, d in (("progress", cfg.use_progress, 1),
                                                       ("delta_state", cfg.use_delta_state, cfg.ds_dim)) if on})
-        draw = lambda shp: torch.randn(shp, generator=generator, device=ref.device, dtype=ref.dtype)  # noqa: E731
+        draw = lambda shp: scale * torch.randn(shp, generator=generator, device=ref.device, dtype=ref.dtype)  # noqa: E731
         return {k: given[k] if k in given else draw(shp) for k, shp in shapes.items()}
 
     @torch.no_grad()
     def sample(self, obs_tokens: Tensor, state: Tensor, noise: Tensor | Mapping[str, Tensor] | None = None,
                generator: Optional[torch.Generator] = None, num_steps: Optional[int] = None,
-               cache: bool = True) -> dict[str, Optional[Tensor]]:
+               cache: bool = True, noise_scale: float = 1.0) -> dict[str, Optional[Tensor]]:
         """Integrate one action chunk with Euler steps from noise.
 
         obs_tokens (B, N, obs_token_dim), state (B, state_dim). `noise` fixes the starting point:
@@ -426,11 +426,14 @@ class DiT(nn.Module):
         the SPI entries being None when their head is disabled. Regression-mode SPI values are
         the heads' outputs at the last Euler step (the least noisy action tokens).
 
+        noise_scale multiplies the drawn starting noise (a sampling temperature: 1 is the training
+        distribution's N(0, I), 0 a deterministic chunk per observation); given noise is used as is.
+
         cache=True computes the observation keys/values, the time conditioning of all steps
         and (regression mode) the prefix tokens once; cache=False recomputes every step.
         """
         n, B = num_steps or self.cfg.num_inference_steps, state.shape[0]
-        x0 = self._initial_noise(B, state, noise, generator)
+        x0 = self._initial_noise(B, state, noise, generator, noise_scale)
         last: dict[str, Optional[Tensor]] = {}  # the outputs of the last step (regression-mode SPI)
         if cache:
             kvs = self.context_kv(obs_tokens)  # once per chunk

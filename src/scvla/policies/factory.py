@@ -22,6 +22,8 @@ class PolicySpec:
     (`GripperLatch`); "continuous": as the policy gives it."""
     execute: int | None = None
     """"latch" only: the actions executed per chunk (default SPI_EXECUTE)."""
+    flow_noise: float = 1.0
+    """"spi" and "residual" (its base) only: the flow's starting-noise scale (`SPIPolicy.noise_scale`)."""
 
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
@@ -40,14 +42,17 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
 
 
 def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
+    if spec.flow_noise != 1.0 and spec.kind not in ("spi", "residual"):
+        raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints, not a {spec.kind!r} policy: "
+                         "drop --flow-noise")
     if spec.kind == "spi":
         from scvla.policies.loading import load_policy
 
-        return load_policy(spec.checkpoint, task, obs_mode=obs_mode)
+        return load_policy(spec.checkpoint, task, obs_mode=obs_mode, noise_scale=spec.flow_noise)
     if spec.kind == "residual":
         from scvla.policies.residual import load_residual_policy
 
-        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam)
+        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise)
     if spec.kind == "lerobot":
         from scvla.baselines.lerobot_policy import LeRobotPolicy
 

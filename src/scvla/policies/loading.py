@@ -17,9 +17,10 @@ def load_model(folder: str | Path) -> tuple[SPIPolicyModel, CheckpointInfo]:
     return model.eval(), info
 
 
-def load_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0) -> SPIPolicy:
+def load_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
+                noise_scale: float = 1.0) -> SPIPolicy:
     model, info = load_model(folder)
     if obs_mode is not None and obs_mode != info.obs_mode:
         raise ScvlaError(f"{folder} was trained with obs mode {info.obs_mode!r}, not {obs_mode!r}: "
                          f"evaluate with --obs {info.obs_mode}")
-    return SPIPolicy(model, task, seed=seed)
+    return SPIPolicy(model, task, seed=seed, noise_scale=noise_scale)

@@ -155,8 +155,9 @@ def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execu
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
-                         lam: float | None = None) -> ResidualPolicy:
-    """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale."""
+                         lam: float | None = None, flow_noise: float = 1.0) -> ResidualPolicy:
+    """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale,
+    flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`)."""
     from scvla.policies.loading import load_policy
 
     info = describe(folder, (RESIDUAL,))
@@ -165,7 +166,7 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
         raise ScvlaError(f"{folder} was trained on {res.task!r}, not {task!r}")
     if not res.base_checkpoint.exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {res.base_checkpoint}, which no longer exists")
-    base = load_policy(res.base_checkpoint, task, obs_mode=obs_mode, seed=seed)
+    base = load_policy(res.base_checkpoint, task, obs_mode=obs_mode, seed=seed, noise_scale=flow_noise)
     try:
         actor = build_actor(res.sac)
     except (KeyError, TypeError, ValueError) as e:

@@ -126,14 +126,16 @@ class SPIPolicyModel(nn.Module):
     forward = loss  # DDP wraps forward()
 
     @torch.no_grad()
-    def sample(self, batch: dict, noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict:
-        return self.dit.sample(self.obs_tokens(batch), batch[keys.PROPRIO], noise=noise, generator=generator)
+    def sample(self, batch: dict, noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               noise_scale: float = 1.0) -> dict:
+        return self.dit.sample(self.obs_tokens(batch), batch[keys.PROPRIO], noise=noise, generator=generator,
+                               noise_scale=noise_scale)
 
 
 class SPIPolicy(BatchedPolicy):
     """A `Policy`: env observations -> action chunks, progress and delta-state in env units."""
 
-    def __init__(self, model: SPIPolicyModel, task: str, seed: int = 0):
+    def __init__(self, model: SPIPolicyModel, task: str, seed: int = 0, noise_scale: float = 1.0):
         if task not in model.normalizer.tasks:
             from scvla.errors import ScvlaError
 
@@ -143,6 +145,7 @@ class SPIPolicy(BatchedPolicy):
         self.task, self.task_index = task, model.normalizer.tasks.index(task)
         self.generator = torch.Generator().manual_seed(seed)
         self.seed = seed
+        self.noise_scale = noise_scale  # the flow's starting-noise temperature (`scvla eval --flow-noise`)
         self.info = PolicyInfo(chunk_length=model.dit_cfg.action_horizon)  # stateless between chunks: no reset
 
     def reseed(self, seed: int) -> None:
@@ -169,7 +172,7 @@ class SPIPolicy(BatchedPolicy):
     def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
         """One chunk for each observation, one forward pass (and one draw of flow noise) for all."""
         n = self.model.normalizer
-        out = self.model.sample(self.batch_from_obs(obs), generator=self.generator)
+        out = self.model.sample(self.batch_from_obs(obs), generator=self.generator, noise_scale=self.noise_scale)
         return Chunks(actions=np.clip(n.action.unnormalize(out["actions"].numpy()), -1.0, 1.0),  # (B, H, 7)
                       progress=None if out["progress"] is None else np.clip(out["progress"].numpy(), 0.0, 1.0),
                       delta_state=None if out["delta_state"] is None else n.delta_state.unnormalize(
