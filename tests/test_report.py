@@ -269,10 +269,15 @@ def test_diagnosis_files_become_a_section(tmp_path):
     run = dict(run="StackCube-v1__full__b42__s0", steps=40000, critic=critic,
                reward=dict(share=dict(penalty=0.7, guide_term=0.1, env=0.2)))
     (root / "oar_cpu" / "diagnosis.json").write_text(json.dumps(dict(kind="diagnosis", runs=[run])))
+    # The same run folder re-made on another demo set (a diagnosis now records it): both rows, told apart.
+    (root / "oar_cpu" / "shipped").mkdir()
+    (root / "oar_cpu" / "shipped" / "diagnosis.json").write_text(json.dumps(dict(
+        kind="diagnosis", runs=[dict(run, demo_hash="sha256:0123456789abcdef")])))
     text = write_report(ReportConfig(results=root)).read_text()
-    row = next(l for l in text.splitlines() if l.startswith("| StackCube-v1__full__b42__s0 |"))
-    assert row == ("| StackCube-v1__full__b42__s0 | 40000 | 70% / 10% / 20% | 0.200 / 0.500 | 0.0020 / 0.100 (2.0%) | "
-                   "+0.30 (+0.40) | oar_cpu/diagnosis.json |")
+    rows = [l for l in text.splitlines() if l.startswith("| StackCube-v1__full__b42__s0 |")]
+    assert rows == [f"| StackCube-v1__full__b42__s0 | {demos} | 40000 | 70% / 10% / 20% | 0.200 / 0.500 | "
+                    f"0.0020 / 0.100 (2.0%) | +0.30 (+0.40) | oar_cpu/{where}diagnosis.json |"
+                    for demos, where in (("unrecorded", ""), ("sha256:0123456789abcdef", "shipped/"))]
 
 
 def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):

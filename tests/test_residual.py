@@ -357,6 +357,9 @@ def test_diagnose_reads_the_run_and_sees_a_critic_blind_to_the_residual(residual
     assert json.loads(out.read_text())["runs"][0]["findings"] == rep["findings"]
     r, c = rep["reward"], rep["critic"]
     assert rep["task"] == TASK and rep["steps"] == 320 and rep["critic_input"] == "base_raw_res"
+    base_meta = json.loads((residual_run["base"] / "config.json").read_text())
+    assert rep["demo_hash"] == "+".join(d["demo_hash"] for d in base_meta["demos"]) and rep["demo_hash"]
+    assert rep["base_weights_hash"] and rep["base_weights_hash"].startswith("sha256:")
     assert r["guide_term"] + r["env"] + r["penalty"] == pytest.approx(r["total"], abs=1e-5)  # the logged terms add up
     assert r["penalty"] == -1.0 and sum(r["share"].values()) == pytest.approx(1.0, abs=2e-3)
     assert c["states"] == 64 and c["q_std_over_residuals"] > 0 and c["td_error_rms"] > 0

@@ -644,9 +644,9 @@ def diagnosis_section(root: Path) -> list[str]:
                      "error there; 'action change' is lambda_eval |a_res| at evaluation against the spread of the "
                      "base's own actions (position dimensions); 'cos' is between the residual's position part and "
                      "the imagined motion R_t ds_hat (the base's own action's in brackets).", "",
-                     "| run | env steps | penalty / guide / env share | Q over residuals / TD error | "
+                     "| run | base's demo set | env steps | penalty / guide / env share | Q over residuals / TD error | "
                      "position action change / base spread | cos to imagination | file |",
-                     "|---|---|---|---|---|---|---|"]
+                     "|---|---|---|---|---|---|---|---|"]
         for r in d.get("runs", []):
             c, w = r["critic"], r.get("reward") or {}
             sh = w.get("share", {})
@@ -654,7 +654,8 @@ def diagnosis_section(root: Path) -> list[str]:
             change, spread = sum(c["eval_action_change"][:3]) / 3, sum(c["base_action_std"][:3]) / 3  # position
             cos = ("-" if c.get("a_res_imagination_cos") is None else
                    f"{c['a_res_imagination_cos']:+.2f} ({c['a_base_imagination_cos']:+.2f})")
-            lines.append(f"| {r['run']} | {r['steps']} | {shares} | {c['q_std_over_residuals']:.3f} / "
+            demos = (r.get("demo_hash") or "unrecorded")[:23]  # run folders are re-made under one name
+            lines.append(f"| {r['run']} | {demos} | {r['steps']} | {shares} | {c['q_std_over_residuals']:.3f} / "
                          f"{c['td_error_rms']:.3f} | {change:.4f} / {spread:.3f} ({change / max(spread, 1e-12):.1%}) | "
                          f"{cos} | {path.relative_to(root)} |")
     return lines + [""] if lines else []

@@ -198,6 +198,16 @@ def findings(reward: dict | None, critic: dict) -> list[str]:
     return out
 
 
+def _base_demo_hash(base: Path) -> str | None:
+    """The demo set the base was trained on, if the base is still there."""
+    from scvla.checkpoint_info import SPI_BASE, describe
+
+    try:
+        return describe(base, (SPI_BASE,)).trained.demo_hash
+    except ScvlaError:
+        return None
+
+
 def diagnose(run: str | Path, samples: int = 2048, seed: int = 0) -> dict:
     run = Path(run)
     meta, sac, agent, state = _load(run)
@@ -206,6 +216,9 @@ def diagnose(run: str | Path, samples: int = 2048, seed: int = 0) -> dict:
     base = meta.get("base_checkpoint", "")
     return {"run": run.name, "task": sac.task, "steps": int(meta.get("step", state.get("step", 0))),
             "base_checkpoint": Path(base).parent.name if base else None,
+            # which base weights and demonstrations: run folders are re-made under the same name
+            "base_weights_hash": (meta.get("train_config") or {}).get("base_weights_hash"),
+            "demo_hash": _base_demo_hash(Path(base)) if base else None,
             "critic_input": sac.algo.critic_input, "reward": reward, "critic": critic,
             "findings": findings(reward, critic)}
 
