@@ -288,9 +288,6 @@ def run_eval(cfg: EvalConfig) -> dict:
                 raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
                                  f"{info.kind!r} checkpoint: drop --residual-scale")
             policy_record["residual_scale_eval"] = cfg.residual_scale  # what ran, not the checkpoint's default
-        if cfg.flow_noise != 1.0 and spec.kind not in ("spi", "residual"):
-            raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints; {source} is a "
-                             f"{info.kind!r} checkpoint: drop --flow-noise")
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     t0 = time.time()

@@ -25,6 +25,11 @@ class PolicySpec:
     flow_noise: float = 1.0
     """"spi" and "residual" (its base) only: the flow's starting-noise scale (`SPIPolicy.noise_scale`)."""
 
+    def __post_init__(self):  # here, so a caller hears of it before any worker starts
+        if self.flow_noise != 1.0 and self.kind not in ("spi", "residual"):
+            raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints, not a {self.kind!r} "
+                             "policy: drop --flow-noise")
+
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     policy = _build(spec, task, obs_mode)
@@ -42,9 +47,6 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
 
 
 def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
-    if spec.flow_noise != 1.0 and spec.kind not in ("spi", "residual"):
-        raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints, not a {spec.kind!r} policy: "
-                         "drop --flow-noise")
     if spec.kind == "spi":
         from scvla.policies.loading import load_policy
 
