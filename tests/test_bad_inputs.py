@@ -134,6 +134,12 @@ CASES: dict[str, Case] = {
     "eval-flow-noise-negative": Case(f"{EV} {BASE} --flow-noise -1", "--flow-noise must be a finite number >= 0"),
     "eval-flow-noise-remote": Case(f"eval --task PlaceSphere-v1 --out {{out}}/e.json --remote ws://127.0.0.1:9 "
                                    "--flow-noise 0.5", "--flow-noise is set where the policy runs"),
+    "eval-residual-direction-unknown": Case(f"{EV} {BASE} --residual-direction sideways",
+                                            "--residual-direction 'sideways'"),
+    "eval-residual-direction-on-a-base": Case(f"{EV} {BASE} --residual-direction reversed",
+                                              "--residual-direction applies to base + residual checkpoints"),
+    "eval-residual-direction-remote": Case(f"eval --task PlaceSphere-v1 --out {{out}}/e.json --remote ws://127.0.0.1:9 "
+                                           "--residual-direction reversed", "--residual-direction is set where"),
     "eval-episodes-not-int": Case(f"{EV} {BASE} --episodes ten", "--episodes", usage=True),
     "eval-obs-unknown": Case(f"{EV} {BASE} --obs depth", "--obs 'depth'"),
     "eval-obs-mismatch": Case(f"{EV} {BASE} --obs rgb", "trained with obs mode 'state'"),

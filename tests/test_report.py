@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from scvla.eval.report import ReportConfig, write_report
+from scvla.eval.report import ReportConfig, load_results, write_report
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
 
@@ -305,6 +305,35 @@ def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
     assert c["seeds"] == 1 and c["pairs"] == 20 and abs(c["diff"] - 0.5) < 1e-12  # seed 42 alone
     assert any("base seed(s) [43]" in x and "other base weights" in x for x in summary["refused"])
     assert not summary.get("dev_comparisons")
+
+
+def test_a_reversed_residual_is_a_control_row_compared_with_the_learned_one(tmp_path):
+    """`--residual-direction reversed`: its own row (same method, variant full_reversed), paired with the learned
+    direction on the same base seeds and episodes, and no line of Fig. 6."""
+    from scvla.eval.report import _fig6_groups
+
+    root = tmp_path / "results"
+    curve = [[100.0 * i, float(i % 2), 100.0 + i] for i in range(30)]
+    for seed in (42, 43):
+        base = _result("StackCube-v1", "full", [1, 0] * 10, [100] * 20)
+        base["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+        _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", base)
+        for direction, successes in (("learned", [1, 1] * 10), ("reversed", [0, 0] * 10)):
+            oar = _residual("StackCube-v1", "full", 40000, successes, curve)
+            oar["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
+            oar["config"]["residual_direction"] = direction
+            _write(root, f"oar_cpu/StackCube-v1__full__b{seed}__{direction}.json", oar)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    oar_rows = {r["variant"]: r for r in summary["rows"] if r["method"] == "spi_oar"}
+    assert sorted(oar_rows) == ["full", "full_reversed"] and oar_rows["full_reversed"]["success_mean"] == 0.0
+    assert "| ours: control: SC-VLA (SPI, OAR), residual reversed (per-task, cpu budget) |" in text
+    by = {(c["a"], c["b"]): c for c in summary["comparisons"]}
+    c = by[("spi_oar/full", "spi_oar/full_reversed")]
+    assert c["diff"] == 1.0 and c["seeds"] == 2 and c["pairs"] == 40
+    assert by[("spi_oar/full", "spi/full")]["diff"] == 0.5  # the learned direction against its base, as before
+    assert all(r["config"]["residual_direction"] == "learned"
+               for r in _fig6_groups(load_results(root))["StackCube-v1"])
 
 
 def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp_path):

@@ -50,19 +50,25 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
         actor = _nonzero_actor()
         res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0, execute=5)
         res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5)
+        res_rev = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5, reverse=True)
         ref = ChunkExecutor(load_policy(tiny_base, TASK), execute=5)
-        for p in (res0, res_on, ref):
+        for p in (res0, res_on, res_rev, ref):
             p.reset()
             p.reseed(7)
         obs, _ = env.reset(seed=7)
         planned_steps = []
         for t in range(30):  # the three see the same observations and the same flow noise
             out, out_on, want = res0.infer_batch([obs]), res_on.infer_batch([obs]), ref.act([obs])
+            out_rev = res_rev.infer_batch([obs])
             a0, planned = out.actions[0, 0], bool(out.planned[0])
             np.testing.assert_array_equal(a0, want.actions[0])  # bit for bit, although a_res != 0
             assert a0.dtype == want.actions.dtype and planned == bool(want.planned[0])
             assert np.abs(out.a_res).max() > 0.1
             assert np.abs(out_on.actions[0, 0] - want.actions[0]).max() > 1e-3  # lambda > 0 does change the action
+            # reversed: the same residual the other way, a_base - lambda * a_res (within the clip range)
+            np.testing.assert_array_equal(out_rev.a_res, out_on.a_res)
+            want_rev = np.clip(want.actions[0] - 0.5 * out_on.a_res[0], -1.0, 1.0)
+            np.testing.assert_allclose(out_rev.actions[0, 0], want_rev, rtol=0, atol=1e-6)
             if planned:
                 planned_steps.append(t)
             obs, *_ = env.step(a0)
@@ -222,6 +228,10 @@ def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_
     # both records name the weights: the residual the base weights it refined, the base its own (report pairing)
     assert default["policy"]["base_weights_hash"] == base["policy"]["weights_hash"] == weights_hash(residual_run["base"])
     assert default["policy"]["guidance"] == DEFAULT_GUIDANCE
+    rev = run_eval(EvalConfig(checkpoint=residual_run["ckpt"], residual_direction="reversed", out=tmp_path / "v.json",
+                              **kw))
+    assert rev["config"]["residual_direction"] == "reversed" and default["config"]["residual_direction"] == "learned"
+    assert rev["policy"]["base_weights_hash"] == default["policy"]["base_weights_hash"]
     binary = run_eval(EvalConfig(checkpoint=residual_run["base"], gripper="binary", out=tmp_path / "g.json", **kw))
     assert binary["config"]["gripper"] == "binary" and base["config"]["gripper"] == "continuous"
 

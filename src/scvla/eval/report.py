@@ -128,7 +128,16 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     flow_noise = r.get("config", {}).get("flow_noise", 1.0)  # a sampling temperature: the same
     if flow_noise != 1.0:
         scope += f", flow noise {flow_noise:g}"
+    if kind == "residual" and _reversed(r):  # the control: its own variant, compared with the learned direction
+        variant += REVERSED
     return kind, variant, scope
+
+
+REVERSED = "_reversed"  # variant suffix of a residual evaluated with its sign flipped (`--residual-direction`)
+
+
+def _reversed(r: dict) -> bool:
+    return r.get("config", {}).get("residual_direction", "learned") == "reversed"
 
 
 def _name(kind: str, variant: str) -> str:
@@ -137,11 +146,14 @@ def _name(kind: str, variant: str) -> str:
     if kind == "lerobot":
         return {"diffusion": "Diffusion Policy (LeRobot)", "act": "ACT (LeRobot)"}.get(variant, f"LeRobot {variant}")
     if kind == "residual":
+        if variant.endswith(REVERSED):
+            return f"control: {_name(kind, variant.removesuffix(REVERSED))}, residual reversed"
         return "SC-VLA (SPI, OAR)" if variant in ("", "full", "residual") else f"SPI + OAR ({variant})"
     return f"{kind} ({variant})" if variant else kind
 
 
-ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2, ("spi", "no_ds"): 3,
+ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2,
+             ("residual", "full" + REVERSED): 2.5, ("spi", "no_ds"): 3,
              ("spi", "no_progress"): 4}
 
 
@@ -269,7 +281,9 @@ def _cell(row: Row) -> str:
 COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-matching DiT (Table 1)"),
                (("spi", "full"), ("spi", "no_ds"), "the ds query helps (Table 3)"),
                (("spi", "full"), ("spi", "no_progress"), "the progress query helps (Table 3)"),
-               (("residual", "full"), ("spi", "full"), "OAR improves its SPI base (Table 1)")]
+               (("residual", "full"), ("spi", "full"), "OAR improves its SPI base (Table 1)"),
+               (("residual", "full"), ("residual", "full" + REVERSED),
+                "OAR's residual points the right way (control: the same residual reversed; not a paper claim)")]
 
 
 def _name_of(kind: str, variant: str) -> str:
@@ -489,7 +503,8 @@ def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
     embedded, when there are at least two."""
     groups: dict[str, list[dict]] = defaultdict(list)
     for r in results:
-        if is_final(r) and r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("train"):
+        if (is_final(r) and r["policy"].get("kind") == "residual" and not _reversed(r)
+                and (r["policy"].get("curves") or {}).get("train")):
             groups[r["task"]].append(r)
     return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],
                                         r["policy"]["steps"]))

@@ -34,7 +34,7 @@ from scvla.errors import ScvlaError
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
 from scvla.policies.base import GRIPPER_MODES, SPI_EXECUTE, ChunkExecutor, Policy
-from scvla.policies.factory import PolicySpec, build_policy
+from scvla.policies.factory import RESIDUAL_DIRECTIONS, PolicySpec, build_policy
 from scvla.provenance import code_version, portable_path
 from scvla.seeds import TEST_SEED_START, seed_range
 from scvla.train.runlog import training_curves
@@ -207,6 +207,10 @@ class EvalConfig:
     flow_noise: float = 1.0
     """SPI and base + residual checkpoints: the scale of the flow's starting noise, a sampling temperature (1: the
     N(0, I) the policy was trained from; 0: one deterministic chunk per observation). An execution-time choice."""
+    residual_direction: str = "learned"
+    """Base + residual checkpoints: "reversed" executes a_base - lambda * a_res, the learned residual turned the
+    other way (same size, same timing). A control, not a method: if the residual corrects its base, the learned
+    direction beats the reversed one by about twice its gain over the base; if it only perturbs, the two tie."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -236,6 +240,9 @@ class EvalConfig:
             raise ScvlaError(f"--flow-noise must be a finite number >= 0, got {self.flow_noise}")
         if self.remote is not None and self.flow_noise != 1.0:
             raise ScvlaError("--flow-noise is set where the policy runs: pass --checkpoint instead of --remote")
+        checks.one_of("--residual-direction", self.residual_direction, list(RESIDUAL_DIRECTIONS))
+        if self.remote is not None and self.residual_direction != "learned":
+            raise ScvlaError("--residual-direction is set where the policy runs: pass --checkpoint instead of --remote")
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.output_path("--out", self.out_path(), "file")
         if self.video:
@@ -281,7 +288,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         ds_horizon = served["ds_horizon"]
     else:
         spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper,
-                          execute=execute, flow_noise=cfg.flow_noise)
+                          execute=execute, flow_noise=cfg.flow_noise, residual_direction=cfg.residual_direction)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
         if cfg.residual_scale is not None:
             if spec.kind != "residual":

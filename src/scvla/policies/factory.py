@@ -8,6 +8,9 @@ from scvla.errors import ScvlaError
 from scvla.policies.base import Policy
 
 
+RESIDUAL_DIRECTIONS = ("learned", "reversed")
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """How a worker builds the policy: picklable, so it crosses process boundaries."""
@@ -24,11 +27,19 @@ class PolicySpec:
     """"latch" only: the actions executed per chunk (default SPI_EXECUTE)."""
     flow_noise: float = 1.0
     """"spi" and "residual" (its base) only: the flow's starting-noise scale (`SPIPolicy.noise_scale`)."""
+    residual_direction: str = "learned"
+    """"residual" only: "reversed" executes a_base - lam * a_res, a control (`ResidualPolicy`, reverse)."""
 
     def __post_init__(self):  # here, so a caller hears of it before any worker starts
         if self.flow_noise != 1.0 and self.kind not in ("spi", "residual"):
             raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints, not a {self.kind!r} "
                              "policy: drop --flow-noise")
+        if self.residual_direction not in RESIDUAL_DIRECTIONS:
+            raise ScvlaError(f"unknown residual direction {self.residual_direction!r}: use "
+                             f"{' or '.join(map(repr, RESIDUAL_DIRECTIONS))}")
+        if self.residual_direction != "learned" and self.kind != "residual":
+            raise ScvlaError(f"--residual-direction applies to base + residual checkpoints, not a {self.kind!r} "
+                             "policy: drop --residual-direction")
 
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
@@ -54,7 +65,8 @@ def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     if spec.kind == "residual":
         from scvla.policies.residual import load_residual_policy
 
-        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise)
+        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise,
+                                    reverse=spec.residual_direction == "reversed")
     if spec.kind == "lerobot":
         from scvla.baselines.lerobot_policy import LeRobotPolicy
 
