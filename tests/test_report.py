@@ -307,9 +307,10 @@ def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
     assert not summary.get("dev_comparisons")
 
 
-def test_a_reversed_residual_is_a_control_row_compared_with_the_learned_one(tmp_path):
-    """`--residual-direction reversed`: its own row (same method, variant full_reversed), paired with the learned
-    direction on the same base seeds and episodes, and no line of Fig. 6."""
+@pytest.mark.parametrize("control", ["reversed", "random"])
+def test_a_residual_control_is_its_own_row_compared_with_the_learned_one(tmp_path, control):
+    """`--residual-direction reversed|random`: its own row (same method, variant full_<control>), paired with the
+    learned direction on the same base seeds and episodes, and no line of Fig. 6."""
     from scvla.eval.report import _fig6_groups
 
     root = tmp_path / "results"
@@ -318,7 +319,7 @@ def test_a_reversed_residual_is_a_control_row_compared_with_the_learned_one(tmp_
         base = _result("StackCube-v1", "full", [1, 0] * 10, [100] * 20)
         base["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
         _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", base)
-        for direction, successes in (("learned", [1, 1] * 10), ("reversed", [0, 0] * 10)):
+        for direction, successes in (("learned", [1, 1] * 10), (control, [0, 0] * 10)):
             oar = _residual("StackCube-v1", "full", 40000, successes, curve)
             oar["policy"].update(train_seed=seed, demo_hash="sha256:aaaa")
             oar["config"]["residual_direction"] = direction
@@ -326,10 +327,10 @@ def test_a_reversed_residual_is_a_control_row_compared_with_the_learned_one(tmp_
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     oar_rows = {r["variant"]: r for r in summary["rows"] if r["method"] == "spi_oar"}
-    assert sorted(oar_rows) == ["full", "full_reversed"] and oar_rows["full_reversed"]["success_mean"] == 0.0
-    assert "| ours: control: SC-VLA (SPI, OAR), residual reversed (per-task, cpu budget) |" in text
+    assert sorted(oar_rows) == ["full", f"full_{control}"] and oar_rows[f"full_{control}"]["success_mean"] == 0.0
+    assert f"| ours: control: SC-VLA (SPI, OAR), residual {control} (per-task, cpu budget) |" in text
     by = {(c["a"], c["b"]): c for c in summary["comparisons"]}
-    c = by[("spi_oar/full", "spi_oar/full_reversed")]
+    c = by[("spi_oar/full", f"spi_oar/full_{control}")]
     assert c["diff"] == 1.0 and c["seeds"] == 2 and c["pairs"] == 40
     assert by[("spi_oar/full", "spi/full")]["diff"] == 0.5  # the learned direction against its base, as before
     assert all(r["config"]["residual_direction"] == "learned"

@@ -50,7 +50,7 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
         actor = _nonzero_actor()
         res0 = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.0, execute=5)
         res_on = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5)
-        res_rev = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5, reverse=True)
+        res_rev = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5, direction="reversed")
         ref = ChunkExecutor(load_policy(tiny_base, TASK), execute=5)
         for p in (res0, res_on, res_rev, ref):
             p.reset()
@@ -83,6 +83,33 @@ def test_lam_zero_acts_exactly_like_the_base_policy(tiny_base):
             run_episode(env, res0, 11, execute=4)
     finally:
         env.close()
+
+
+def test_a_random_direction_is_one_reflection_per_episode_drawn_from_its_seed(tiny_base):
+    actor = _nonzero_actor()
+    policy = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5, direction="random")
+    signs = {}
+    for seed in (7, 8, 9, 10, 7):
+        policy.reseed(seed)
+        signs.setdefault(seed, []).append(policy.sign.copy())
+    assert all(set(np.unique(s[0])) <= {-1.0, 1.0} and s[0].shape == (1, 7) for s in signs.values())
+    np.testing.assert_array_equal(*signs[7])  # a pure function of the episode seed
+    assert len({s[0].tobytes() for s in signs.values()}) > 1  # and not one fixed reflection
+    env = ScvlaEnv(EnvConfig(task=TASK, max_episode_steps=20))
+    try:
+        ref = ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, execute=5)
+        for p in (policy, ref):
+            p.reset()
+            p.reseed(7)
+        obs, _ = env.reset(seed=7)
+        out, want = policy.infer_batch([obs]), ref.infer_batch([obs])
+        np.testing.assert_array_equal(out.a_res, want.a_res)  # the actor is untouched; only the executed sign
+        expected = np.clip(out.a_base[0] + 0.5 * signs[7][0][0] * out.a_res[0], -1.0, 1.0)
+        np.testing.assert_allclose(out.actions[0, 0], expected, rtol=0, atol=1e-6)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="direction"):
+        ResidualPolicy(load_policy(tiny_base, TASK), actor, lam=0.5, direction="sideways")
 
 
 def _cfg(base: Path, out: Path, **kw) -> TrainResidualConfig:

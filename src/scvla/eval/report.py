@@ -128,16 +128,16 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     flow_noise = r.get("config", {}).get("flow_noise", 1.0)  # a sampling temperature: the same
     if flow_noise != 1.0:
         scope += f", flow noise {flow_noise:g}"
-    if kind == "residual" and _reversed(r):  # the control: its own variant, compared with the learned direction
-        variant += REVERSED
+    if kind == "residual" and _direction(r) != "learned":  # a control: its own variant, compared with the learned
+        variant += f"_{_direction(r)}"
     return kind, variant, scope
 
 
-REVERSED = "_reversed"  # variant suffix of a residual evaluated with its sign flipped (`--residual-direction`)
+CONTROLS = ("reversed", "random")  # `scvla eval --residual-direction`: variant suffixes of the two control rows
 
 
-def _reversed(r: dict) -> bool:
-    return r.get("config", {}).get("residual_direction", "learned") == "reversed"
+def _direction(r: dict) -> str:
+    return r.get("config", {}).get("residual_direction", "learned")
 
 
 def _name(kind: str, variant: str) -> str:
@@ -146,14 +146,15 @@ def _name(kind: str, variant: str) -> str:
     if kind == "lerobot":
         return {"diffusion": "Diffusion Policy (LeRobot)", "act": "ACT (LeRobot)"}.get(variant, f"LeRobot {variant}")
     if kind == "residual":
-        if variant.endswith(REVERSED):
-            return f"control: {_name(kind, variant.removesuffix(REVERSED))}, residual reversed"
+        for control in CONTROLS:
+            if variant.endswith(f"_{control}"):
+                return f"control: {_name(kind, variant.removesuffix(f'_{control}'))}, residual {control}"
         return "SC-VLA (SPI, OAR)" if variant in ("", "full", "residual") else f"SPI + OAR ({variant})"
     return f"{kind} ({variant})" if variant else kind
 
 
 ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2,
-             ("residual", "full" + REVERSED): 2.5, ("spi", "no_ds"): 3,
+             ("residual", "full_reversed"): 2.5, ("residual", "full_random"): 2.6, ("spi", "no_ds"): 3,
              ("spi", "no_progress"): 4}
 
 
@@ -282,8 +283,10 @@ COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-m
                (("spi", "full"), ("spi", "no_ds"), "the ds query helps (Table 3)"),
                (("spi", "full"), ("spi", "no_progress"), "the progress query helps (Table 3)"),
                (("residual", "full"), ("spi", "full"), "OAR improves its SPI base (Table 1)"),
-               (("residual", "full"), ("residual", "full" + REVERSED),
-                "OAR's residual points the right way (control: the same residual reversed; not a paper claim)")]
+               (("residual", "full"), ("residual", "full_reversed"),
+                "OAR's residual points the right way (control: the same residual reversed; not a paper claim)"),
+               (("residual", "full"), ("residual", "full_random"),
+                "OAR's residual beats a random reflection of itself (control; not a paper claim)")]
 
 
 def _name_of(kind: str, variant: str) -> str:
@@ -503,7 +506,7 @@ def _fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
     embedded, when there are at least two."""
     groups: dict[str, list[dict]] = defaultdict(list)
     for r in results:
-        if (is_final(r) and r["policy"].get("kind") == "residual" and not _reversed(r)
+        if (is_final(r) and r["policy"].get("kind") == "residual" and _direction(r) == "learned"
                 and (r["policy"].get("curves") or {}).get("train")):
             groups[r["task"]].append(r)
     return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],

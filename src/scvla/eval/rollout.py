@@ -209,8 +209,9 @@ class EvalConfig:
     N(0, I) the policy was trained from; 0: one deterministic chunk per observation). An execution-time choice."""
     residual_direction: str = "learned"
     """Base + residual checkpoints: "reversed" executes a_base - lambda * a_res, the learned residual turned the
-    other way (same size, same timing). A control, not a method: if the residual corrects its base, the learned
-    direction beats the reversed one by about twice its gain over the base; if it only perturbs, the two tie."""
+    other way (same size, same timing); "random" flips each of its dimensions with probability 1/2, once per
+    episode (a random reflection). Controls, not methods: if the residual corrects its base, the learned direction
+    beats the reversed one by about twice its gain over the base; if it only perturbs, they tie."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""

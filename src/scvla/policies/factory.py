@@ -7,8 +7,7 @@ from dataclasses import dataclass
 from scvla.errors import ScvlaError
 from scvla.policies.base import Policy
 
-
-RESIDUAL_DIRECTIONS = ("learned", "reversed")
+RESIDUAL_DIRECTIONS = ("learned", "reversed", "random")  # the residual as trained, and two evaluation controls
 
 
 @dataclass(frozen=True)
@@ -28,7 +27,8 @@ class PolicySpec:
     flow_noise: float = 1.0
     """"spi" and "residual" (its base) only: the flow's starting-noise scale (`SPIPolicy.noise_scale`)."""
     residual_direction: str = "learned"
-    """"residual" only: "reversed" executes a_base - lam * a_res, a control (`ResidualPolicy`, reverse)."""
+    """"residual" only: "reversed" (a_base - lam * a_res) or "random" (a per-episode random reflection of a_res),
+    controls (`ResidualPolicy.direction`)."""
 
     def __post_init__(self):  # here, so a caller hears of it before any worker starts
         if self.flow_noise != 1.0 and self.kind not in ("spi", "residual"):
@@ -66,7 +66,7 @@ def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
         from scvla.policies.residual import load_residual_policy
 
         return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise,
-                                    reverse=spec.residual_direction == "reversed")
+                                    direction=spec.residual_direction)
     if spec.kind == "lerobot":
         from scvla.baselines.lerobot_policy import LeRobotPolicy
 

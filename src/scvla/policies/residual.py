@@ -9,8 +9,9 @@ As a `Policy` it returns a new 1-action chunk every step, marked `planned` where
 Two modes: deterministic (evaluation, serving) and stochastic (Stage II collection, sampled with the SAC
 agent's generator). With lambda = 0 the actions are the base policy's, bit for bit. `hold` (a chunk-level
 residual, `SACAlgorithm.residual_hold`): a_res is drawn where the base re-plans and held for the chunk.
-`reverse` (a control for evaluation, `scvla eval --residual-direction reversed`): a_base - lambda * a_res, the
-same residual, of the same size and timing, pointing the other way.
+`direction` (controls for evaluation, `scvla eval --residual-direction`): "reversed" executes
+a_base - lambda * a_res, the same residual of the same size and timing pointing the other way; "random" flips each
+of its 7 dimensions with probability 1/2, drawn once per episode from the episode's seed (a random reflection).
 
 Stage II also needs what the critic bootstraps from at the end of an episode: `end_episode` +
 `plan` + `next_inputs` give (o_w', a_base') at the true last observation, the base query for it
@@ -32,9 +33,11 @@ from scvla.checkpoint import load_weights
 from scvla.checkpoint_info import RESIDUAL, describe
 from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE, BatchedPolicy, ChunkExecutor, Chunks, Obs, Plan, Policy, PolicyInfo
+from scvla.policies.factory import RESIDUAL_DIRECTIONS as DIRECTIONS
 from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
 
 KIND = RESIDUAL  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
+RANDOM_DIRECTION_STREAM = 0x5167  # "random": its own stream beside the episode seed, apart from the flow's noise
 
 
 def plan_imagination(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -62,14 +65,17 @@ class ResidualPolicy(BatchedPolicy):
     def __init__(self, base: Policy, actor: ResidualActor, lam: float, execute: int = SPI_EXECUTE,
                  action_low: float = -1.0, action_high: float = 1.0, num_envs: int = 1,
                  deterministic: bool = True, generator: torch.Generator | None = None, hold: bool = False,
-                 reverse: bool = False):
+                 direction: str = "learned"):
         if not lam >= 0:
             raise ValueError(f"ResidualPolicy.lam must be >= 0, got {lam!r}")
         self.base = ChunkExecutor(base, execute, num_envs)
         self.actor, self.lam, self.execute, self.num_envs = actor, float(lam), execute, num_envs
         self.low, self.high = action_low, action_high
         self.deterministic, self.generator, self.hold = deterministic, generator, hold
-        self.sign = -1.0 if reverse else 1.0
+        if direction not in DIRECTIONS:
+            raise ValueError(f"ResidualPolicy.direction must be one of {DIRECTIONS}, got {direction!r}")
+        self.direction = direction
+        self.sign = np.full((num_envs, 7), -1.0 if direction == "reversed" else 1.0, dtype=np.float32)
         self._held = np.zeros((num_envs, 7), dtype=np.float32)  # hold: each env's residual of its chunk in force
         self.info = PolicyInfo(chunk_length=1, execute=execute)
         self.device = next(actor.parameters()).device
@@ -84,6 +90,9 @@ class ResidualPolicy(BatchedPolicy):
 
     def reseed(self, seed: int) -> None:
         self.base.reseed(seed)
+        if self.direction == "random":  # one reflection per episode, a pure function of its seed
+            rng = np.random.default_rng([seed, RANDOM_DIRECTION_STREAM])
+            self.sign[:] = rng.choice(np.array([-1.0, 1.0], dtype=np.float32), size=self.sign.shape)
 
     def imagination(self) -> tuple[np.ndarray, np.ndarray]:
         """(p_hat (N, 1), ds_hat (N, 7)) of the base chunks in force."""
@@ -139,7 +148,7 @@ class ResidualPolicy(BatchedPolicy):
         if self.hold:  # drawn every step (one generator stream either way), kept only where a chunk starts
             a_res = np.where(step.planned[:, None], a_res, self._held).astype(np.float32)
             self._held = a_res
-        action = combine_action(step.actions, self.sign * a_res, self.lam, self.low, self.high)
+        action = combine_action(step.actions, self.sign * a_res, self.lam, self.low, self.high)  # sign: the controls
         return ResidualChunks(actions=action[:, None], progress=step.progress, delta_state=step.delta_state,
                               planned=step.planned, o_w=o_w, a_base=step.actions, a_res=a_res)
 
@@ -153,16 +162,17 @@ def build_actor(sac: dict) -> ResidualActor:
 
 
 def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execute: int,
-                reverse: bool = False) -> ResidualPolicy:
+                direction: str = "learned") -> ResidualPolicy:
     """The deterministic base + residual a checkpoint's SAC record describes (evaluation and the server)."""
     return ResidualPolicy(base, actor, lam, execute=execute, action_low=sac["action_low"],
-                          action_high=sac["action_high"], hold=bool(sac.get("residual_hold", False)), reverse=reverse)
+                          action_high=sac["action_high"], hold=bool(sac.get("residual_hold", False)),
+                          direction=direction)
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
-                         lam: float | None = None, flow_noise: float = 1.0, reverse: bool = False) -> ResidualPolicy:
+                         lam: float | None = None, flow_noise: float = 1.0, direction: str = "learned") -> ResidualPolicy:
     """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale,
-    flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), reverse flips the residual's sign."""
+    flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), direction a control (`ResidualPolicy`)."""
     from scvla.policies.loading import load_policy
 
     info = describe(folder, (RESIDUAL,))
@@ -180,4 +190,4 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
     sac = res.sac
     lam = sac["residual_scale_eval"] if lam is None else lam
     load_weights(folder, actor)
-    return from_record(base, actor.eval(), sac, lam, info.execute, reverse=reverse)
+    return from_record(base, actor.eval(), sac, lam, info.execute, direction=direction)
