@@ -333,6 +333,7 @@ def test_a_residual_control_is_its_own_row_compared_with_the_learned_one(tmp_pat
     c = by[("spi_oar/full", f"spi_oar/full_{control}")]
     assert c["diff"] == 1.0 and c["seeds"] == 2 and c["pairs"] == 40
     assert by[("spi_oar/full", "spi/full")]["diff"] == 0.5  # the learned direction against its base, as before
+    assert by[(f"spi_oar/full_{control}", "spi/full")]["diff"] == -0.5  # and the control against the base
     assert all(r["config"]["residual_direction"] == "learned"
                for r in _fig6_groups(load_results(root))["StackCube-v1"])
 

@@ -286,7 +286,9 @@ COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-m
                (("residual", "full"), ("residual", "full_reversed"),
                 "OAR's residual points the right way (control: the same residual reversed; not a paper claim)"),
                (("residual", "full"), ("residual", "full_random"),
-                "OAR's residual beats a random reflection of itself (control; not a paper claim)")]
+                "OAR's residual beats a random reflection of itself (control; not a paper claim)"),
+               (("residual", "full_reversed"), ("spi", "full"), "control: the reversed residual against the base"),
+               (("residual", "full_random"), ("spi", "full"), "control: the random reflection against the base")]
 
 
 def _name_of(kind: str, variant: str) -> str:
