@@ -287,8 +287,10 @@ COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-m
                 "OAR's residual points the right way (control: the same residual reversed; not a paper claim)"),
                (("residual", "full"), ("residual", "full_random"),
                 "OAR's residual beats a random reflection of itself (control; not a paper claim)"),
-               (("residual", "full_reversed"), ("spi", "full"), "control: the reversed residual improves the base (*contradicted*: it harms it)"),
-               (("residual", "full_random"), ("spi", "full"), "control: the random reflection improves the base (*contradicted*: it harms it)")]
+               (("residual", "full_reversed"), ("spi", "full"),
+                "control: the reversed residual improves the base (*contradicted*: it harms it)"),
+               (("residual", "full_random"), ("spi", "full"),
+                "control: the random reflection improves the base (*contradicted*: it harms it)")]
 
 
 def _name_of(kind: str, variant: str) -> str:
