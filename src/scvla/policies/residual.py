@@ -170,7 +170,8 @@ def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execu
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
-                         lam: float | None = None, flow_noise: float = 1.0, direction: str = "learned") -> ResidualPolicy:
+                         lam: float | None = None, flow_noise: float = 1.0,
+                         direction: str = "learned") -> ResidualPolicy:
     """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale,
     flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), direction a control (`ResidualPolicy`)."""
     from scvla.policies.loading import load_policy
