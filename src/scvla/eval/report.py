@@ -17,6 +17,7 @@ from scvla import checks
 from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
 from scvla.io import atomic_path
 from scvla.policies.base import SPI_EXECUTE
+from scvla.policies.factory import RESIDUAL_DIRECTIONS
 from scvla.rl.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
 from scvla.rl.variants import LABELS as VARIANT_LABELS
 from scvla.seeds import TEST_SEED_START, seed_range
@@ -133,7 +134,7 @@ def _row_key(r: dict) -> tuple[str, str, str]:
     return kind, variant, scope
 
 
-CONTROLS = ("reversed", "random")  # `scvla eval --residual-direction`: variant suffixes of the two control rows
+CONTROLS = RESIDUAL_DIRECTIONS[1:]  # `scvla eval --residual-direction` other than "learned": control-row suffixes
 
 
 def _direction(r: dict) -> str:
@@ -154,8 +155,8 @@ def _name(kind: str, variant: str) -> str:
 
 
 ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2,
-             ("residual", "full_reversed"): 2.5, ("residual", "full_random"): 2.6, ("spi", "no_ds"): 3,
-             ("spi", "no_progress"): 4}
+             ("spi", "no_ds"): 3, ("spi", "no_progress"): 4}
+ROW_ORDER |= {("residual", f"full_{c}"): 2 + (i + 1) / 10 for i, c in enumerate(CONTROLS)}  # after the learned row
 
 
 def _sorted_rows(rows: dict) -> list:

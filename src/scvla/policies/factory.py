@@ -34,9 +34,6 @@ class PolicySpec:
         if self.flow_noise != 1.0 and self.kind not in ("spi", "residual"):
             raise ScvlaError(f"--flow-noise applies to SPI and base + residual checkpoints, not a {self.kind!r} "
                              "policy: drop --flow-noise")
-        if self.residual_direction not in RESIDUAL_DIRECTIONS:
-            raise ScvlaError(f"unknown residual direction {self.residual_direction!r}: use "
-                             f"{' or '.join(map(repr, RESIDUAL_DIRECTIONS))}")
         if self.residual_direction != "learned" and self.kind != "residual":
             raise ScvlaError(f"--residual-direction applies to base + residual checkpoints, not a {self.kind!r} "
                              "policy: drop --residual-direction")
