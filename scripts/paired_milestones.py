@@ -1,0 +1,81 @@
+"""Where two policies part ways: each task milestone (and success), paired episode by episode.
+
+`scvla report` pairs success; this pairs every milestone the evaluation recorded (`scvla.envs.milestones`), so a
+change that leaves success alone but costs an earlier stage (a residual that breaks the grasp) shows up. Files
+are paired in the order given (A1 with B1, ...), by evaluation seed, e.g. OAR on bases s42 / s43 against them:
+    PYTHONPATH=src .venv/bin/python scripts/paired_milestones.py \
+        --a results/oar_cpu/PegInsertionSide-v1__full__b42.json results/oar_cpu/PegInsertionSide-v1__full__b43.json \
+        --b results/base_cpu/PegInsertionSide-v1__full__s42.json results/base_cpu/PegInsertionSide-v1__full__s43.json \
+        [--json OUT]
+Per milestone: A's and B's rates, the pairs A lost (B reached it, A did not) and won, and the exact two-sided
+McNemar p (a binomial test on the discordant pairs). An exploratory reading: no rule was fixed before it.
+"""
+
+import json
+import shlex
+import sys
+from math import comb
+from pathlib import Path
+
+from scvla.io import write_json_atomic
+from scvla.provenance import code_version
+
+
+def mcnemar_exact(lost: int, won: int) -> float:
+    """Two-sided exact McNemar p: under H0 each discordant pair goes either way with probability 1/2."""
+    n = lost + won
+    if n == 0:
+        return 1.0
+    k = min(lost, won)
+    return min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
+def reached(episode: dict) -> dict[str, bool]:
+    return {**{k: bool(v) for k, v in (episode.get("milestones") or {}).items()}, "success": bool(episode["success"])}
+
+
+def paired(a_files: list[Path], b_files: list[Path]) -> dict:
+    counts: dict[str, list[int]] = {}  # name -> [A reached, B reached, lost, won, pairs]
+    for fa, fb in zip(a_files, b_files, strict=True):
+        ea = {e["seed"]: reached(e) for e in json.loads(fa.read_text())["episodes"]}
+        eb = {e["seed"]: reached(e) for e in json.loads(fb.read_text())["episodes"]}
+        for seed in sorted(set(ea) & set(eb)):
+            for name in ea[seed].keys() & eb[seed].keys():
+                c = counts.setdefault(name, [0, 0, 0, 0, 0])
+                ra, rb = ea[seed][name], eb[seed][name]
+                c[0] += ra
+                c[1] += rb
+                c[2] += rb and not ra
+                c[3] += ra and not rb
+                c[4] += 1
+    return {name: dict(a=ra / n, b=rb / n, lost=lost, won=won, pairs=n, p_value=mcnemar_exact(lost, won))
+            for name, (ra, rb, lost, won, n) in counts.items()}
+
+
+def main(args: list[str]) -> None:
+    def take(flag: str) -> list[str]:
+        if flag not in args:
+            sys.exit(f"paired_milestones: {flag} FILE... is required (see the docstring for an example)")
+        i = args.index(flag) + 1
+        j = next((k for k in range(i, len(args)) if args[k].startswith("--")), len(args))
+        return args[i:j]
+
+    a, b = [Path(p) for p in take("--a")], [Path(p) for p in take("--b")]
+    if len(a) != len(b) or not a:
+        sys.exit(f"paired_milestones: --a and --b need the same number of files (got {len(a)} and {len(b)})")
+    for p in a + b:
+        if not p.is_file():
+            sys.exit(f"paired_milestones: {p} is not a file; pass scvla eval result JSON")
+    res = paired(a, b)
+    for name, r in res.items():
+        print(f"{name:12s} A {r['a']:.2f}  B {r['b']:.2f}  A lost {r['lost']:3d}  won {r['won']:3d}  "
+              f"of {r['pairs']} pairs  McNemar p = {r['p_value']:.2g}")
+    if "--json" in args:
+        out = Path(args[args.index("--json") + 1])
+        write_json_atomic(out, dict(a=[str(p) for p in a], b=[str(p) for p in b], milestones=res,
+                                    command=shlex.join(["python", "scripts/paired_milestones.py", *sys.argv[1:]]),
+                                    code=code_version()))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
