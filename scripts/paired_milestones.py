@@ -40,7 +40,7 @@ def paired(a_files: list[Path], b_files: list[Path]) -> dict:
         ea = {e["seed"]: reached(e) for e in json.loads(fa.read_text())["episodes"]}
         eb = {e["seed"]: reached(e) for e in json.loads(fb.read_text())["episodes"]}
         for seed in sorted(set(ea) & set(eb)):
-            for name in ea[seed].keys() & eb[seed].keys():
+            for name in sorted(ea[seed].keys() & eb[seed].keys()):
                 c = counts.setdefault(name, [0, 0, 0, 0, 0])
                 ra, rb = ea[seed][name], eb[seed][name]
                 c[0] += ra
