@@ -76,6 +76,18 @@ def test_earlier_results_of_the_same_command_are_adopted(tmp_path, monkeypatch):
     out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy,
                                "config": {"execute": SPI_EXECUTE}}))
     assert not adopt_existing(stage)  # no demo set made yet: its hash is unknown
+    # ... unless the plan's demos stage will install the shipped set (a fresh clone adopts the committed rows);
+    # a record on another draw than the shipped one is still re-run
+    from scvla.data.shipped import shipped_hash
+
+    num = PROFILES["cpu"].reproduce.demos
+    assert not adopt_existing(stage, demos=num)
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "config": {"execute": SPI_EXECUTE},
+                               "policy": dict(policy, demo_hash=shipped_hash(["StackCube-v1"]))}))
+    assert adopt_existing(stage, demos=num) and not adopt_existing(stage, demos=num + 1)  # 101 demos are planned
+    assert not adopt_existing(stage)
+    out.write_text(json.dumps({"kind": "eval", "command": shlex.join(cmd), "policy": policy,
+                               "config": {"execute": SPI_EXECUTE}}))
     manifest = tmp_path / "data/demos/StackCube-v1/manifest.json"
     manifest.parent.mkdir(parents=True)
     manifest.write_text(json.dumps({"demo_hash": "sha256:aaaa"}))

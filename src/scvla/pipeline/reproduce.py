@@ -26,6 +26,7 @@ so runs made by hand with the same commands count as done; `scvla report` rebuil
 
 from __future__ import annotations
 
+import functools
 import json
 import shlex
 from dataclasses import dataclass
@@ -203,20 +204,30 @@ def _strip(argv: list[str]) -> list[str]:
     return out
 
 
-def current_demo_hash(tasks: list[str]) -> str | None:
-    """The demo hash a checkpoint trained now on `tasks` would record (None: a demo set is not made yet)."""
+def current_demo_hash(tasks: list[str], demos: int | None = None) -> str | None:
+    """The demo hash a checkpoint trained now on `tasks` would record (None: a demo set is not made yet).
+
+    With `demos` (the plan's `scvla demos --num`), a set not made yet counts as the shipped one where that command
+    will install it: on a fresh clone the committed rows are adopted, not re-trained before the demos stage runs."""
+    from scvla.data.shipped import shipped_folder, shipped_hash
+
     hashes = []
     for t in tasks:
+        manifest = Path("data/demos") / t / "manifest.json"
+        if not manifest.exists() and demos is not None and shipped_folder(t, demos, "state", 0) is not None:
+            hashes.append(shipped_hash([t]))
+            continue
         try:
-            hashes.append(json.loads((Path("data/demos") / t / "manifest.json").read_text()).get("demo_hash"))
+            hashes.append(json.loads(manifest.read_text()).get("demo_hash"))
         except (OSError, json.JSONDecodeError, UnicodeDecodeError):
             return None
     return "+".join(hashes) if hashes and all(hashes) else None
 
 
-def adopt_existing(s: Stage) -> bool:
+def adopt_existing(s: Stage, demos: int | None = None) -> bool:
     """An evaluation JSON counts as done if the same command made it (up to workers / progress) from a policy
-    trained on today's demo sets (its recorded demo hash equals theirs): rows on other draws are re-run.
+    trained on today's demo sets (its recorded demo hash equals theirs, or the shipped sets' where `scvla demos
+    --num demos` has yet to install them): rows on other draws are re-run.
     (The runner also checks the stage's `expect`: a row at another budget's step count is re-run too.)"""
     if s.argv[0] != "eval" or not s.outputs[0].exists():
         return False
@@ -228,7 +239,7 @@ def adopt_existing(s: Stage) -> bool:
     if _strip(recorded[1:]) != _strip(s.argv):
         return False
     policy = result.get("policy") or {}
-    expected = current_demo_hash(policy.get("tasks") or [result.get("task")])
+    expected = current_demo_hash(policy.get("tasks") or [result.get("task")], demos)
     return expected is not None and policy.get("demo_hash") == expected
 
 
@@ -269,7 +280,8 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     for line in demo_set_notes(resolve_tasks(cfg.tasks)):
         print(line)
     root = Path(f"runs/reproduce_{cfg.profile}")
-    runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt_existing)
+    adopt = functools.partial(adopt_existing, demos=PROFILES[cfg.profile].reproduce.demos)
+    runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt)
     if cfg.dry_run:
         assign_keys(stages)
         needed = runner.needed(stages)  # records adoptions of earlier results, runs nothing
