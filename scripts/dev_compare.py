@@ -64,7 +64,7 @@ def main(args: list[str]) -> None:
         # pairs are keyed by study, never matched across studies.
         opt = [dataclasses.replace(seed_result(o), train_seed=k) for k, (o, _) in enumerate(pairs)]
         base = [dataclasses.replace(seed_result(b), train_seed=k) for k, (_, b) in enumerate(pairs)]
-        cmp_, ln = paired_comparison(opt, base), paired_length(opt, base) or {}
+        cmp_, ln = paired_comparison(opt, base, min_seeds=1), paired_length(opt, base) or {}
         row = dict(option=name, base_seeds=[seed_result(b).train_seed for _, b in pairs],
                    base=[round(sum(b.success.values()) / len(b.success), 3) for b in base],
                    option_success=[round(sum(o.success.values()) / len(o.success), 3) for o in opt], **cmp_, **ln)

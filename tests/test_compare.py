@@ -33,7 +33,7 @@ def test_identical_and_opposite_outcomes():
     same = [_seed(1, [1, 0] * 10)]
     c = paired_comparison(same, same)
     assert c["diff"] == 0 and c["p_value"] == 1.0 and c["verdict"] == "not shown"
-    worse = paired_comparison([_seed(1, [0] * 30)], [_seed(1, [1] * 30)])
+    worse = paired_comparison([_seed(1, [0] * 30), _seed(2, [0] * 30)], [_seed(1, [1] * 30), _seed(2, [1] * 30)])
     assert worse["diff"] == -1.0 and worse["ci95"] == [-1.0, -1.0] and worse["verdict"] == "contradicted"
 
 
@@ -46,10 +46,20 @@ def test_pairing_uses_shared_seeds_only():
 
 
 def test_verdict_needs_interval_and_p():
-    assert verdict(0.01, 0.2, 0.01) == "reproduced"
-    assert verdict(-0.01, 0.2, 0.01) == "not shown"
-    assert verdict(0.01, 0.2, 0.2) == "not shown"
-    assert verdict(-0.3, -0.1, 0.001) == "contradicted"
+    assert verdict(0.01, 0.2, 0.01, seeds=3) == "reproduced"
+    assert verdict(-0.01, 0.2, 0.01, seeds=3) == "not shown"
+    assert verdict(0.01, 0.2, 0.2, seeds=3) == "not shown"
+    assert verdict(-0.3, -0.1, 0.001, seeds=3) == "contradicted"
+
+
+def test_one_training_seed_gives_no_verdict():
+    # one seed, every paired episode lost by A: the interval excludes 0 and p is tiny, yet one checkpoint
+    # holds no seed-to-seed spread, so no claim about the method is made
+    one = paired_comparison([_seed(1, [0] * 50)], [_seed(1, [1] * 50)])
+    assert one["seeds"] == 1 and one["ci95"][1] < 0 and one["p_value"] < 0.05 and one["verdict"] == "not shown"
+    two = paired_comparison([_seed(1, [0] * 50), _seed(2, [0] * 50)], [_seed(1, [1] * 50), _seed(2, [1] * 50)])
+    assert two["verdict"] == "contradicted"
+    assert verdict(-0.3, -0.1, 0.001, seeds=1) == "not shown"
 
 
 def test_paired_length_uses_only_episodes_both_succeed_in():

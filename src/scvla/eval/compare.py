@@ -10,7 +10,9 @@ the same seeds). The difference of success rates gets a paired two-level bootstr
 interval and a p-value from a sign-flip (randomisation) test that swaps A and B within
 each pair, the exact test of "A and B are exchangeable on every paired episode". A paper
 claim "A beats B" is *reproduced* when the interval lies above 0 and p < 0.05,
-*contradicted* when it lies below 0 and p < 0.05, and *not shown* otherwise.
+*contradicted* when it lies below 0 and p < 0.05, and *not shown* otherwise; a claim about a
+method needs at least two paired training seeds (one seed's interval holds no seed-to-seed
+spread, so it speaks for that checkpoint only), else it is *not shown* whatever its interval.
 Rows trained on different demonstration sets (different demo hashes) are never compared.
 """
 
@@ -24,6 +26,7 @@ from scvla.eval.stats import wilson_interval
 
 N_BOOT = 10_000
 ALPHA = 0.05
+MIN_SEEDS = 2  # paired training seeds a verdict other than "not shown" needs
 
 
 @dataclass(frozen=True)
@@ -106,15 +109,17 @@ def _paired_test(diffs: list[np.ndarray], rng_seed: int, n_boot: int) -> tuple[f
     return observed, float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975)), p, int(nz.sum())
 
 
-def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
-    """A - B in success rate, paired by (training seed, evaluation seed); None if nothing pairs."""
+def paired_comparison(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT,
+                      min_seeds: int = MIN_SEEDS) -> dict | None:
+    """A - B in success rate, paired by (training seed, evaluation seed); None if nothing pairs. `min_seeds=1`
+    is for a claim about one checkpoint (a development-seed design choice), not about a method."""
     pairs = paired_arrays(a, b)
     if not pairs:
         return None
     diffs = [xa - xb for xa, xb in pairs]  # per seed, per paired episode: -1, 0 or +1
     observed, lo, hi, p, discordant = _paired_test(diffs, rng_seed, n_boot)
     return dict(diff=observed, ci95=[lo, hi], p_value=p, pairs=int(sum(len(d) for d in diffs)), seeds=len(pairs),
-                discordant=discordant, verdict=verdict(lo, hi, p))
+                discordant=discordant, verdict=verdict(lo, hi, p, seeds=len(pairs), min_seeds=min_seeds))
 
 
 def paired_length(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n_boot: int = N_BOOT) -> dict | None:
@@ -129,8 +134,10 @@ def paired_length(a: list[SeedResult], b: list[SeedResult], rng_seed: int = 0, n
                 length_pairs=int(sum(len(d) for d in diffs)))
 
 
-def verdict(lo: float, hi: float, p: float) -> str:
-    """For a claim "A is better than B" (diff = A - B)."""
+def verdict(lo: float, hi: float, p: float, seeds: int, min_seeds: int = MIN_SEEDS) -> str:
+    """For a claim "A is better than B" (diff = A - B), from `seeds` paired training seeds."""
+    if seeds < min_seeds:
+        return "not shown"
     if lo > 0 and p < ALPHA:
         return "reproduced"
     if hi < 0 and p < ALPHA:

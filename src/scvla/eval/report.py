@@ -445,7 +445,8 @@ def build_tables(results: list[dict]) -> str:
     lines += ["", "## Paired comparisons (the paper's claims)", "",
               "Paired by training seed and evaluation seed; 95% interval from a two-level bootstrap (seeds, then "
               "episodes); p from a sign-flip randomisation test within pairs. *reproduced*: interval above 0 and "
-              "p < 0.05; *contradicted*: below 0 and p < 0.05; otherwise *not shown*.", ""]
+              "p < 0.05; *contradicted*: below 0 and p < 0.05; otherwise *not shown*, and always *not shown* with "
+              "one paired training seed (its interval holds no seed-to-seed spread).", ""]
     if comps:
         lines += ["| claim | task | A - B | 95% interval | p | seeds | verdict | length A - B where both succeed "
                   "[95%], p (pairs) |", "|---|---|---|---|---|---|---|---|"]
@@ -624,7 +625,7 @@ def dev_comparisons(results: list[dict]) -> list[dict]:
             if option == "base" or not same_base_weights(other, base):
                 continue
             a, b = seed_result(other), seed_result(base)
-            c = paired_comparison([a], [b])
+            c = paired_comparison([a], [b], min_seeds=1)  # a choice made on this one checkpoint
             if c is None:
                 continue
             c = {k: v for k, v in c.items() if k != "seeds"}  # one training seed: the pairs are evaluation seeds
