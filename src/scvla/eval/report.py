@@ -444,7 +444,9 @@ def build_tables(results: list[dict]) -> str:
     comps, refused = comparisons(rows)
     lines += ["", "## Paired comparisons (the paper's claims)", "",
               "Paired by training seed and evaluation seed; 95% interval from a two-level bootstrap (seeds, then "
-              "episodes); p from a sign-flip randomisation test within pairs. *reproduced*: interval above 0 and "
+              "episodes); p from a sign-flip randomisation test within pairs, which treats every pair alike and so "
+              "asks only whether these checkpoints differ on these episodes: the interval alone carries "
+              "seed-to-seed spread, hence a verdict needs both. *reproduced*: interval above 0 and "
               "p < 0.05; *contradicted*: below 0 and p < 0.05; otherwise *not shown*, and always *not shown* with "
               "one paired training seed (its interval holds no seed-to-seed spread).", ""]
     if comps:
