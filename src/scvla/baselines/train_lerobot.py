@@ -35,7 +35,7 @@ from scvla.checkpoint import CHECKPOINT_FORMAT, META, commit_folder, new_temp_fo
 from scvla.data.format import MANIFEST_FILE, check_manifest, load_manifest
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
-from scvla.io import write_json_atomic
+from scvla.io import exclusive, write_json_atomic
 from scvla.profiles import PROFILES, Budget
 from scvla.provenance import code_version
 
@@ -133,10 +133,12 @@ def ensure_export(folders: list[Path], out: Path, tasks: list[str] | None = None
     for f, task in zip(folders, tasks or []):
         check_manifest(f, task=task)  # the folder of task T holds T's demos
     digest, stamp = _source_digest(folders), out / "scvla_source.json"
-    if stamp.exists() and json.loads(stamp.read_text()).get("manifest_sha256") == digest:
-        return out
-    export_lerobot(ExportLeRobotConfig(data=tuple(folders), out=out, overwrite=True))
-    write_json_atomic(stamp, dict(data=[str(f) for f in folders], manifest_sha256=digest))
+    # Two trainings of one task (DP and ACT side by side) share this export: the second waits for the first.
+    with exclusive(out.parent / f".{out.name}.lock"):
+        if stamp.exists() and json.loads(stamp.read_text()).get("manifest_sha256") == digest:
+            return out
+        export_lerobot(ExportLeRobotConfig(data=tuple(folders), out=out, overwrite=True))
+        write_json_atomic(stamp, dict(data=[str(f) for f in folders], manifest_sha256=digest))
     return out
 
 
