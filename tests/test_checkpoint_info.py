@@ -31,7 +31,7 @@ def _spi_meta(**extra) -> dict:
     return dict(kind=SPI_BASE, policy=dict(dit_preset="tiny", ablation=policy.ablation, obs_encoders=["state"]),
                 normalizer=_normalizer().to_dict(), instructions=["place the sphere"], tasks=[TASK], obs_mode="state",
                 train_config=dict(cfg=dict(seed=43, budget="tiny", data=dict(ds_horizon=7)), budget=dict(batch_size=8)),
-                code=dict(scvla="0.1.0", commit="abc", dirty=False), weights="ema", step=40,
+                code=dict(scvla="0.1.0", commit="abc", dirty=False), weights="ema", step=40, train_seconds=12.5,
                 demos=[dict(task=TASK, episodes=4, demo_hash="sha256:feed")]) | extra
 
 
@@ -59,6 +59,7 @@ def test_spi_base_is_described_and_loads(spi_ckpt):
     assert (info.kind, info.tasks, info.obs_mode, info.execute, info.ds_horizon) == (SPI_BASE, [TASK], "state", None, 7)
     t = info.trained
     assert (t.seed, t.demo_hash, t.budget, t.step, t.code["commit"]) == (43, "sha256:feed", "tiny", 40, "abc")
+    assert t.seconds == 12.5  # the compute a result row states
     assert info.spi.policy == PolicyConfig(dit_preset="tiny") and info.spi.weights == "ema"
     assert info.spi.batch_size == 8 and info.spi.instructions == ["place the sphere"]
     assert info.spi.normalizer.to_dict() == _normalizer().to_dict()
@@ -102,9 +103,11 @@ def test_residual_and_lerobot_checkpoints(tmp_path, spi_ckpt):
     lr = tmp_path / "lr"
     lr.mkdir()
     (lr / META).write_text(json.dumps(dict(kind="lerobot", policy_type="act", n_action_steps=20, tasks=[TASK],
-                                           budget="cpu", step=1500, checkpoint_format=1)))
+                                           budget="cpu", step=1500, seconds_last_session=99.0,
+                                           checkpoint_format=1)))
     info = describe(lr)
     assert (info.execute, info.obs_mode, info.trained.seed, info.lerobot.policy_type) == (20, "state", 42, "act")
+    assert info.trained.seconds == 99.0
     # train-lerobot records its seed in train_config.cfg (not at the top level): read from there
     meta = json.loads((lr / META).read_text())
     (lr / META).write_text(json.dumps(dict(meta, train_config=dict(cfg=dict(seed=7, policy="act")))))

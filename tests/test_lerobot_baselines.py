@@ -57,6 +57,7 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
     stored = json.loads(out.read_text())
     assert stored["policy"]["kind"] == "lerobot" and stored["config"]["execute"] == execute
     assert stored["policy"]["demo_hash"] == meta["demo_hash"]  # the row is compared on the demo set it was trained on
+    assert stored["policy"]["train_seconds"] == meta["seconds_last_session"]  # the compute the row states
     assert [e["seed"] for e in stored["episodes"]] == [1_000_000, 1_000_001]
     assert stored["summary"]["episodes"] == 2 and stored["summary"] == res["summary"]
     assert all(e["success"] or e["length"] == 60 for e in stored["episodes"])

@@ -34,6 +34,7 @@ def test_pipeline_writes_the_report_folder(tiny):
     res = json.loads((rep / "results.json").read_text())
     assert res["base"]["summary"]["episodes"] == 2 and res["residual"]["summary"]["episodes"] == 2
     assert res["residual"]["policy"]["kind"] == "residual" and res["base"]["policy"]["kind"] == "spi"
+    assert res["base"]["policy"]["train_seconds"] > 0  # each row states the compute that trained it
     assert res["residual"]["policy"]["curves"]["train"]["rows"]  # learning curves travel with the result
     for png in ("oar_train_curve.png", "oar_eval_curve.png"):
         assert (rep / png).read_bytes()[:4] == b"\x89PNG"

@@ -54,6 +54,8 @@ class Provenance:
     """Named budget of the training ('paper', 'cpu', 'tiny')."""
     step: int | None
     """Training steps done (Stage I, LeRobot: optimiser steps; residual: env transitions)."""
+    seconds: float | None = None
+    """Wall seconds the training took (Stage I: summed over resumes; LeRobot: its last, resuming session)."""
 
 
 @dataclass(frozen=True)
@@ -133,7 +135,7 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
         return CheckpointInfo(**common, obs_mode=meta["obs_mode"], execute=None,
                               ds_horizon=(train_cfg.get("data") or {}).get("ds_horizon", LEGACY_DS_HORIZON),
                               trained=Provenance(train_cfg.get("seed"), demo_hash, meta.get("code"),
-                                                 train_cfg.get("budget"), meta.get("step")),
+                                                 train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds")),
                               spi=_spi_base(folder, meta))
     if kind == RESIDUAL:
         from scvla.rl.variants import trained_guidance, variant_of
@@ -154,7 +156,8 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
     return CheckpointInfo(**common, obs_mode=meta.get("obs_mode", "state"), execute=meta["n_action_steps"],
                           ds_horizon=LEGACY_DS_HORIZON,
                           trained=Provenance(train_cfg.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),
-                                             meta.get("code"), meta.get("budget"), meta.get("step")),
+                                             meta.get("code"), meta.get("budget"), meta.get("step"),
+                                             meta.get("seconds_last_session")),
                           lerobot=LeRobotInfo(meta["policy_type"], meta.get("budget_changes")))
 
 
