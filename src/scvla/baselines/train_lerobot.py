@@ -223,7 +223,7 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     else:
         shutil.rmtree(lr_out, ignore_errors=True)  # LeRobot refuses an existing folder without a checkpoint
         cmd = [train, *_lerobot_args(cfg, dataset.resolve(), lr_out.resolve())]
-    t0 = time.time()
+    t0, code = time.time(), code_version()  # the code that started the training, not what HEAD is when it ends
     rc = _run_logged(cmd, run / "lerobot_train.log", env, cfg.progress)
     if rc != 0:
         raise ScvlaError(f"lerobot-train failed (exit {rc}): see {run / 'lerobot_train.log'}; "
@@ -235,7 +235,7 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
                 lerobot_args=_lerobot_args(cfg, dataset, lr_out),
                 budget_changes=CPU_CHANGES[cfg.policy] if cfg.budget == "cpu" else {},
                 train_config=dict(cfg={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}),
-                command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(),
+                command=" ".join(["scvla"] + sys.argv[1:]), code=code,
                 seconds_last_session=round(time.time() - t0, 1))
     _write_checkpoint(run, last, meta)
     print(f"[train-lerobot] {cfg.policy} on {cfg.task}: {done['steps']} steps in {time.time() - t0:.0f} s -> {ckpt}")
