@@ -13,10 +13,10 @@ pytestmark = pytest.mark.unit
 def _hold(lock, log, hold_s):
     with exclusive(lock):
         with open(log, "a") as f:
-            f.write(f"in {time.monotonic():.6f}\n")
+            f.write("in\n")
         time.sleep(hold_s)
         with open(log, "a") as f:
-            f.write(f"out {time.monotonic():.6f}\n")
+            f.write("out\n")
 
 
 def test_exclusive_lock_makes_processes_take_turns(tmp_path):
@@ -28,7 +28,7 @@ def test_exclusive_lock_makes_processes_take_turns(tmp_path):
     for p in procs:
         p.join(30)
         assert p.exitcode == 0
-    events = [line.split()[0] for line in log.read_text().splitlines()]
+    events = log.read_text().split()
     assert events == ["in", "out", "in", "out"], events  # never two holders at once
 
 

@@ -66,8 +66,7 @@ class SPIBaseInfo:
     weights: str
     """'ema' (the weight average) or 'raw'."""
     batch_size: int | None
-    """Stage I batch size (training samples = step x batch_size)."""
-    train_seconds: float | None
+    """Stage I batch size (training samples = step x batch_size; its wall time is `Provenance.seconds`)."""
     state_noise: float = 0.0
     """Std of the state-noise augmentation it trained with (`TrainBaseConfig.state_noise`; unrecorded: none)."""
 
@@ -180,7 +179,7 @@ def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
     train_config = meta.get("train_config") or {}
     budget = train_config.get("budget") or {}
     return SPIBaseInfo(policy, normalizer, meta["instructions"], meta.get("weights", "raw"), budget.get("batch_size"),
-                       meta.get("train_seconds"), recorded_state_noise(train_config))
+                       recorded_state_noise(train_config))
 
 
 def recorded_state_noise(train_config: dict) -> float:

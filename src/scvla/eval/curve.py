@@ -84,7 +84,7 @@ def run_curve(cfg: CurveConfig) -> Path:
         step, s = info.trained.step, res["summary"]
         points.append(dict(step=step, samples=step * info.spi.batch_size, success=s["success_rate"],
                            ci95=s["success_ci95"], mean_length=s["mean_length_success"],
-                           train_seconds=info.spi.train_seconds, source=path.name))
+                           train_seconds=info.trained.seconds, source=path.name))
     write_json_atomic(out / "curve.json", dict(run=cfg.run.name, task=cfg.task or describe(snaps[0]).tasks[0],
                                                seeds=[cfg.seed, cfg.seed + cfg.episodes - 1], points=points))
     _table(points, out / "curve.md", cfg)

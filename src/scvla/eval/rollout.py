@@ -344,7 +344,8 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,
-                train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise, train_code=t.code, tasks=info.tasks)
+                train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise, train_code=t.code,
+                tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:
