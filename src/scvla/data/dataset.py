@@ -21,6 +21,7 @@ from torch.utils.data import Dataset
 from scvla.data import keys
 from scvla.data.format import Episode, load_dataset_episodes
 from scvla.data.normalize import Normalizer, Stats, compute_folder_stats, load_stats, save_stats
+from scvla.data.state_features import STATE_FEATURES, StateFeatures, transform
 from scvla.data.targets import delta_state, future_index, progress
 from scvla.errors import ScvlaError
 
@@ -36,10 +37,15 @@ class DatasetConfig:
     ds_jitter: int = 1
     """D: t' = t + H + delta with delta ~ U{-D..D} during training (reference code: 1)."""
     use_rgb: bool = False
+    state_features: StateFeatures = "raw"
+    """What of the state vector the policy sees: 'raw' (ManiSkill's, the paper's recipe) or 'relative' (object
+    offsets from the TCP and from each other, no joint angles or velocities; `scvla.data.state_features`)."""
 
     def __post_init__(self):
         if self.action_horizon < 1:
             raise ScvlaError(f"--data.action-horizon {self.action_horizon}: must be >= 1")
+        if self.state_features not in STATE_FEATURES:
+            raise ScvlaError(f"--data.state-features {self.state_features!r}: use one of {', '.join(STATE_FEATURES)}")
         if self.ds_horizon < 1 or not (0 <= self.ds_jitter <= self.ds_horizon):
             raise ScvlaError(f"--data.ds-horizon {self.ds_horizon}, --data.ds-jitter {self.ds_jitter}: "
                              "need H >= 1 and 0 <= D <= H")
@@ -80,7 +86,11 @@ class DemoDataset(Dataset):
             if cfg.use_rgb and eps[0].rgb is None:
                 raise ScvlaError(f"{folder} has no camera frames: re-make it with `scvla demos --obs rgb`")
             self.manifests.append(manifest)
-            folder_stats.append(_folder_stats(Path(folder), eps, cfg))
+            stats = _folder_stats(Path(folder), eps, cfg)
+            if cfg.state_features != "raw":  # the saved stats are of raw states; these features' are cheap to make
+                stats["state"] = Stats.of(np.concatenate([transform(manifest["task"], cfg.state_features, e.state)
+                                                          for e in eps]))
+            folder_stats.append(stats)
             self.episodes += eps
             self.episode_task += [ti] * len(eps)
         self.tasks = [m["task"] for m in self.manifests]
@@ -94,6 +104,7 @@ class DemoDataset(Dataset):
             action=Stats.pool([s["action"] for s in folder_stats]),
             proprio=Stats.pool([s["proprio"] for s in folder_stats]),
             delta_state=Stats.pool([s["delta_state"] for s in folder_stats]),
+            state_features=cfg.state_features,
         )
         # Pre-normalise once: __getitem__ only slices.
         n = self.normalizer

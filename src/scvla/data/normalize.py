@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scvla.data.state_features import raw_width, transform
 from scvla.io import write_json_atomic
 
 STD_FLOOR = 1e-2  # dims that barely move (e.g. rotation deltas of a top-down grasp) stay O(1)
@@ -64,11 +65,17 @@ class Normalizer:
     action: Stats
     proprio: Stats
     delta_state: Stats
+    state_features: str = "raw"  # `scvla.data.state_features`: what of the env's state vector the policy sees
 
     def state_in(self, task: str, s: np.ndarray) -> np.ndarray:
-        x = self.state[task].normalize(s)
+        """The env's raw state vector -> the policy's normalised, padded state input."""
+        x = self.state[task].normalize(transform(task, self.state_features, s))
         pad = self.state_dim - x.shape[-1]
         return np.concatenate([x, np.zeros((*x.shape[:-1], pad), np.float32)], -1) if pad else x
+
+    def raw_state_width(self, task: str) -> int:
+        """How many values the env's state vector of `task` must have for this normaliser."""
+        return len(self.state[task].mean) if self.state_features == "raw" else raw_width(task)
 
     def to_dict(self) -> dict:
         return dict(
@@ -78,6 +85,7 @@ class Normalizer:
             action=self.action.to_dict(),
             proprio=self.proprio.to_dict(),
             delta_state=self.delta_state.to_dict(),
+            state_features=self.state_features,
         )
 
     @classmethod
@@ -89,6 +97,7 @@ class Normalizer:
             action=Stats.from_dict(d["action"]),
             proprio=Stats.from_dict(d["proprio"]),
             delta_state=Stats.from_dict(d["delta_state"]),
+            state_features=d.get("state_features", "raw"),  # checkpoints from before the option saw raw states
         )
 
 

@@ -154,7 +154,7 @@ class SPIPolicy(BatchedPolicy):
 
     def batch_from_obs(self, obs_list: Sequence[dict]) -> dict[str, torch.Tensor]:
         n = self.model.normalizer
-        width = len(n.state[self.task].mean)
+        width = n.raw_state_width(self.task)
         if any(o["state"].shape[-1] != width for o in obs_list):
             from scvla.errors import ScvlaError
 

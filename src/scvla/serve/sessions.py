@@ -101,7 +101,7 @@ def _spi_record(info: CheckpointInfo) -> dict:
 
 
 def _fields(model, task: str, obs_mode: str) -> list[P.ObsField]:
-    return P.observation_fields(obs_mode, state_dim=len(model.normalizer.state[task].mean),
+    return P.observation_fields(obs_mode, state_dim=model.normalizer.raw_state_width(task),
                                 num_views=model.cfg.num_views)
 
 
