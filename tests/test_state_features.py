@@ -89,3 +89,22 @@ def test_training_and_eval_see_the_features(demo_root, tmp_path):
     chunk = policy.infer_batch([obs])
     assert chunk.actions.shape == (1, 16, 7) and np.isfinite(chunk.actions).all()
     env.close()
+
+
+@pytest.mark.sim
+def test_eval_on_demo_states_uses_the_demos_own_seeds(tiny_base, place_sphere_demos, demo_root, tmp_path):
+    """`scvla eval --states demos`: the episodes start from the checkpoint's own demos' initial states."""
+    from scvla.eval.rollout import EvalConfig, run_eval
+
+    manifest = json.loads((place_sphere_demos / "manifest.json").read_text())
+    res = run_eval(EvalConfig(checkpoint=tiny_base, task="PlaceSphere-v1", episodes=2, workers=1, states="demos",
+                              demos=place_sphere_demos, max_episode_steps=20, out=tmp_path / "d.json",
+                              progress=False))
+    assert [e["seed"] for e in res["episodes"]] == [e["seed"] for e in manifest["episodes"]][:2]
+    assert res["config"]["seed_range"] == "demo"
+    with pytest.raises(ScvlaError, match="holds 2 demos"):
+        run_eval(EvalConfig(checkpoint=tiny_base, task="PlaceSphere-v1", episodes=3, states="demos",
+                            demos=place_sphere_demos, out=tmp_path / "e.json", progress=False))
+    with pytest.raises(ScvlaError, match="was trained on"):
+        run_eval(EvalConfig(checkpoint=tiny_base, task="PlaceSphere-v1", episodes=1, states="demos",
+                            demos=demo_root / "StackCube-v1", out=tmp_path / "f.json", progress=False))

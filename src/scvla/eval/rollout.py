@@ -12,6 +12,7 @@ against the TCP motion that actually followed.
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing as mp
 import queue
@@ -157,11 +158,13 @@ def summarize(records: list[dict]) -> dict:
 
 
 def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, execute: int = SPI_EXECUTE,
-             workers: int = 2, ds_horizon: int = 5, progress: bool = True) -> tuple[dict, list[dict]]:
-    """Run `episodes` episodes with seeds seed, seed + 1, ...; returns (summary, records)."""
+             workers: int = 2, ds_horizon: int = 5, progress: bool = True,
+             seeds: list[int] | None = None) -> tuple[dict, list[dict]]:
+    """Run `episodes` episodes with seeds seed, seed + 1, ... (or the given `seeds`); returns (summary, records)."""
     from tqdm import tqdm
 
-    seeds = list(range(seed, seed + episodes))
+    seeds = list(range(seed, seed + episodes)) if seeds is None else list(seeds)
+    episodes = len(seeds)
     records: list[dict] = []
     bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not progress, dynamic_ncols=True)
     args = (spec, env_cfg, execute, ds_horizon)
@@ -212,6 +215,13 @@ class EvalConfig:
     other way (same size, same timing); "random" flips each of its dimensions with probability 1/2, once per
     episode (a random reflection). Controls, not methods: if the residual corrects its base, the learned direction
     beats the reversed one by about twice its gain over the base; if it only perturbs, they tie."""
+    states: str = "new"
+    """Initial states: "new" (episode seeds from --seed on, never a demo's) or "demos" (the initial states of the
+    checkpoint's own demonstrations, the first --episodes of them, read from --demos): the gap between the two is
+    how much the policy memorises its demos instead of generalising from them."""
+    demos: Path | None = None
+    """With --states demos: the demo folder the checkpoint was trained on (default: data/demos/<task>); its
+    content hash must be the checkpoint's."""
     workers: int = 2
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
@@ -236,6 +246,11 @@ class EvalConfig:
         if self.residual_scale is not None and not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
             raise ScvlaError(f"--residual-scale must be a finite number >= 0, got {self.residual_scale}")
         checks.one_of("--obs", self.obs, ["state", "rgb"])
+        checks.one_of("--states", self.states, list(INITIAL_STATES))
+        if self.states == "demos" and self.remote is not None:
+            raise ScvlaError("--states demos reads the checkpoint's demo record: pass --checkpoint instead of --remote")
+        if self.demos is not None and self.states != "demos":
+            raise ScvlaError("--demos names the demo set of --states demos: add --states demos or drop --demos")
         checks.one_of("--gripper", self.gripper, list(GRIPPER_MODES))
         if not (math.isfinite(self.flow_noise) and self.flow_noise >= 0):
             raise ScvlaError(f"--flow-noise must be a finite number >= 0, got {self.flow_noise}")
@@ -252,9 +267,32 @@ class EvalConfig:
     def out_path(self) -> Path:
         if self.out is not None:
             return self.out
+        name = (f"{self.task}__demo_states__n{self.episodes}.json" if self.states == "demos"
+                else f"{self.task}__s{self.seed}__n{self.episodes}.json")
         if self.remote is not None:
-            return Path("outputs") / "eval_remote" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
-        return Path(self.checkpoint).parent / "eval" / f"{self.task}__s{self.seed}__n{self.episodes}.json"
+            return Path("outputs") / "eval_remote" / name
+        return Path(self.checkpoint).parent / "eval" / name
+
+
+INITIAL_STATES = ("new", "demos")
+
+
+def demo_state_seeds(folder: Path, demo_hash: str | None, episodes: int) -> list[int]:
+    """The episode seeds of a demo set's first `episodes` demos, checked to be the set a checkpoint trained on."""
+    from scvla.data.format import MANIFEST_FILE
+
+    try:
+        manifest = json.loads((folder / MANIFEST_FILE).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ScvlaError(f"--states demos: cannot read {folder / MANIFEST_FILE} ({e}): pass --demos with the folder "
+                         "the checkpoint was trained on") from None
+    if demo_hash is not None and manifest.get("demo_hash") != demo_hash:
+        raise ScvlaError(f"--states demos: {folder} holds demo set {manifest.get('demo_hash')}, but the checkpoint "
+                         f"was trained on {demo_hash}: pass --demos with the folder it was trained on")
+    seeds = [int(e["seed"]) for e in manifest["episodes"]]
+    if episodes > len(seeds):
+        raise ScvlaError(f"--states demos: {folder} holds {len(seeds)} demos; pass --episodes {len(seeds)} or fewer")
+    return seeds[:episodes]
 
 
 def residual_variant(train_cfg: dict) -> str:
@@ -298,21 +336,25 @@ def run_eval(cfg: EvalConfig) -> dict:
             policy_record["residual_scale_eval"] = cfg.residual_scale  # what ran, not the checkpoint's default
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
+    seeds = None
+    if cfg.states == "demos":
+        seeds = demo_state_seeds(cfg.demos or Path("data/demos") / cfg.task, policy_record.get("demo_hash"),
+                                 cfg.episodes)
     t0 = time.time()
     summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, execute, cfg.workers,
-                                ds_horizon=ds_horizon, progress=cfg.progress)
+                                ds_horizon=ds_horizon, progress=cfg.progress, seeds=seeds)
     result = dict(
         kind="eval", task=cfg.task, policy=policy_record,
         summary=summary,
         config={k: (portable_path(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-        | {"execute": execute, "seed_range": seed_range(cfg.seed)},
+        | {"execute": execute, "seed_range": "demo" if seeds is not None else seed_range(cfg.seed)},
         command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
         episodes=records,
     )
     out = cfg.out_path()
     write_json_atomic(out, result)
     if cfg.video:
-        save_video(spec, env_cfg, cfg.seed, execute, out.with_suffix(".mp4"))
+        save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"))
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
     reached = "".join(f", {k} {v:.2f}" for k, v in s.get("milestones_reached", {}).items())
@@ -344,8 +386,8 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,
-                train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise, train_code=t.code,
-                tasks=info.tasks)
+                train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
+                state_features=info.spi.normalizer.state_features, train_code=t.code, tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:
