@@ -37,7 +37,7 @@ class Demos(DemoConfig):
         from scvla.data.demos import make_demos
         from scvla.data.format import load_manifest
 
-        folder = make_demos(self)
+        folder = make_demos(self, progress=self.progress)
         m = load_manifest(folder)
         s = m["stats"]
         print(

@@ -29,6 +29,7 @@ from typing import Literal
 import h5py
 import numpy as np
 
+from scvla.runtime import show_progress
 from scvla.data.format import (
     CONTROL_MODE,
     FORMAT_VERSION,
@@ -67,6 +68,8 @@ class DemoConfig:
     """Worker processes (one simulator each)."""
     max_attempts: int | None = None
     """Stop after this many attempted seeds (default: 20 x num)."""
+    progress: bool = True
+    """Show a progress bar (only on a terminal); not part of the dataset's record."""
     plan: bool = False
     """Plan on this machine even where the repository ships this very set (`datasets/<task>/`, what the committed
     results train on; planning on another CPU gives other last bits, see `scvla.data.shipped`)."""
@@ -343,7 +346,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.num, initial=min(len(successes), cfg.num), desc=f"demos {cfg.task}",
-                   disable=not progress, dynamic_ncols=True)
+                   disable=not show_progress(progress), dynamic_ncols=True)
         todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
         ctx = mp.get_context("spawn")
         per_seed_process = None if _fork_per_seed(cfg) else 1  # see _run_seed
@@ -424,7 +427,7 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
             worker_seconds=round(sum(r.get("seconds", 0.0) for r in tried), 1),
             wall_seconds_last_run=round(seconds, 1),
         ),
-        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "progress"},
         command=" ".join(["scvla"] + sys.argv[1:]) if sys.argv and sys.argv[0].endswith("scvla") else None,
         versions=_versions(),
         episodes=records,

@@ -65,6 +65,10 @@ def make_maniskill_env(cfg: EnvConfig, control_mode: str | None = None, obs_mode
     """The bare ManiSkill env for `cfg` (batched torch I/O, as ManiSkill returns it)."""
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
+    from scvla.runtime import quiet_maniskill
+
+    quiet_maniskill()
+
     kwargs: dict[str, Any] = {}
     if (obs_mode or cfg.obs_mode) == "rgb":
         kwargs["sensor_configs"] = dict(width=cfg.camera_size, height=cfg.camera_size)

@@ -25,6 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from scvla import checks
+from scvla.runtime import show_progress
 from scvla.checkpoint import weights_hash
 from scvla.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.data.targets import delta_state
@@ -166,7 +167,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
     seeds = list(range(seed, seed + episodes)) if seeds is None else list(seeds)
     episodes = len(seeds)
     records: list[dict] = []
-    bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not show_progress(progress), dynamic_ncols=True)
     args = (spec, env_cfg, execute, ds_horizon)
     results = _episodes(*args, seeds) if workers <= 1 else _from_workers(args, seeds, workers)
     try:

@@ -40,8 +40,8 @@ class PipelineConfig:
     demo_workers: int = 2
     base_steps: int = 4000
     """Stage I optimiser steps (batch 32; the `cpu` budget is 12k, the paper 50k)."""
-    base_threads: int = 2
-    """Torch threads of the Stage I training (this stage runs alone)."""
+    base_threads: int = 0
+    """Torch threads of the Stage I training (0: the cores free when it starts; on a quiet machine both)."""
     rl_steps: int = 12000
     """Stage II env transitions (the `cpu` budget is 40k, the paper 500k)."""
     rl_learning_starts: int = 1000
@@ -63,9 +63,9 @@ class PipelineConfig:
         resolve_tasks(self.task)  # a wrong task name fails here, in one line
         if "," in self.task or self.task == "all":
             raise ScvlaError(f"--task {self.task!r}: scvla pipeline runs one task; use `scvla reproduce` for several")
-        for f in ("demos", "demo_workers", "base_steps", "base_threads", "rl_steps", "eval_episodes",
-                  "max_episode_steps"):
+        for f in ("demos", "demo_workers", "base_steps", "rl_steps", "eval_episodes", "max_episode_steps"):
             checks.at_least("--" + f.replace("_", "-"), getattr(self, f), 1)
+        checks.at_least("--base-threads", self.base_threads, 0)
         checks.at_least("--rl-learning-starts", self.rl_learning_starts, 0)
         checks.at_least("--rl-exploration-steps", self.rl_exploration_steps, 0)
         checks.at_least("--seed", self.seed, 0)

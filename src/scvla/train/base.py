@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from scvla import checks
+from scvla.runtime import show_progress, threads_for
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
                               save_checkpoint, with_defaults)
@@ -60,7 +61,8 @@ class TrainBaseConfig:
     """Episodes per task held out to report validation errors of p_hat / ds_hat (0: none)."""
     val_frames: int = 256
     num_threads: int = 1
-    """Torch threads per process (run independent trainings side by side, one thread each)."""
+    """Torch threads per process (run independent trainings side by side, one thread each; 0: the cores free
+    now, `scvla.runtime.threads_for`)."""
     state_noise: float | None = None
     """Beyond the paper: std of Gaussian noise added to the normalised state and proprio inputs of every training
     batch, targets untouched (0: off, the paper's; None: the budget's, `BaseBudget.state_noise`). Motion-planned
@@ -91,7 +93,7 @@ class TrainBaseConfig:
         checks.in_range("--warmup-frac", self.warmup_frac, 0.0, 1.0)
         checks.in_range("--val-fraction", self.val_fraction, 0.0, 1.0)
         checks.at_least("--val-frames", self.val_frames, 1)
-        checks.at_least("--num-threads", self.num_threads, 1)
+        checks.at_least("--num-threads", self.num_threads, 0)
         checks.at_least("--snapshot-every", self.snapshot_every, 1)
         checks.at_least("--seed", self.seed, 0)
         checks.output_path("--out", self.run_dir(), "dir")
@@ -232,7 +234,7 @@ def _dist_info() -> tuple[int, int]:
 
 def train_base(cfg: TrainBaseConfig) -> Path:
     """Train (or resume, or skip if finished) and return the checkpoint folder."""
-    torch.set_num_threads(cfg.num_threads)
+    torch.set_num_threads(threads_for(cfg.num_threads))
     rank, world = _dist_info()
     budget = cfg.resolved()
     steps, batch_size = budget["steps"], budget["batch_size"]
@@ -352,7 +354,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
                   f"{world} process(es) -> {run}")
     from tqdm import tqdm
 
-    bar = tqdm(total=steps, initial=start, desc="train-base", disable=not (cfg.progress and rank == 0),
+    bar = tqdm(total=steps, initial=start, desc="train-base", disable=not (show_progress(cfg.progress) and rank == 0),
                dynamic_ncols=True)
     model.train()
     eval_model = ema.module if ema is not None else model  # what validation, checkpoints and evaluation use

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from scvla import checks
+from scvla.runtime import show_progress, threads_for
 from scvla.checkpoint import (checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, weights_hash,
                               with_defaults)
 from scvla.checkpoint_info import SPI_BASE, describe
@@ -161,7 +162,7 @@ class TrainResidualConfig:
     resume: bool = True
     """Continue the run found in the run folder (False: refuse to touch an existing run)."""
     num_threads: int = 1
-    """Torch threads of the main process (each env worker uses one)."""
+    """Torch threads of the main process (each env worker uses one; 0: the cores free now)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -170,8 +171,9 @@ class TrainResidualConfig:
         checks.in_range("--execute", self.execute, 1, 16, hi_open=False)  # 16: the chunk length
         checks.one_of("--r-env", self.r_env, ["normalized_dense", "sparse"])
         checks.one_of("--guide-origin", self.guide_origin, list(GUIDE_ORIGINS))
-        for f in ("eval_every", "eval_episodes", "ckpt_every", "max_episode_steps", "num_threads"):
+        for f in ("eval_every", "eval_episodes", "ckpt_every", "max_episode_steps"):
             checks.at_least(_flag(f), getattr(self, f), 1)
+        checks.at_least("--num-threads", self.num_threads, 0)
         checks.at_least("--seed", self.seed, 0)
         checks.finite("--time-penalty", self.time_penalty)
         try:
@@ -366,7 +368,7 @@ class OnlineRefinement:
         self.log = RunLog(self.cfg.run_dir(), self.start, resumed)
         self.venv = VectorEnv(self.env_cfg, self.n)
         self.bar = tqdm(total=self.sac.schedule.total_steps, initial=self.start, desc="train-residual",
-                        disable=not self.cfg.progress, dynamic_ncols=True)
+                        disable=not show_progress(self.cfg.progress), dynamic_ncols=True)
         self.next_log = self.step + self.sac.algo.training_freq
         self.t0, self.eval_seconds, self.sps = time.time(), 0.0, 0.0
 
@@ -534,7 +536,7 @@ class OnlineRefinement:
 
 def train_residual(cfg: TrainResidualConfig) -> Path:
     """Train (or resume, or skip if finished) and return the checkpoint folder."""
-    torch.set_num_threads(cfg.num_threads)
+    torch.set_num_threads(threads_for(cfg.num_threads))
     run, n_envs = cfg.run_dir(), cfg.num_envs
     ckpt = run / "checkpoint"
     base_ckpt = Path(cfg.base).resolve()

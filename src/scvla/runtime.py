@@ -1,0 +1,64 @@
+"""How a command uses the machine: torch threads that fit the free cores, quiet ManiSkill logs, progress bars.
+
+    threads_for(requested)  torch threads: `requested`, or (0) the cores free to this process now
+    quiet_maniskill()       drop ManiSkill's known-harmless warnings (and only those)
+    show_progress(flag)     progress bars only where someone watches: the flag, and stderr a terminal
+
+The OpenMP wait policy is set in `scvla/__init__.py`, before anything imports torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import warnings
+
+AUTO_THREADS = 0
+"""`--num-threads 0`: as many threads as cores are free (affinity minus the load of other jobs), at least 1."""
+
+
+def free_cores() -> int:
+    """Cores this process may use that other jobs are not already using (1-minute load average), at least 1."""
+    try:
+        allowed = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        allowed = os.cpu_count() or 1
+    try:
+        busy = os.getloadavg()[0]
+    except OSError:
+        busy = 0.0
+    return max(1, min(allowed, round(allowed - busy)))
+
+
+def threads_for(requested: int) -> int:
+    """Torch threads for a job: `requested`, or the free cores for AUTO_THREADS. More threads than free cores
+    make OpenMP threads wait on each other's time slices: one job slows by an order of magnitude, not 2x."""
+    return free_cores() if requested == AUTO_THREADS else requested
+
+
+# Messages ManiSkill logs on every env of these tasks that say nothing about our runs:
+# - "panda is not in the task's list of supported robots": StackCube/PegInsertionSide default to panda_wristcam;
+#   we run the plain panda in state mode on purpose (the paper's robot, no wrist camera).
+# - "No initial pose set for actor builder": ManiSkill's own task builders; the poses are set at every reset.
+_HARMLESS = ("is not in the task's list of supported robots", "No initial pose set for actor builder")
+
+
+class _DropHarmless(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        return not any(h in msg for h in _HARMLESS)
+
+
+def quiet_maniskill() -> None:
+    """Idempotent; called wherever an env is made (also in worker processes)."""
+    logger = logging.getLogger("mani_skill")
+    if not any(isinstance(f, _DropHarmless) for f in logger.filters):
+        logger.addFilter(_DropHarmless())
+    # ManiSkill 3.0.1 calls the deprecated Logger.warn for those same messages
+    warnings.filterwarnings("ignore", message="The 'warn' method is deprecated", category=DeprecationWarning)
+
+
+def show_progress(flag: bool) -> bool:
+    """A progress bar redraws with carriage returns: into a log file it is thousands of lines of noise."""
+    return flag and sys.stderr.isatty()

@@ -1,0 +1,53 @@
+"""`scvla.runtime`: threads that fit the free cores, ManiSkill's harmless warnings dropped (only those)."""
+
+import logging
+import os
+
+import pytest
+
+from scvla import runtime
+
+pytestmark = pytest.mark.unit
+
+
+def test_threads_follow_the_free_cores(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.1, 0.0, 0.0))
+    assert runtime.free_cores() == 1  # one of two cores is busy
+    assert runtime.threads_for(0) == 1 and runtime.threads_for(3) == 3  # an explicit count is kept
+    monkeypatch.setattr(os, "getloadavg", lambda: (5.0, 0.0, 0.0))
+    assert runtime.free_cores() == 1  # never below one
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.0, 0.0))
+    assert runtime.free_cores() == 2
+
+
+def test_openmp_threads_sleep_when_idle():
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    code = "import os, scvla; print(os.environ['OMP_WAIT_POLICY'])"
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.strip() == "PASSIVE"
+    env["OMP_WAIT_POLICY"] = "ACTIVE"  # a user's own choice wins
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.strip() == "ACTIVE"
+
+
+def test_only_the_known_harmless_maniskill_warnings_are_dropped(caplog):
+    runtime.quiet_maniskill()
+    runtime.quiet_maniskill()  # idempotent
+    log = logging.getLogger("mani_skill")
+    assert sum(isinstance(f, runtime._DropHarmless) for f in log.filters) == 1
+    with caplog.at_level(logging.WARNING, logger="mani_skill"):
+        log.warning("panda is not in the task's list of supported robots. Code may not run as intended")
+        log.warning("No initial pose set for actor builder of sphere, setting to default pose")
+        log.warning("something else went wrong")
+    assert [r.getMessage() for r in caplog.records] == ["something else went wrong"]
+
+
+def test_no_progress_bar_into_a_log_file(monkeypatch):
+    class NotATerminal:
+        def isatty(self):
+            return False
+
+    monkeypatch.setattr("sys.stderr", NotATerminal())
+    assert runtime.show_progress(True) is False and runtime.show_progress(False) is False
