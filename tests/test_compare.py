@@ -70,3 +70,22 @@ def test_paired_length_uses_only_episodes_both_succeed_in():
     assert c["length_diff"] == -10.0 and c["length_pairs"] == 2 and c["length_ci95"] == [-10.0, -10.0]
     assert c["length_p_value"] == pytest.approx(0.5, abs=0.03)  # two equal pairs: P(|mean of +-10| >= 10) = 1/2
     assert paired_length([SeedResult(42, {1: False}, {1: 800})], [b]) is None
+
+
+@pytest.mark.unit
+def test_pipeline_oar_sentence_pairs_lengths_and_says_what_twenty_episodes_cannot_show():
+    from scvla.pipeline.main_job import oar_effect
+
+    def rec(succ, lens):
+        return {"episodes": [dict(seed=1000 + i, success=s, length=l) for i, (s, l) in enumerate(zip(succ, lens))]}
+
+    base = rec([True] * 18 + [False] * 2, [130] * 18 + [500] * 2)
+    res = rec([True] * 16 + [False] * 4, [129] * 16 + [500] * 4)
+    eff, text = oar_effect(base, res)
+    assert eff["success"]["pairs"] == 20 and eff["success"]["diff"] == pytest.approx(-0.10)
+    assert eff["length"]["length_pairs"] == 16 and eff["length"]["length_diff"] == pytest.approx(-1.0)
+    assert eff["length"]["verdict"] == "reproduced"  # shorter on every paired success, this checkpoint
+    assert "not shown" in text and "[" in text and "p = " in text
+    long = rec([True] * 100, [110] * 100)
+    eff, text = oar_effect(rec([True] * 100, [130] * 100), long)
+    assert eff["length"]["verdict"] == "reproduced" and "cannot show" not in text

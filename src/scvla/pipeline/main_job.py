@@ -137,6 +137,40 @@ def _row(name: str, r: dict) -> str:
     return f"| {name} | {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {ml} |"
 
 
+def _seed_result(r: dict) -> "SeedResult":
+    from scvla.eval.compare import SeedResult
+
+    eps = r["episodes"]
+    return SeedResult(0, {e["seed"]: bool(e["success"]) for e in eps}, {e["seed"]: int(e["length"]) for e in eps})
+
+
+def oar_effect(base_r: dict, res_r: dict) -> tuple[dict, str]:
+    """OAR against the very base it refines, paired by episode seed: success, and length on the episodes both
+    succeed in, each with its 95% interval, p-value and the project's verdict. One checkpoint: the verdict speaks
+    for it, not for the method (that needs several training seeds, `scvla reproduce`)."""
+    from scvla.eval.compare import paired_comparison, paired_length, verdict
+
+    a, b = [_seed_result(res_r)], [_seed_result(base_r)]
+    sr = paired_comparison(a, b, min_seeds=1)
+    ln = paired_length(a, b)
+    out = dict(success=sr, length=ln)
+    text = (f"OAR effect (paired on {sr['pairs']} episodes, this checkpoint): success {sr['diff']:+.2f} "
+            f"[{sr['ci95'][0]:+.2f}, {sr['ci95'][1]:+.2f}], p = {sr['p_value']:.2f}, {sr['verdict']}")
+    if ln is None:
+        text += "; length: no episode succeeds under both, nothing to compare"
+    else:
+        lo, hi = ln["length_ci95"]
+        # "OAR shortens episodes" is the claim: its verdict reads the difference the other way round
+        ln["verdict"] = verdict(-hi, -lo, ln["length_p_value"], seeds=1, min_seeds=1)
+        text += (f"; length on the {ln['length_pairs']} episodes both succeed in {ln['length_diff']:+.1f} steps "
+                 f"[{lo:+.1f}, {hi:+.1f}], p = {ln['length_p_value']:.2f}, shorter: {ln['verdict']}")
+    if sr["verdict"] == "not shown" and (ln is None or ln["verdict"] == "not shown"):
+        half = 1.96 * 0.5 / max(sr["pairs"], 1) ** 0.5
+        text += (f". {sr['pairs']} episodes cannot show a success difference under about +-{half:.2f}: "
+                 "use --eval-episodes 100 or more, and several training seeds, for a claim")
+    return out, text + "."
+
+
 def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
     """<out>/report/: report.md, results.json, learning curves, the rollout video (copied from the stages)."""
     from scvla.eval.plots import plot_learning_curves
@@ -160,20 +194,17 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
             with atomic_path(rep / f"rollout{ext}") as tmp:
                 tmp.write_bytes(src.read_bytes())
             media.append(f"rollout{ext}")
-    d_sr, d_len = res_r["summary"]["success_rate"] - base_r["summary"]["success_rate"], None
-    if base_r["summary"]["mean_length_success"] and res_r["summary"]["mean_length_success"]:
-        d_len = res_r["summary"]["mean_length_success"] - base_r["summary"]["mean_length_success"]
+    effect, effect_text = oar_effect(base_r, res_r)
     write_json_atomic(rep / "results.json", dict(task=cfg.task, config={k: str(v) for k, v in vars(cfg).items()},
                                                  code=code_version(), base=base_r, residual=res_r,
-                                                 delta_success_rate=d_sr, delta_mean_length_success=d_len))
+                                                 oar_effect=effect))
     table = ["| policy | success (95% interval) | mean completion length of successes |", "|---|---|---|",
              _row("SC-VLA (SPI), Stage I", base_r), _row("SC-VLA (SPI, OAR), Stage I + II", res_r)]
     seeds = f"{base_r['config']['seed']}..{base_r['config']['seed'] + cfg.eval_episodes - 1}"
     lines = [f"# SC-VLA pipeline report: {cfg.task}", "",
              f"Made by `{command_of(cfg)}` at commit `{(code_version().get('commit') or '?')[:10]}`. Evaluation seeds {seeds} (never used for demos "
              "or training).", "", *table, "",
-             f"OAR effect: success rate {d_sr:+.2f}" + (f", completion length {d_len:+.1f} steps" if d_len is not None
-                                                       else "") + " (same seeds for both rows).", "",
+             effect_text, "",
              "## Stages", "", "| stage | command | seconds |", "|---|---|---|"]
     state = json.loads((o / "stages.json").read_text())
     for s in stages:
@@ -191,9 +222,9 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
     with atomic_path(rep / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     print("\n" + "\n".join(table))
-    print(f"\nOAR effect: success rate {d_sr:+.2f}" + (f", completion length {d_len:+.1f}" if d_len is not None else ""))
     print(f"report: {rep / 'report.md'}  (+ results.json, {', '.join(p.name for p in figs)}"
           + (f", {', '.join(media)}" if media else "") + ")")
+    print("\n" + effect_text)  # the last line: what the run's own data supports, with its interval
     return rep / "report.md"
 
 
