@@ -201,3 +201,22 @@ def test_rgb_demo_records_two_views(tmp_path):
     rgb = eps[0].rgb
     assert rgb.shape == (eps[0].length + 1, 2, 32, 32, 3) and rgb.dtype == np.uint8
     assert rgb.std() > 1.0, "camera frames are not blank"
+
+
+def test_dart_demos_record_clean_corrections_of_perturbed_steps(demo_root, tmp_path):
+    """`--action-noise`: the same seeds, states off the planned path, the noise drawn from the seed (pure)."""
+    cfg = DemoConfig(task="StackCube-v1", num=1, out=tmp_path / "a", workers=1, action_noise=0.1)
+    (m1, (noisy,)) = load_dataset_episodes(make_demos(cfg, progress=False))
+    (m2, (again,)) = load_dataset_episodes(make_demos(DemoConfig(**{**cfg.__dict__, "out": tmp_path / "b"}),
+                                                      progress=False))
+    _, clean = load_dataset_episodes(demo_root / "StackCube-v1")
+    assert noisy.seed == clean[0].seed and m1["demo_hash"] == m2["demo_hash"]
+    _episodes_equal(noisy, again)
+    n = min(noisy.length, clean[0].length)
+    dev = np.abs(noisy.tcp_pose[:n, :3] - clean[0].tcp_pose[:n, :3]).max()
+    assert 0.003 < dev < 0.05, dev  # pushed off the path by millimetres to centimetres, and brought back
+    assert noisy.success[-1]
+    assert json.loads((tmp_path / "a" / "settings.json").read_text())["action_noise"] == 0.1
+    assert DemoConfig(task="StackCube-v1", action_noise=0.1).folder() == Path("data/demos_dart0.1/StackCube-v1")
+    with pytest.raises(ScvlaError, match="--action-noise"):
+        DemoConfig(task="StackCube-v1", action_noise=-0.1)

@@ -68,6 +68,13 @@ class DemoConfig:
     """Worker processes (one simulator each)."""
     max_attempts: int | None = None
     """Stop after this many attempted seeds (default: 20 x num)."""
+    action_noise: float = 0.0
+    """Beyond the paper: DART-style recovery data. Each recorded step executes its action plus Gaussian noise of
+    this std on the six arm dimensions (units of the normalised pd_ee_delta_pose action, 1 = 0.1 m / 0.1 rad;
+    gripper untouched) and records the clean action; the conversion to end-effector control is closed-loop, so
+    the next recorded action is the one that steers back to the planned path. 0: off (the paper's demos). The
+    noise is drawn from the episode seed: the set stays a pure function of its settings. Default folder:
+    data/demos_dart<std>/<task>."""
     progress: bool = True
     """Show a progress bar (only on a terminal); not part of the dataset's record."""
     plan: bool = False
@@ -82,11 +89,16 @@ class DemoConfig:
                 raise ScvlaError(f"{name} {value}: must be >= {low}")
         if self.max_attempts is not None and self.max_attempts < self.num:
             raise ScvlaError(f"--max-attempts {self.max_attempts}: must be at least --num ({self.num})")
+        if not (np.isfinite(self.action_noise) and 0.0 <= self.action_noise <= 1.0):
+            raise ScvlaError(f"--action-noise {self.action_noise}: must be a std in [0, 1] (0: off)")
         if self.out is not None and self.out.exists() and not self.out.is_dir():
             raise ScvlaError(f"--out {self.out} is a file, not a folder: choose a folder path")
 
     def folder(self) -> Path:
-        return self.out if self.out is not None else Path("data/demos") / self.task
+        if self.out is not None:
+            return self.out
+        root = f"data/demos_dart{self.action_noise:g}" if self.action_noise else "data/demos"
+        return Path(root) / self.task  # `train-base --data-root` takes the root
 
     def env_config(self) -> EnvConfig:
         return EnvConfig(task=self.task, obs_mode=self.obs, camera_size=self.camera_size)
@@ -96,19 +108,25 @@ class DemoConfig:
 class _Recorder:
     """Wraps the target env: records every action and the frame after it."""
 
-    def __init__(self, env: ScvlaEnv):
+    def __init__(self, env: ScvlaEnv, action_noise: float = 0.0, seed: int = 0):
         self.env = env
         self.unwrapped = env.unwrapped
         self.frames: list[dict] = []
         self.actions: list[np.ndarray] = []
         self.success: list[bool] = []
+        self.action_noise = action_noise
+        self.rng = np.random.default_rng([seed, DART_STREAM])
 
     def start(self, obs: dict) -> None:
         self.frames, self.actions, self.success = [obs], [], []
 
     def step(self, action):
         a = action.detach().cpu().numpy() if hasattr(action, "detach") else np.asarray(action)
-        obs, reward, term, trunc, info = self.env.step(a.reshape(-1))
+        executed = a.reshape(-1).astype(np.float32)
+        if self.action_noise > 0:  # DART: execute a perturbed action, record the clean one
+            executed = executed.copy()
+            executed[:6] = np.clip(executed[:6] + self.rng.normal(0.0, self.action_noise, 6), -1.0, 1.0)
+        obs, reward, term, trunc, info = self.env.step(executed)
         self.frames.append(obs)
         self.actions.append(a.reshape(-1).astype(np.float32))
         self.success.append(info["success"])
@@ -182,7 +200,7 @@ class DemoWorker:
             self.ori_env.reset(seed=seed)
             self.ori_env.unwrapped.set_state_dict(init)
             self.target.reset(seed=seed)
-            recorder = _Recorder(self.target)
+            recorder = _Recorder(self.target, self.cfg.action_noise, seed)
             recorder.start(self.target.set_state_dict(init))
             with contextlib.redirect_stdout(io.StringIO()):
                 from_pd_joint_pos(CONTROL_MODE, np.stack(self.plan_env.actions), self.ori_env, recorder)
@@ -215,6 +233,7 @@ def _to_numpy_tree(d):
 
 # One per worker process, built by its initializer: a Pool worker's state can live nowhere else, and the Pool
 # gives the per-seed processes (rgb), submission-order results and error transport `make_demos` relies on.
+DART_STREAM = 0xDA27  # the noise stream of an episode: np.random.default_rng([seed, DART_STREAM])
 _WORKER: DemoWorker | None = None
 
 
@@ -293,6 +312,8 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
     """A folder holds one kind of dataset: refuse to mix obs modes or tasks on resume."""
     settings = dict(task=cfg.task, obs=cfg.obs, camera_size=cfg.camera_size, control_mode=CONTROL_MODE,
                     format_version=FORMAT_VERSION)
+    if cfg.action_noise:  # recorded only when set: the folders made before the option keep their settings
+        settings["action_noise"] = cfg.action_noise
     spath = folder / "settings.json"
     if spath.exists():
         try:
@@ -316,7 +337,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         raise ScvlaError(f"cannot create {folder / 'episodes'}: {e.strerror}; choose another --out") from None
     _check_settings(folder, cfg)
     log_path = folder / "attempts.jsonl"
-    shipped = None if cfg.plan else shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
+    shipped = None if cfg.plan or cfg.action_noise else shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
     if shipped is not None:
         if not (log_path.exists() or any((folder / "episodes").glob("*.h5"))):  # nothing planned here yet
             return install_shipped(shipped, folder)
