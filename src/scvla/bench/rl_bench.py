@@ -12,6 +12,13 @@ on a throwaway run folder), so the ratios can be compared across machines:
     bound       1 / (bare step time + update time x UTD): the simulator and the updates back to back, what
                 the loop would reach with a free base policy and no overlap; `bound_over_train` is how far
                 the real loop is from it (target: within 1.5x)
+    bound 1/2 core(s)  with the base policy's cost too (collection with 1 worker measures sim + base + actor):
+                one core runs collection and updates back to back, 1 / (collect step + update x UTD); two cores
+                can at best split that work evenly, and the updates alone can use one core only:
+                min(2 / (collect step + update x UTD), 1 / (update x UTD)). `bound2_over_train` is the loop's
+                distance from the two-core bound (target: within 1.3x).
+    Table 8 hours  the wall time of a Table 8 run of the task (500k-3M env steps) at the loop's measured rate for
+                the budget's batch, and at batch 1024 scaled by the update cost (same loop overheads)
 
 The steps/s of train_residual exclude its evaluation rollouts. A throwaway base checkpoint is the
 given one (default: the Stage I `cpu` run of the task); its weights do not change the cost.
@@ -165,6 +172,30 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
     print(f"bound (bare step + SAC updates at batch {algo.batch_size}, UTD {algo.utd}): {res['bound_steps_per_s']:.1f} "
           f"steps/s; the training loop runs at {1 / res['bound_over_train']:.2f} of it (bound / loop = "
           f"{res['bound_over_train']:.2f}x, target <= 1.5x)")
+    # With the base policy's cost: collection with one worker is sim + base + actor + reward + replay per step.
+    collect_s = 1.0 / res[f"collect_x{min(cfg.workers)}_steps_per_s"]
+    for bs in sorted({algo.batch_size, 1024}):
+        upd_s = res[f"update_ms_batch{bs}"] * algo.utd / 1e3
+        res[f"bound1_steps_per_s_batch{bs}"] = 1.0 / (collect_s + upd_s)
+        res[f"bound2_steps_per_s_batch{bs}"] = min(2.0 / (collect_s + upd_s), 1.0 / upd_s)
+    b1, b2 = res[f"bound1_steps_per_s_batch{algo.batch_size}"], res[f"bound2_steps_per_s_batch{algo.batch_size}"]
+    res["bound2_over_train"] = b2 / res[f"train_x{w}_steps_per_s"]
+    print(f"bound with the base policy (collect step + SAC updates, batch {algo.batch_size}): one core {b1:.1f}, "
+          f"two cores {b2:.1f} steps/s; the loop ({w} worker(s)) runs at {res[f'train_x{w}_steps_per_s']:.1f}: "
+          f"two-core bound / loop = {res['bound2_over_train']:.2f}x (target <= 1.3x)")
+    from scvla.rl.config import TABLE8
+
+    total = TABLE8[cfg.task][0] if cfg.task in TABLE8 else None  # (total, starts, exploration, scales)
+    if total:
+        loop = res[f"train_x{w}_steps_per_s"]
+        # at batch 1024: the same loop, with the update's extra cost per env step added
+        extra = (res["update_ms_batch1024"] - res[f"update_ms_batch{algo.batch_size}"]) * algo.utd / 1e3
+        loop1024 = 1.0 / (1.0 / loop + extra)
+        res["table8_total_steps"] = total
+        res["table8_hours"] = {f"batch{algo.batch_size}": total / loop / 3600, "batch1024": total / loop1024 / 3600}
+        print(f"a Table 8 run of {cfg.task} ({total:,} env steps) on this machine: "
+              f"{res['table8_hours'][f'batch{algo.batch_size}']:.1f} h at batch {algo.batch_size}, "
+              f"{res['table8_hours']['batch1024']:.1f} h at the paper's batch 1024 (this loop, {w} worker(s))")
     if cfg.out:
         write_json_atomic(cfg.out, res)
     return res

@@ -188,7 +188,7 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
             plot_learning_curves({"SPI + OAR (deterministic, eval scale)": o / "residual"}, rep / "oar_eval_curve.png",
                                  source="eval", title=f"{cfg.task}: Stage II periodic evaluation (5 episodes)")]
     media = []
-    for ext in (".mp4", ".png"):
+    for ext in (".mp4", ".png", "_still.png"):
         src = o / "eval" / f"video{ext}"
         if src.exists():
             with atomic_path(rep / f"rollout{ext}") as tmp:
@@ -218,7 +218,13 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
               f"episodes in {res_sum['seconds']:.0f} s ({res_sum['env_steps_per_s']} env steps/s without evaluation).",
               "", "## Figures", "", "![Stage II training](oar_train_curve.png)", "",
               "![Stage II evaluation](oar_eval_curve.png)", ""]
-    lines += [f"Rollout of the final policy (seed {base_r['config']['seed']}): [{m}]({m})" for m in media]
+    lines += [f"Rollout of the final policy (seed {base_r['config']['seed']}): [{m}]({m})" for m in media
+              if not m.endswith("_still.png")]
+    if "rollout_still.png" in media:
+        lines += ["", "What SPI imagines at each plan, mid-episode: the orange arrow runs from the gripper to where it "
+                  "expects to be ds_horizon steps later, the green dot is where it really was (both offsets drawn 3x); the "
+                  "bottom bars are predicted progress (orange) against t / T (green).", "",
+                  "![imagination overlay](rollout_still.png)"]
     with atomic_path(rep / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     print("\n" + "\n".join(table))
