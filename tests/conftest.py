@@ -49,7 +49,7 @@ def place_sphere_demos(demo_root) -> Path:
 @pytest.fixture(scope="session")
 def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
     """A real tiny SPI base checkpoint on the PlaceSphere demos (Stage II and the server build on it; read only)."""
-    from scvla.policies.spi import PolicyConfig
+    from scvla.models.policy_config import PolicyConfig
     from scvla.train.base import TrainBaseConfig, train_base
 
     out = tmp_path_factory.mktemp("tiny_base") / "base"

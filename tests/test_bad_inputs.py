@@ -29,7 +29,7 @@ import pytest
 
 from scvla.checkpoint import META, WEIGHTS
 from scvla.cli import main
-from scvla.policies.spi import PolicyConfig
+from scvla.models.policy_config import PolicyConfig
 from scvla.train.base import TrainBaseConfig, train_base
 
 pytestmark = pytest.mark.sim

@@ -19,7 +19,8 @@ from scvla.data.dataset import DemoDataset
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.policies.loading import load_model, load_policy
-from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+from scvla.models.policy_config import PolicyConfig
+from scvla.policies.spi import SPIPolicyModel
 from scvla.train.base import TrainBaseConfig, _collate, train_base
 
 pytestmark = pytest.mark.sim

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from scvla.checkpoint import META, save_checkpoint
-from scvla.checkpoint_info import LEGACY_DS_HORIZON, RESIDUAL, SPI_BASE, describe
+from scvla.runfolder.checkpoint_info import LEGACY_DS_HORIZON, RESIDUAL, SPI_BASE, describe
 from scvla.data.normalize import Normalizer
 from scvla.data.normalize import Stats
 from scvla.errors import ScvlaError
 from scvla.policies.loading import load_model
-from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+from scvla.models.policy_config import PolicyConfig
+from scvla.policies.spi import SPIPolicyModel
 
 pytestmark = pytest.mark.unit
 

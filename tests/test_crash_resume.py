@@ -29,7 +29,7 @@ from safetensors.torch import load_file
 
 from scvla.checkpoint import META, WEIGHTS, load_train_state
 from scvla.cli import main
-from scvla.policies.spi import PolicyConfig
+from scvla.models.policy_config import PolicyConfig
 from scvla.train.base import TrainBaseConfig, train_base
 
 pytestmark = pytest.mark.e2e

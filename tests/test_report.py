@@ -339,7 +339,7 @@ def test_a_residual_control_is_its_own_row_compared_with_the_learned_one(tmp_pat
 
 
 def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp_path):
-    from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS
+    from scvla.runfolder.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS
 
     other = next(g for g in GUIDE_ORIGINS if g != DEFAULT_GUIDANCE)
     root = tmp_path / "results"

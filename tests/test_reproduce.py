@@ -10,7 +10,7 @@ from scvla.pipeline.reproduce import ReproduceConfig, adopt_existing, build_plan
 from scvla.pipeline.stages import unmet
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
-from scvla.rl.variants import DEFAULT_GUIDANCE
+from scvla.runfolder.variants import DEFAULT_GUIDANCE
 from scvla.train.base import base_run_tag
 
 pytestmark = pytest.mark.unit

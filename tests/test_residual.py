@@ -22,13 +22,13 @@ from scvla.errors import ScvlaError
 from scvla.eval.plots import plot_learning_curves, read_curve
 from scvla.eval.rollout import EVAL_SEED_START, evaluate, residual_variant, run_episode
 from scvla.policies.base import SPI_EXECUTE, ChunkExecutor
-from scvla.policies.factory import PolicySpec, build_policy
+from scvla.eval.factory import PolicySpec, build_policy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import ResidualPolicy
 from scvla.rl import ResidualActor
-from scvla.rl.variants import DEFAULT_GUIDANCE
+from scvla.runfolder.variants import DEFAULT_GUIDANCE
 from scvla.train.residual import TrainResidualConfig, train_residual
-from scvla.train.runlog import training_curves
+from scvla.runfolder.runlog import training_curves
 
 pytestmark = pytest.mark.sim
 
@@ -305,8 +305,15 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
     bound = 1 / (1 / res["bare_steps_per_s"] + res["update_ms_batch32"] * sac_config_for(TASK, "tiny").algo.utd / 1e3)
     assert res["bound_steps_per_s"] == pytest.approx(bound)
     assert res["bound_over_train"] == pytest.approx(bound / res["train_x2_steps_per_s"])
+    utd, collect_s = sac_config_for(TASK, "tiny").algo.utd, 1 / res["collect_x1_steps_per_s"]
+    upd = res["update_ms_batch32"] * utd / 1e3
+    assert res["bound1_steps_per_s_batch32"] == pytest.approx(1 / (collect_s + upd))
+    assert res["bound2_steps_per_s_batch32"] == pytest.approx(min(2 / (collect_s + upd), 1 / upd))
+    assert res["bound2_steps_per_s_batch32"] > res["bound1_steps_per_s_batch32"]
+    assert res["table8_hours"]["batch1024"] > 0 and res["table8_total_steps"] == 500_000  # PlaceSphere
     text = capsys.readouterr().out
     assert "ratio to bare" in text and "collection scaling 1 -> 2 workers" in text and "target <= 1.5x" in text
+    assert "two cores" in text and "target <= 1.3x" in text and "h at the paper's batch 1024" in text
     with pytest.raises(ScvlaError, match="no base checkpoint"):
         run_rl_bench(RLBenchConfig(task=TASK, base=tmp_path / "missing"))
 
@@ -387,7 +394,7 @@ def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
 
 
 def test_diagnose_reads_the_run_and_sees_a_critic_blind_to_the_residual(residual_run, tmp_path):
-    from scvla.rl.diagnose import DiagnoseConfig, _buffer, _load, critic_report, diagnose, findings, run_diagnose
+    from scvla.train.diagnose import DiagnoseConfig, _buffer, _load, critic_report, diagnose, findings, run_diagnose
 
     out = tmp_path / "diagnosis.json"
     [rep] = run_diagnose(DiagnoseConfig(runs=(str(residual_run["out"]),), out=str(out), samples=64))
@@ -434,7 +441,7 @@ def test_a_chunk_level_residual_trains_records_its_decisions_and_evaluates_held(
     decision = np.asarray(state["buffer"]["decision"])
     assert 0 < decision.sum() < len(decision)  # held rows between the decisions
     assert decision.mean() == pytest.approx(1 / execute, abs=0.1)  # ~one per chunk (more where episodes restart)
-    from scvla.rl.diagnose import diagnose
+    from scvla.train.diagnose import diagnose
 
     c = diagnose(tmp_path / "held", samples=16)["critic"]  # on decision states, against their chunk targets
     assert c["states"] == 16 and c["td_error_rms"] > 0 and c["q_std_over_residuals"] > 0

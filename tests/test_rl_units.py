@@ -569,7 +569,7 @@ def test_config_parts_keep_the_flat_checkpoint_record():
 
 def test_run_logs_of_a_fresh_run_drop_what_a_run_killed_before_its_first_checkpoint_left(tmp_path):
     """A fresh Stage II run starts its CSVs and TensorBoard empty; a resumed one keeps rows up to its step."""
-    from scvla.train.runlog import RunLog
+    from scvla.runfolder.runlog import RunLog
 
     run = tmp_path / "run"
     (run / "tb").mkdir(parents=True)

@@ -74,7 +74,7 @@ def test_training_and_eval_see_the_features(demo_root, tmp_path):
     """A tiny base trained on relative features carries them in its checkpoint and drives the env with them."""
     from scvla.data.dataset import DatasetConfig
     from scvla.policies.loading import load_policy
-    from scvla.policies.spi import PolicyConfig
+    from scvla.models.policy_config import PolicyConfig
     from scvla.train.base import TrainBaseConfig, train_base
 
     ckpt = train_base(TrainBaseConfig(task="StackCube-v1", data_root=demo_root, out=tmp_path / "b", budget="tiny",

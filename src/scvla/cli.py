@@ -22,7 +22,7 @@ from scvla.eval.report import ReportConfig
 from scvla.eval.rollout import EvalConfig
 from scvla.pipeline.main_job import PipelineConfig
 from scvla.pipeline.reproduce import ReproduceConfig
-from scvla.rl.diagnose import DiagnoseConfig
+from scvla.train.diagnose import DiagnoseConfig
 from scvla.bench.serve_bench import ServeBenchConfig
 from scvla.serve.server import ServeConfig
 from scvla.train.base import TrainBaseConfig
@@ -131,7 +131,7 @@ class Diagnose(DiagnoseConfig):
     residual, and how far the residual moves actions, read from the run's checkpoint (no simulation)."""
 
     def run(self) -> None:
-        from scvla.rl.diagnose import run_diagnose
+        from scvla.train.diagnose import run_diagnose
 
         run_diagnose(self)
 

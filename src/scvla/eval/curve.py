@@ -16,7 +16,9 @@ from pathlib import Path
 
 from scvla import checks
 from scvla.errors import ScvlaError
+from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.io import atomic_path, write_json_atomic
+from scvla.runfolder.checkpoint_info import SPI_BASE, describe
 from scvla.seeds import DEV_SEED_START
 
 
@@ -64,9 +66,6 @@ def snapshots(run: Path) -> list[Path]:
 
 
 def run_curve(cfg: CurveConfig) -> Path:
-    from scvla.checkpoint_info import SPI_BASE, describe
-    from scvla.eval.rollout import EvalConfig, run_eval
-
     snaps = snapshots(cfg.run)
     if not snaps:
         raise ScvlaError(f"{cfg.run}/snapshots holds no finished snapshot yet")

@@ -16,10 +16,9 @@ from pathlib import Path
 from scvla import checks
 from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
 from scvla.io import atomic_path
-from scvla.policies.base import SPI_EXECUTE
-from scvla.policies.factory import RESIDUAL_DIRECTIONS
-from scvla.rl.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
-from scvla.rl.variants import LABELS as VARIANT_LABELS
+from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
+from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
+from scvla.runfolder.variants import LABELS as VARIANT_LABELS
 from scvla.seeds import TEST_SEED_START, seed_range
 from scvla.profiles import PROFILES
 

@@ -27,20 +27,24 @@ import numpy as np
 from scvla import checks
 from scvla.runtime import show_progress
 from scvla.checkpoint import weights_hash
-from scvla.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
+from scvla.data.format import MANIFEST_FILE
 from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.milestones import MilestoneTracker
 from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
+from scvla.eval.factory import PolicySpec, build_policy
 from scvla.eval.stats import wilson_interval
 from scvla.io import write_json_atomic
-from scvla.policies.base import GRIPPER_MODES, SPI_EXECUTE, ChunkExecutor, Policy
-from scvla.policies.factory import RESIDUAL_DIRECTIONS, PolicySpec, build_policy
+from scvla.policies.base import GRIPPER_MODES, RESIDUAL_DIRECTIONS, SPI_EXECUTE, ChunkExecutor, Policy
 from scvla.provenance import code_version, portable_path
+from scvla.runfolder.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
+from scvla.runfolder.runlog import training_curves
+from scvla.runfolder.variants import variant_of
 from scvla.seeds import TEST_SEED_START, seed_range
-from scvla.train.runlog import training_curves
+from scvla.serve.client import served_checkpoint
 
+OVERLAY_SCALE = 3.0  # the video's imagined / real motion arrows are drawn 3x their length (5 steps are ~2-5 cm)
 EVAL_SEED_START = 1_000_000  # demos use seeds from 0 up; evaluation never overlaps them
 SPEC_KINDS = {SPI_BASE: "spi", RESIDUAL: "residual", LEROBOT: "lerobot"}  # checkpoint kind -> PolicySpec kind
 
@@ -76,6 +80,14 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
         if truncated:
             break
     rec = dict(seed=seed, success=success, length=length, milestones=milestones.reached)
+    if frames is not None and preds:  # the video shows what SPI imagined at each plan (`scvla.eval.overlay`)
+        from scvla.eval.overlay import camera_matrices, draw_frame, plan_marks
+
+        K, E = camera_matrices(env)
+        marks = plan_marks([p.astype(np.float64) for p in tcp], preds, ds_horizon, length)
+        start = len(frames) - len(marks)
+        for i, mark in enumerate(marks):
+            frames[start + i] = draw_frame(frames[start + i], mark, K, E, scale=OVERLAY_SCALE)
     prog_err, ds_pos_err, ds_rot_err = [], [], []
     steps = len(tcp) - 1
     for t, p_hat, ds_hat in preds:
@@ -280,8 +292,6 @@ INITIAL_STATES = ("new", "demos")
 
 def demo_state_seeds(folder: Path, demo_hash: str | None, episodes: int) -> list[int]:
     """The episode seeds of a demo set's first `episodes` demos, checked to be the set a checkpoint trained on."""
-    from scvla.data.format import MANIFEST_FILE
-
     try:
         manifest = json.loads((folder / MANIFEST_FILE).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -297,16 +307,12 @@ def demo_state_seeds(folder: Path, demo_hash: str | None, episodes: int) -> list
 
 
 def residual_variant(train_cfg: dict) -> str:
-    """Short name of a residual run's reward variant (`scvla.rl.variants`)."""
-    from scvla.rl.variants import variant_of
-
+    """Short name of a residual run's reward variant (`scvla.runfolder.variants`)."""
     return variant_of(train_cfg)
 
 
 def run_eval(cfg: EvalConfig) -> dict:
     if cfg.remote is not None:
-        from scvla.serve.client import served_checkpoint
-
         served = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
         source, trained_obs, tasks, period = (cfg.remote, served.get("obs_mode"), served.get("tasks", []),
                                               served.get("execute"))
@@ -355,7 +361,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     out = cfg.out_path()
     write_json_atomic(out, result)
     if cfg.video:
-        save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"))
+        save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"), ds_horizon)
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
     reached = "".join(f", {k} {v:.2f}" for k, v in s.get("milestones_reached", {}).items())
@@ -391,15 +397,21 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                 state_features=info.spi.normalizer.state_features, train_code=t.code, tasks=info.tasks)
 
 
-def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path) -> Path:
-    """Render one episode to an mp4 (falls back to a PNG strip without an mp4 writer)."""
+def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path,
+               ds_horizon: int = 5) -> Path:
+    """Render one episode to an mp4 (falls back to a PNG strip without an mp4 writer), SPI's imagination drawn on
+    it, and a still of its middle frame to <path stem>_still.png (what a report embeds)."""
     import dataclasses
+
+    import matplotlib.pyplot as plt
 
     env = ScvlaEnv(dataclasses.replace(env_cfg, render_mode="rgb_array"))
     policy = build_policy(spec, env_cfg.task, env_cfg.obs_mode)
     frames: list = []
-    run_episode(env, policy, seed, execute, frames=frames)
+    run_episode(env, policy, seed, execute, ds_horizon=ds_horizon, frames=frames)
     env.close()
+    if frames:
+        plt.imsave(path.with_name(path.stem + "_still.png"), frames[len(frames) // 2])
     try:
         import imageio.v2 as imageio
 

@@ -184,6 +184,8 @@ class GripperLatch(BatchedPolicy):
 
 
 GRIPPER_MODES = ("continuous", "binary", "latch")
+RESIDUAL_DIRECTIONS = ("learned", "reversed", "random")
+"""A base + residual policy's residual as trained, and two evaluation controls (`ResidualPolicy.direction`)."""
 
 
 SPI_EXECUTE = 8

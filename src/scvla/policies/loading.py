@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from scvla.checkpoint import load_weights
-from scvla.checkpoint_info import SPI_BASE, CheckpointInfo, describe
 from scvla.errors import ScvlaError
 from scvla.policies.spi import SPIPolicy, SPIPolicyModel
+from scvla.runfolder.checkpoint_info import SPI_BASE, CheckpointInfo, describe
 
 
 def load_model(folder: str | Path) -> tuple[SPIPolicyModel, CheckpointInfo]:

@@ -30,11 +30,12 @@ import numpy as np
 import torch
 
 from scvla.checkpoint import load_weights
-from scvla.checkpoint_info import RESIDUAL, describe
 from scvla.errors import ScvlaError
+from scvla.policies.base import RESIDUAL_DIRECTIONS as DIRECTIONS
 from scvla.policies.base import SPI_EXECUTE, BatchedPolicy, ChunkExecutor, Chunks, Obs, Plan, Policy, PolicyInfo
-from scvla.policies.factory import RESIDUAL_DIRECTIONS as DIRECTIONS
+from scvla.policies.loading import load_policy
 from scvla.rl.sac import ObsNorm, ResidualActor, combine_action, imagination_obs
+from scvla.runfolder.checkpoint_info import RESIDUAL, describe
 
 KIND = RESIDUAL  # checkpoint meta "kind" of a residual run (written by scvla.train.residual)
 RANDOM_DIRECTION_STREAM = 0x5167  # "random": its own stream beside the episode seed, apart from the flow's noise
@@ -174,8 +175,6 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
                          direction: str = "learned") -> ResidualPolicy:
     """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale,
     flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), direction a control (`ResidualPolicy`)."""
-    from scvla.policies.loading import load_policy
-
     info = describe(folder, (RESIDUAL,))
     res = info.residual
     if task != res.task:

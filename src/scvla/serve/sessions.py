@@ -20,9 +20,13 @@ from typing import Callable
 
 import numpy as np
 
-from scvla.checkpoint_info import RESIDUAL, SPI_BASE, CheckpointInfo, describe
+from scvla.checkpoint import load_weights
 from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE, Policy
+from scvla.policies.loading import load_model
+from scvla.policies.residual import ResidualPolicy, build_actor, from_record
+from scvla.policies.spi import SPIPolicy
+from scvla.runfolder.checkpoint_info import RESIDUAL, SPI_BASE, CheckpointInfo, describe
 from scvla.serve import protocol as P
 
 ACTION_DIM = 7  # pd_ee_delta_pose: 3 position + 3 rotation (axis-angle) deltas + gripper, in [-1, 1]
@@ -107,8 +111,6 @@ def _fields(model, task: str, obs_mode: str) -> list[P.ObsField]:
 
 def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> ServedPolicy:
     """An in-memory SPI model (`SPIPolicyModel`) as a served chunk policy."""
-    from scvla.policies.spi import SPIPolicy
-
     horizon = model.dit_cfg.action_horizon
     if not 1 <= execute <= horizon:
         raise ScvlaError(f"execute={execute}: must be in 1..{horizon} (the chunk length)")
@@ -124,8 +126,6 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     metadata; the server cannot enforce it). A residual checkpoint re-plans at its own training period.
     lam: the residual scale (default: the checkpoint's evaluation scale).
     """
-    from scvla.policies.loading import load_model
-
     folder = Path(checkpoint)
     info = describe(folder, (SPI_BASE, RESIDUAL), hint="serve a LeRobot baseline with LeRobot's own policy server")
     task = _pick_task(info, task)
@@ -136,10 +136,6 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     record = _spi_record(base_info)
     if info.kind == SPI_BASE:
         return served_spi(model, task, base_info.obs_mode, execute, record)
-
-    from scvla.checkpoint import load_weights
-    from scvla.policies.residual import ResidualPolicy, build_actor, from_record
-    from scvla.policies.spi import SPIPolicy
 
     res, t = info.residual, info.trained
     sac = res.sac

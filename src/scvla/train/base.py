@@ -24,7 +24,7 @@ from scvla.runtime import show_progress, threads_for
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
                               save_checkpoint, with_defaults)
-from scvla.checkpoint_info import recorded_state_noise
+from scvla.runfolder.checkpoint_info import recorded_state_noise
 from scvla.data import keys
 from scvla.data.dataset import DatasetConfig, DemoDataset
 from scvla.data.format import check_manifest

@@ -11,7 +11,7 @@ environments by one step (num_envs transitions), Algorithm 1 line by line:
     collect      a = clip(a_base + lambda(step) * a_res), a_res ~ pi_res(o_w) (the `ResidualPolicy` in its
                  stochastic mode); step the envs; r = eta(p_hat) * w_guide * r_guide + r_env - c
     update       every `training_freq` transitions, once the schedule allows: `updates_per_train` SAC updates
-    log_period   reward terms, schedule, speed, a diagnostics row (`scvla.train.runlog`)
+    log_period   reward terms, schedule, speed, a diagnostics row (`scvla.runfolder.runlog`)
 
 Guidance (reference code, `guide_origin="step"`): each base chunk fixes a goal point
 P_goal = P_plan + R_plan ds_hat_pos (the local-frame prediction rotated into the world), and
@@ -46,7 +46,7 @@ from scvla import checks
 from scvla.runtime import show_progress, threads_for
 from scvla.checkpoint import (checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, weights_hash,
                               with_defaults)
-from scvla.checkpoint_info import SPI_BASE, describe
+from scvla.runfolder.checkpoint_info import SPI_BASE, describe
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
 from scvla.envs.vector import VectorEnv
@@ -63,9 +63,9 @@ from scvla.provenance import code_version
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
                       guidance_reward, rotate_to_world, sac_config_for)
 from scvla.rl.config import TABLE8
-from scvla.rl.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, file_name, reward_variant, trained_guidance
-from scvla.train.diagnostics import Diagnostics, plot_diagnostics
-from scvla.train.runlog import RunLog
+from scvla.runfolder.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, file_name, reward_variant, trained_guidance
+from scvla.runfolder.diagnostics import Diagnostics, plot_diagnostics
+from scvla.runfolder.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
 
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",

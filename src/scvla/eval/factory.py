@@ -1,13 +1,19 @@
-"""Build a `Policy` from a picklable description (evaluation workers, `scvla eval --video`)."""
+"""Build a `Policy` from a picklable description (evaluation workers, `scvla eval --video`).
+
+It assembles every kind of policy an evaluation runs: SPI and base + residual (`scvla.policies`), a LeRobot
+baseline (`scvla.baselines`) and a served one (`scvla.serve`), so it sits above all of them.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from scvla.baselines.lerobot_policy import LeRobotPolicy
 from scvla.errors import ScvlaError
-from scvla.policies.base import Policy
-
-RESIDUAL_DIRECTIONS = ("learned", "reversed", "random")  # the residual as trained, and two evaluation controls
+from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE, BinaryGripper, GripperLatch, Policy
+from scvla.policies.loading import load_policy
+from scvla.policies.residual import load_residual_policy
+from scvla.serve.client import connect
 
 
 @dataclass(frozen=True)
@@ -42,12 +48,8 @@ class PolicySpec:
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     policy = _build(spec, task, obs_mode)
     if spec.gripper == "binary":
-        from scvla.policies.base import BinaryGripper
-
         return BinaryGripper(policy)
     if spec.gripper == "latch":
-        from scvla.policies.base import SPI_EXECUTE, GripperLatch
-
         return GripperLatch(policy, spec.execute or SPI_EXECUTE)
     if spec.gripper != "continuous":
         raise ScvlaError(f"unknown gripper mode {spec.gripper!r}: use 'continuous', 'binary' or 'latch'")
@@ -56,20 +58,12 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
 
 def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     if spec.kind == "spi":
-        from scvla.policies.loading import load_policy
-
         return load_policy(spec.checkpoint, task, obs_mode=obs_mode, noise_scale=spec.flow_noise)
     if spec.kind == "residual":
-        from scvla.policies.residual import load_residual_policy
-
         return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise,
                                     direction=spec.residual_direction)
     if spec.kind == "lerobot":
-        from scvla.baselines.lerobot_policy import LeRobotPolicy
-
         return LeRobotPolicy(spec.checkpoint, task)
     if spec.kind == "remote":  # one connection, so one server-side policy state, per worker
-        from scvla.serve.client import connect
-
         return connect(spec.checkpoint, task=task)
     raise ScvlaError(f"unknown policy kind {spec.kind!r}")

@@ -14,14 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from scvla.checkpoint import META, read_meta, require
+from scvla.data.normalize import Normalizer
 from scvla.errors import ScvlaError
-
-if TYPE_CHECKING:
-    from scvla.data.normalize import Normalizer
-    from scvla.policies.spi import PolicyConfig
+from scvla.models.policy_config import PolicyConfig
+from scvla.runfolder.variants import trained_guidance, variant_of
 
 SPI_BASE, RESIDUAL, LEROBOT = "spi_base", "sac_residual", "lerobot"
 WRITTEN_BY = {SPI_BASE: ("an SPI base policy", "scvla train-base"),
@@ -81,7 +79,7 @@ class ResidualInfo:
     train_cfg: dict
     """The `TrainResidualConfig` it was trained with, as recorded."""
     variant: str
-    """Reward variant (`scvla.rl.variants`)."""
+    """Reward variant (`scvla.runfolder.variants`)."""
     base_weights_hash: str | None = None
     """`scvla.checkpoint.weights_hash` of the base when training started (None: recorded before it was hashed)."""
     guidance: str = "step"
@@ -137,8 +135,6 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                                                  train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds")),
                               spi=_spi_base(folder, meta))
     if kind == RESIDUAL:
-        from scvla.rl.variants import trained_guidance, variant_of
-
         missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]
         if missing:
             raise ScvlaError(f"{folder / META}: 'sac' is incomplete or malformed (no {missing[0]!r}); use another "
@@ -162,9 +158,6 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
 
 def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
     """The architecture and normaliser of an SPI base checkpoint (another architecture's policy: one line)."""
-    from scvla.data.normalize import Normalizer
-    from scvla.policies.spi import PolicyConfig
-
     path = folder / META
     try:
         policy = PolicyConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["policy"].items()})

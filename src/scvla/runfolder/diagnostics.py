@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scvla.io import atomic_path
+
 FIELDS = ("env_step", "lam", "qf_loss", "q_mean", "alpha", "a_res_abs_mean", "a_res_abs_max", "guide", "guide_term",
           "env", "total", "ds_align_err_m", "train_success", "train_length")
 FILE, PLOT = "diagnostics.csv", "diagnostics.png"
@@ -55,8 +57,6 @@ def plot_diagnostics(run: Path, title: str | None = None) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from scvla.io import atomic_path
 
     d = read_diagnostics(run)
     x = d["env_step"] / 1e3

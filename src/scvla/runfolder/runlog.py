@@ -2,7 +2,7 @@
 
     <run>/episodes.csv      one row per finished training episode
     <run>/eval.csv          one row per periodic evaluation (deterministic residual, development seeds)
-    <run>/diagnostics.csv   one row per logging period (`scvla.train.diagnostics`)
+    <run>/diagnostics.csv   one row per logging period (`scvla.runfolder.diagnostics`)
     <run>/tb/               TensorBoard: losses/..., charts/..., eval/..., diagnostics/..., hyperparameters
 
 Every CSV is append-only and flushed per row; a resumed run cuts each back to the resumed step and
@@ -15,8 +15,8 @@ import csv
 from pathlib import Path
 
 from scvla.io import atomic_path
-from scvla.train.diagnostics import FIELDS as DIAG_FIELDS
-from scvla.train.diagnostics import FILE as DIAG_FILE
+from scvla.runfolder.diagnostics import FIELDS as DIAG_FIELDS
+from scvla.runfolder.diagnostics import FILE as DIAG_FILE
 
 EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "return", "env_return",
                   "guide_return", "lam", "phase")

@@ -33,9 +33,10 @@ from scvla.rl.config import SACConfig
 from scvla.rl.replay import MAX_HOLD, ReplayBuffer
 from scvla.rl.rewards import rotate_to_world
 from scvla.rl.sac import OBS_DIM, OBS_SLICES, SACAgent
-from scvla.train.diagnostics import read_diagnostics
+from scvla.runfolder.checkpoint_info import RESIDUAL as KIND
+from scvla.runfolder.checkpoint_info import SPI_BASE, describe
+from scvla.runfolder.diagnostics import read_diagnostics
 
-KIND = "sac_residual"
 RANDOM_ACTIONS = 32  # random residuals per state for Q's residual-dependent spread
 
 
@@ -200,8 +201,6 @@ def findings(reward: dict | None, critic: dict) -> list[str]:
 
 def _base_demo_hash(base: Path) -> str | None:
     """The demo set the base was trained on, if the base is still there."""
-    from scvla.checkpoint_info import SPI_BASE, describe
-
     try:
         return describe(base, (SPI_BASE,)).trained.demo_hash
     except ScvlaError:
