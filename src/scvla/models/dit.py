@@ -20,7 +20,7 @@ the noisy-value encoders (GR00T's MultiEmbodimentActionEncoder, one embodiment).
 Units: the model expects *normalised* state, actions and SPI targets (the dataset owns the
 normalisation statistics) and returns normalised values.
 
-Batch keys of `DiT.loss` are the constants below; `sample` takes tensors directly.
+Batch keys of `DiT.loss` are the DIT_* constants below; `sample` takes tensors directly.
 """
 
 from __future__ import annotations
@@ -37,15 +37,16 @@ from torch import Tensor, nn
 from scvla.checks import did_you_mean
 from scvla.models import flow
 
-OBS_TOKENS = "obs_tokens"  # (B, N, obs_token_dim) from an encoder in encoders.py
-STATE = "state"  # (B, state_dim)
-ACTION = "action"  # (B, H, action_dim) the clean chunk
-ACTION_MASK = "action_mask"  # (B, H) 1 = real step, 0 = padding past the episode end (optional)
-PROGRESS = "progress"  # (B, 1) target p_t
-DELTA_STATE = "delta_state"  # (B, ds_dim) target ds_t
-SPI_MASK = "spi_mask"  # (B,) 1 = SPI targets valid (optional)
-NOISE = "noise"  # optional (B, H, action_dim): fixes the flow noise (tests, reproducibility)
-TAU = "tau"  # optional (B,): fixes the flow time
+# The DiT's own batch keys (prefixed: the dataset's are `scvla.data.keys`, whose STATE is another thing).
+DIT_OBS_TOKENS = "obs_tokens"  # (B, N, obs_token_dim) from an encoder in encoders.py
+DIT_STATE = "state"  # (B, state_dim) the query's state token s_t: proprioception (the dataset's keys.PROPRIO)
+DIT_ACTION = "action"  # (B, H, action_dim) the clean chunk
+DIT_ACTION_MASK = "action_mask"  # (B, H) 1 = real step, 0 = padding past the episode end (optional)
+DIT_PROGRESS = "progress"  # (B, 1) target p_t
+DIT_DELTA_STATE = "delta_state"  # (B, ds_dim) target ds_t
+DIT_SPI_MASK = "spi_mask"  # (B,) 1 = SPI targets valid (optional)
+DIT_NOISE = "noise"  # optional (B, H, action_dim): fixes the flow noise (tests, reproducibility)
+DIT_TAU = "tau"  # optional (B,): fixes the flow time
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -375,29 +376,30 @@ class DiT(nn.Module):
 
     def loss(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """L = L_FM + lambda_prog L_prog + lambda_ds L_ds. Returns loss, fm, prog, ds (0 when off)."""
-        cfg, action = self.cfg, batch[ACTION]
+        cfg, action = self.cfg, batch[DIT_ACTION]
         B = action.shape[0]
-        tau = batch[TAU] if TAU in batch else flow.sample_tau(B, device=action.device, dtype=action.dtype)
-        noise = batch[NOISE] if NOISE in batch else torch.randn_like(action)
+        tau = batch[DIT_TAU] if DIT_TAU in batch else flow.sample_tau(B, device=action.device, dtype=action.dtype)
+        noise = batch[DIT_NOISE] if DIT_NOISE in batch else torch.randn_like(action)
         x_p = x_ds = noise_p = noise_ds = None
         if self.flow_spi and cfg.use_progress:
-            noise_p = torch.randn_like(batch[PROGRESS])
-            x_p = flow.interpolate(noise_p, batch[PROGRESS], tau)
+            noise_p = torch.randn_like(batch[DIT_PROGRESS])
+            x_p = flow.interpolate(noise_p, batch[DIT_PROGRESS], tau)
         if self.flow_spi and cfg.use_delta_state:
-            noise_ds = torch.randn_like(batch[DELTA_STATE])
-            x_ds = flow.interpolate(noise_ds, batch[DELTA_STATE], tau)
-        out = self(batch[OBS_TOKENS], batch[STATE], flow.interpolate(noise, action, tau), tau, x_p, x_ds)
+            noise_ds = torch.randn_like(batch[DIT_DELTA_STATE])
+            x_ds = flow.interpolate(noise_ds, batch[DIT_DELTA_STATE], tau)
+        out = self(batch[DIT_OBS_TOKENS], batch[DIT_STATE], flow.interpolate(noise, action, tau), tau, x_p, x_ds)
 
-        fm = flow.masked_mse(out["action"], flow.target_velocity(noise, action), batch.get(ACTION_MASK))
+        fm = flow.masked_mse(out["action"], flow.target_velocity(noise, action), batch.get(DIT_ACTION_MASK))
         zero = fm.new_zeros(())
-        spi_mask = batch.get(SPI_MASK)
+        spi_mask = batch.get(DIT_SPI_MASK)
         spi_mask = None if spi_mask is None else spi_mask.reshape(B, 1)
         prog = ds = zero
         if cfg.use_progress:
-            target = flow.target_velocity(noise_p, batch[PROGRESS]) if self.flow_spi else batch[PROGRESS]
+            target = flow.target_velocity(noise_p, batch[DIT_PROGRESS]) if self.flow_spi else batch[DIT_PROGRESS]
             prog = flow.masked_mse(out["progress"].unsqueeze(1), target.unsqueeze(1), spi_mask)
         if cfg.use_delta_state:
-            target = flow.target_velocity(noise_ds, batch[DELTA_STATE]) if self.flow_spi else batch[DELTA_STATE]
+            ds_target = batch[DIT_DELTA_STATE]
+            target = flow.target_velocity(noise_ds, ds_target) if self.flow_spi else ds_target
             ds = flow.masked_mse(out["delta_state"].unsqueeze(1), target.unsqueeze(1), spi_mask)
         return {"loss": fm + cfg.lambda_prog * prog + cfg.lambda_ds * ds, "fm": fm, "prog": prog, "ds": ds}
 

@@ -18,8 +18,8 @@ from torch import nn
 from scvla.data import keys
 from scvla.data.normalize import Normalizer
 from scvla.errors import ScvlaError
-from scvla.models import dit as D
-from scvla.models.dit import DiT
+from scvla.models.dit import (DIT_ACTION, DIT_ACTION_MASK, DIT_DELTA_STATE, DIT_OBS_TOKENS, DIT_PROGRESS, DIT_STATE,
+                              DiT)
 from scvla.models.encoders import LanguageEncoder, ObservationEncoder, RGBEncoder, StateEncoder
 from scvla.models.policy_config import PolicyConfig
 from scvla.policies.base import BatchedPolicy, Chunks, PolicyInfo
@@ -52,12 +52,12 @@ class SPIPolicyModel(nn.Module):
 
     def loss(self, batch: dict) -> dict[str, torch.Tensor]:
         return self.dit.loss({
-            D.OBS_TOKENS: self.obs_tokens(batch),
-            D.STATE: batch[keys.PROPRIO],
-            D.ACTION: batch[keys.ACTION],
-            D.ACTION_MASK: batch[keys.ACTION_MASK],
-            D.PROGRESS: batch[keys.PROGRESS],
-            D.DELTA_STATE: batch[keys.DELTA_STATE],
+            DIT_OBS_TOKENS: self.obs_tokens(batch),
+            DIT_STATE: batch[keys.PROPRIO],  # the query's state token is the proprioception, not keys.STATE
+            DIT_ACTION: batch[keys.ACTION],
+            DIT_ACTION_MASK: batch[keys.ACTION_MASK],
+            DIT_PROGRESS: batch[keys.PROGRESS],
+            DIT_DELTA_STATE: batch[keys.DELTA_STATE],
         })
 
     forward = loss  # DDP wraps forward()
