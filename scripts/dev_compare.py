@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from scvla.eval.compare import paired_comparison, paired_length
-from scvla.eval.report import same_base_weights, seed_result
+from scvla.eval.rows import same_base_weights, seed_result
 from scvla.io import write_json_atomic
 from scvla.provenance import code_version
 

@@ -9,47 +9,23 @@ are paired in the order given (A1 with B1, ...), by evaluation seed, e.g. OAR on
         [--json OUT]
 Per milestone: A's and B's rates, the pairs A lost (B reached it, A did not) and won, and the exact two-sided
 McNemar p (a binomial test on the discordant pairs). An exploratory reading: no rule was fixed before it.
+The pairing and the test are `scvla.eval.compare.paired_milestones` and `mcnemar_exact`; this reads the files.
 """
 
 import json
 import shlex
 import sys
-from math import comb
 from pathlib import Path
 
+from scvla.eval.compare import paired_milestones
 from scvla.io import write_json_atomic
 from scvla.provenance import code_version
 
 
-def mcnemar_exact(lost: int, won: int) -> float:
-    """Two-sided exact McNemar p: under H0 each discordant pair goes either way with probability 1/2."""
-    n = lost + won
-    if n == 0:
-        return 1.0
-    k = min(lost, won)
-    return min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n)
-
-
-def reached(episode: dict) -> dict[str, bool]:
-    return {**{k: bool(v) for k, v in (episode.get("milestones") or {}).items()}, "success": bool(episode["success"])}
-
-
 def paired(a_files: list[Path], b_files: list[Path]) -> dict:
-    counts: dict[str, list[int]] = {}  # name -> [A reached, B reached, lost, won, pairs]
-    for fa, fb in zip(a_files, b_files, strict=True):
-        ea = {e["seed"]: reached(e) for e in json.loads(fa.read_text())["episodes"]}
-        eb = {e["seed"]: reached(e) for e in json.loads(fb.read_text())["episodes"]}
-        for seed in sorted(set(ea) & set(eb)):
-            for name in sorted(ea[seed].keys() & eb[seed].keys()):
-                c = counts.setdefault(name, [0, 0, 0, 0, 0])
-                ra, rb = ea[seed][name], eb[seed][name]
-                c[0] += ra
-                c[1] += rb
-                c[2] += rb and not ra
-                c[3] += ra and not rb
-                c[4] += 1
-    return {name: dict(a=ra / n, b=rb / n, lost=lost, won=won, pairs=n, p_value=mcnemar_exact(lost, won))
-            for name, (ra, rb, lost, won, n) in counts.items()}
+    """`scvla.eval.compare.paired_milestones` over the result files, A1 with B1, ..."""
+    return paired_milestones([(json.loads(fa.read_text()), json.loads(fb.read_text()))
+                              for fa, fb in zip(a_files, b_files, strict=True)])
 
 
 def main(args: list[str]) -> None:

@@ -1,10 +1,13 @@
-"""scripts/paired_milestones.py: milestones paired episode by episode, on constructed result files."""
+"""Milestones paired episode by episode (`scvla.eval.compare.paired_milestones`, McNemar) and
+scripts/paired_milestones.py, which reads the result files: on constructed results."""
 
 import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+
+from scvla.eval.compare import mcnemar_exact, paired_milestones
 
 pytestmark = pytest.mark.unit
 
@@ -22,9 +25,19 @@ def _result(path: Path, grasped: list[int], success: list[int]) -> Path:
 
 
 def test_mcnemar_exact_values():
-    assert pm.mcnemar_exact(0, 0) == 1.0
-    assert pm.mcnemar_exact(0, 5) == pytest.approx(2 / 32)  # all 5 discordant pairs one way
-    assert pm.mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(0, 5) == pytest.approx(2 / 32)  # all 5 discordant pairs one way
+    assert mcnemar_exact(3, 3) == 1.0
+
+
+def test_pairing_is_by_evaluation_seed_and_counts_only_milestones_both_recorded():
+    a = dict(episodes=[dict(seed=1, success=True, milestones=dict(grasped=True)), dict(seed=2, success=False),
+                       dict(seed=9, success=True)])
+    b = dict(episodes=[dict(seed=2, success=True, milestones=dict(grasped=True)),
+                       dict(seed=1, success=False, milestones=dict(grasped=False))])
+    res = paired_milestones([(a, b)])  # seed 9 has no partner; seed 2's A record names no milestone
+    assert res["success"] == dict(a=0.5, b=0.5, lost=1, won=1, pairs=2, p_value=1.0)
+    assert res["grasped"]["pairs"] == 1 and res["grasped"]["won"] == 1 and res["grasped"]["a"] == 1.0
 
 
 def test_pairs_by_seed_and_counts_what_was_lost(tmp_path):

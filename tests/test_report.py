@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from scvla.eval.report import ReportConfig, load_results, write_report
+from scvla.eval.report import ReportConfig, write_report
+from scvla.eval.rows import fig6_groups, load_results
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
 
@@ -99,7 +100,7 @@ def test_report_fig6_from_embedded_curves(tmp_path):
     (row,) = [l for l in fig6 if f"execute {SPI_EXECUTE - 3} | 16000" in l]
     assert "| — |" in row
     # full runs on two bases are two rows and two lines of the figure, each ablation beside its own base's run
-    from scvla.eval.report import _fig6_groups, _fig6_label
+    from scvla.eval.report import _fig6_label
 
     runs = []
     for name, seed, variant in (("e", 42, "full"), ("f", 43, "full"), ("g", 43, "constant_eta")):
@@ -110,7 +111,7 @@ def test_report_fig6_from_embedded_curves(tmp_path):
         (root / "oar" / f"{name}.json").write_text(json.dumps(r))
         runs.append(r)
     assert len({_fig6_label(r) for r in runs}) == 3
-    assert len(_fig6_groups(runs)["StackCube-v1"]) == 3
+    assert len(fig6_groups(runs)["StackCube-v1"]) == 3
     lines = [l for l in write_report(ReportConfig(results=root)).read_text().splitlines() if l.startswith("| StackCube |")]
     (g,) = [l for l in lines if "constant" in l.lower()]
     assert "base s43" in g and "| 0.25 at 0 steps |" in g
@@ -311,8 +312,6 @@ def test_oar_is_paired_only_with_the_base_weights_it_refined(tmp_path):
 def test_a_residual_control_is_its_own_row_compared_with_the_learned_one(tmp_path, control):
     """`--residual-direction reversed|random`: its own row (same method, variant full_<control>), paired with the
     learned direction on the same base seeds and episodes, and no line of Fig. 6."""
-    from scvla.eval.report import _fig6_groups
-
     root = tmp_path / "results"
     curve = [[100.0 * i, float(i % 2), 100.0 + i] for i in range(30)]
     for seed in (42, 43):
@@ -335,7 +334,7 @@ def test_a_residual_control_is_its_own_row_compared_with_the_learned_one(tmp_pat
     assert by[("spi_oar/full", "spi/full")]["diff"] == 0.5  # the learned direction against its base, as before
     assert by[(f"spi_oar/full_{control}", "spi/full")]["diff"] == -0.5  # and the control against the base
     assert all(r["config"]["residual_direction"] == "learned"
-               for r in _fig6_groups(load_results(root))["StackCube-v1"])
+               for r in fig6_groups(load_results(root))["StackCube-v1"])
 
 
 def test_oar_under_another_guidance_geometry_is_its_own_row_and_not_compared(tmp_path):

@@ -14,11 +14,18 @@ claim "A beats B" is *reproduced* when the interval lies above 0 and p < 0.05,
 method needs at least two paired training seeds (one seed's interval holds no seed-to-seed
 spread, so it speaks for that checkpoint only), else it is *not shown* whatever its interval.
 Rows trained on different demonstration sets (different demo hashes) are never compared.
+
+*Milestones* (`paired_milestones`): where two policies part ways. Every milestone an evaluation recorded
+(`scvla.envs.milestones`, and success), paired episode by episode (same evaluation seed): A's and B's rates, the
+pairs A lost (B reached it, A did not) and won, and the exact two-sided McNemar p of the discordant pairs
+(`mcnemar_exact`), so a change that leaves success alone but costs an earlier stage shows up
+(`scripts/paired_milestones.py`). An exploratory reading: no verdict rule is attached to it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import comb
 
 import numpy as np
 
@@ -143,3 +150,38 @@ def verdict(lo: float, hi: float, p: float, seeds: int, min_seeds: int = MIN_SEE
     if hi < 0 and p < ALPHA:
         return "contradicted"
     return "not shown"
+
+
+def mcnemar_exact(lost: int, won: int) -> float:
+    """Two-sided exact McNemar p: under H0 each discordant pair goes either way with probability 1/2."""
+    n = lost + won
+    if n == 0:
+        return 1.0
+    k = min(lost, won)
+    return min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
+def milestones_reached(episode: dict) -> dict[str, bool]:
+    """An evaluation episode's record -> each milestone it reached (those recorded), and success."""
+    return {**{k: bool(v) for k, v in (episode.get("milestones") or {}).items()}, "success": bool(episode["success"])}
+
+
+def paired_milestones(pairs: list[tuple[dict, dict]]) -> dict[str, dict]:
+    """Per milestone, over pairs of evaluation results (A, B) (`scvla eval` JSON, e.g. OAR and the base it refines,
+    one pair per base seed) paired by evaluation seed: A's and B's rates, the pairs A lost and won, all pairs, and
+    the McNemar p. A milestone counts on the episodes whose both records name it."""
+    counts: dict[str, list[int]] = {}  # name -> [A reached, B reached, lost, won, pairs]
+    for ra, rb in pairs:
+        ea = {e["seed"]: milestones_reached(e) for e in ra["episodes"]}
+        eb = {e["seed"]: milestones_reached(e) for e in rb["episodes"]}
+        for seed in sorted(set(ea) & set(eb)):
+            for name in sorted(ea[seed].keys() & eb[seed].keys()):
+                c = counts.setdefault(name, [0, 0, 0, 0, 0])
+                xa, xb = ea[seed][name], eb[seed][name]
+                c[0] += xa
+                c[1] += xb
+                c[2] += xb and not xa
+                c[3] += xa and not xb
+                c[4] += 1
+    return {name: dict(a=xa / n, b=xb / n, lost=lost, won=won, pairs=n, p_value=mcnemar_exact(lost, won))
+            for name, (xa, xb, lost, won, n) in counts.items()}

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from scvla.baselines.lerobot_policy import LeRobotPolicy
 from scvla.errors import ScvlaError
-from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE, BinaryGripper, GripperLatch, Policy
+from scvla.policies.base import SPI_EXECUTE, BinaryGripper, GripperLatch, Policy
 from scvla.policies.loading import load_policy
 from scvla.policies.residual import load_residual_policy
 from scvla.serve.client import connect

@@ -1,0 +1,369 @@
+"""The rows and statistics behind `scvla report`, from the result JSON alone (rendering: `scvla.eval.report`).
+
+A result file (`scvla eval`) belongs to one row: a method (kind and variant) on one task at one scope (scope: task
+scope and budget, and every setting that makes it another method: RL steps, guidance geometry, execution period,
+Stage I state noise, gripper mode, flow noise). A row pools its training seeds, one result each, trained on one
+demo set; `comparisons` pairs rows for the paper's claims (`scvla.eval.compare`), `summary` is summary.json, and
+`dev_comparisons` pairs the design choices made on development seeds against their base.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from scvla.data.shipped import shipped_hash
+from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
+from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
+from scvla.profiles import PROFILES
+from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
+from scvla.seeds import TEST_SEED_START, seed_range
+
+TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
+SHORT = {"StackCube-v1": "StackCube", "PlaceSphere-v1": "PlaceSphere", "LiftPegUpright-v1": "LiftPegUpright",
+         "PegInsertionSide-v1": "PegInsertion"}
+
+
+def load_results(root: Path) -> list[dict]:
+    out = []
+    for p in sorted(root.rglob("*.json")):
+        try:
+            d = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(d, dict) and d.get("kind") == "eval":
+            d["_path"] = str(p.relative_to(root))
+            out.append(d)
+    return out
+
+
+def execute_of(r: dict) -> int | None:
+    return r.get("config", {}).get("execute")
+
+
+def period_note(r: dict) -> str:
+    """', execute N' for a run made under another execution period than today's (blank for today's)."""
+    ex = execute_of(r)
+    return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
+
+
+def _recipe_note(r: dict) -> str:
+    """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
+    budget's today (blank for today's): such rows are their own, compared only with rows of the same recipe."""
+    pol = r["policy"]
+    noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
+    noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
+    profile = PROFILES.get(pol.get("budget") or "")
+    default = profile.base.state_noise if profile is not None else 0.0
+    if noise == default:
+        return ""
+    return ", no state noise" if noise == 0 else f", state noise {noise:g}"
+
+
+def row_key(r: dict) -> tuple[str, str, str]:
+    pol = r["policy"]
+    kind = pol.get("kind", "spi")
+    variant = (pol.get("ablation", "") if kind == "spi" else pol.get("policy_type", "") if kind == "lerobot"
+               else pol.get("variant", kind))
+    scope = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
+    scope = f"{scope}, {pol.get('budget') or '?'} budget"
+    if kind == "residual":
+        default = PROFILES["cpu"].residual.total_steps.get(r["task"]) if pol.get("budget") == "cpu" else None
+        if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
+            scope += f", {pol.get('steps') // 1000}k RL steps"
+        guidance = pol.get("guidance", REFERENCE_GUIDANCE)  # unrecorded: made before the option, the reference's
+        if guidance != DEFAULT_GUIDANCE:  # another guidance geometry than today's: its own row, not compared
+            scope += f", {guidance} guidance"
+    if kind in ("spi", "residual"):
+        scope += period_note(r)  # made under another execution period: its own row, compared only within it
+        scope += _recipe_note(r)  # trained with another Stage I state noise: the same
+    gripper = r.get("config", {}).get("gripper", "continuous")  # an execution-time gripper mode: the same
+    if gripper != "continuous":
+        scope += f", gripper {gripper}"
+    flow_noise = r.get("config", {}).get("flow_noise", 1.0)  # a sampling temperature: the same
+    if flow_noise != 1.0:
+        scope += f", flow noise {flow_noise:g}"
+    if kind == "residual" and direction_of(r) != "learned":  # a control: its own variant, compared with the learned
+        variant += f"_{direction_of(r)}"
+    return kind, variant, scope
+
+
+CONTROLS = RESIDUAL_DIRECTIONS[1:]  # `scvla eval --residual-direction` other than "learned": control-row suffixes
+
+
+def direction_of(r: dict) -> str:
+    return r.get("config", {}).get("residual_direction", "learned")
+
+
+ROW_ORDER = {("lerobot", "diffusion"): -2, ("lerobot", "act"): -1, ("spi", "no_both"): 0, ("spi", "full"): 1, ("residual", "full"): 2,
+             ("spi", "no_ds"): 3, ("spi", "no_progress"): 4}
+ROW_ORDER |= {("residual", f"full_{c}"): 2 + (i + 1) / 10 for i, c in enumerate(CONTROLS)}  # after the learned row
+
+
+def sorted_rows(rows: dict) -> list:
+    return sorted(rows.items(), key=lambda kv: (ROW_ORDER.get(kv[0][:2], 9), kv[0]))
+
+
+LEGACY_TRAIN_SEED = 42  # every row made before training seeds were recorded used train-base's default seed
+
+
+def method_of(kind: str, variant: str) -> str:
+    """summary.json's method name: spi, dit (SPI without both queries), spi_oar, dp, act."""
+    if kind == "spi":
+        return "dit" if variant == "no_both" else "spi"
+    if kind == "residual":
+        return "spi_oar"
+    if kind == "lerobot":
+        return {"diffusion": "dp", "act": "act"}.get(variant, variant)
+    return kind
+
+
+def seed_result(r: dict) -> SeedResult:
+    pol = r["policy"]
+    seed = pol.get("train_seed", LEGACY_TRAIN_SEED if pol.get("kind") in ("spi", "lerobot") else None)
+    return SeedResult(train_seed=seed if seed is not None else -1,
+                      success={e["seed"]: bool(e["success"]) for e in r["episodes"]},
+                      length={e["seed"]: int(e["length"]) for e in r["episodes"]})
+
+
+@dataclass
+class Row:
+    """One method on one task at one scope: its results over training seeds and their statistics."""
+
+    kind: str
+    variant: str
+    scope: str
+    task: str
+    results: list[dict]
+    left_out: list[dict] = field(default_factory=list)
+    """Results of this method and task trained on another demo set than the row's: never pooled with it."""
+
+    @property
+    def seeds(self) -> list[SeedResult]:
+        return [seed_result(r) for r in self.results]
+
+    @property
+    def demo_hashes(self) -> set:
+        return {r["policy"].get("demo_hash") for r in self.results}
+
+    @property
+    def demo_hash(self) -> str | None:
+        """The one demo set every seed of the row was trained on (None: unknown, or mixed)."""
+        h = self.demo_hashes
+        return next(iter(h)) if len(h) == 1 else None
+
+    def stats(self) -> dict:
+        return row_stats(self.seeds)
+
+    def milestones(self) -> dict[str, float] | None:
+        """The fraction of episodes reaching each task milestone, mean over seeds (None unless every seed's
+        evaluation recorded them: results made before `scvla.envs.milestones` did not)."""
+        per_seed = [r["summary"].get("milestones_reached") for r in self.results]
+        if not per_seed or any(m is None for m in per_seed):
+            return None
+        return {k: sum(m.get(k, 0.0) for m in per_seed) / len(per_seed) for k in per_seed[0]}
+
+
+def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
+    """(kind, variant, scope) -> task -> Row; test-seed results only (development seeds choose, they don't report)."""
+    rows: dict[tuple, dict[str, Row]] = defaultdict(dict)
+    for r in results:
+        if not is_final(r):
+            continue
+        key = row_key(r)
+        row = rows[key].setdefault(r["task"], Row(*key, task=r["task"], results=[]))
+        same = [x for x in row.results if seed_result(x).train_seed == seed_result(r).train_seed]
+        if same:  # one result per training seed: one trained on a recorded demo set beats a legacy one
+            if same[0]["policy"].get("demo_hash") is None and r["policy"].get("demo_hash") is not None:
+                row.results[row.results.index(same[0])] = r
+            continue
+        row.results.append(r)
+    def recorded(row: Row) -> bool:
+        return any(x["policy"].get("demo_hash") for x in row.results)
+
+    for per_task in rows.values():  # a row with results on a recorded demo set drops the legacy, unrecorded ones
+        for row in per_task.values():
+            if recorded(row):
+                row.results = [x for x in row.results if x["policy"].get("demo_hash")]
+    # ... and so does the same method under another execution period: a legacy row never resurfaces as its own
+    any_period = {(k, v, sc.split(", execute ")[0], t) for (k, v, sc), per_task in rows.items()
+                  for t, row in per_task.items() if recorded(row)}
+    for (k, v, sc), per_task in list(rows.items()):
+        for t in [t for t, row in per_task.items()
+                  if not recorded(row) and (k, v, sc.split(", execute ")[0], t) in any_period]:
+            del per_task[t]
+        if not per_task:
+            del rows[(k, v, sc)]
+    for per_task in rows.values():  # a row never pools demo sets: the shipped one's results, else the most seeds'
+        for row in per_task.values():
+            if len(row.demo_hashes) > 1:
+                keep = _row_demo_set(row)
+                row.left_out = [x for x in row.results if x["policy"].get("demo_hash") != keep]
+                row.results = [x for x in row.results if x["policy"].get("demo_hash") == keep]
+    return rows
+
+
+def _row_demo_set(row: Row) -> str:
+    """The demo set a row mixing several keeps: the shipped set (`datasets/`), else the one with the most seeds."""
+    hashes = [x["policy"].get("demo_hash") for x in row.results]
+    shipped = shipped_hash(row.results[0]["policy"].get("tasks") or [row.task])
+    if shipped in hashes:
+        return shipped
+    return max(sorted(set(hashes), key=str), key=hashes.count)
+
+
+# (a, b, the paper's claim): each compared on every task where both rows exist, paired by seed.
+COMPARISONS = [(("spi", "full"), ("spi", "no_both"), "SPI beats the plain flow-matching DiT (Table 1)"),
+               (("spi", "full"), ("spi", "no_ds"), "the ds query helps (Table 3)"),
+               (("spi", "full"), ("spi", "no_progress"), "the progress query helps (Table 3)"),
+               (("residual", "full"), ("spi", "full"), "OAR improves its SPI base (Table 1)"),
+               (("residual", "full"), ("residual", "full_reversed"),
+                "OAR's residual points the right way (control: the same residual reversed; not a paper claim)"),
+               (("residual", "full"), ("residual", "full_random"),
+                "OAR's residual beats a random reflection of itself (control; not a paper claim)"),
+               (("residual", "full_reversed"), ("spi", "full"),
+                "control: the reversed residual improves the base (*contradicted*: it harms it)"),
+               (("residual", "full_random"), ("spi", "full"),
+                "control: the random reflection improves the base (*contradicted*: it harms it)")]
+
+
+def name_of(kind: str, variant: str) -> str:
+    return f"{method_of(kind, variant)}/{variant or 'full'}"
+
+
+def same_base_weights(refined: dict, evaluated: dict) -> bool:
+    """False when result `refined` names the base weights it refined and `evaluated` names other weights."""
+    a = refined["policy"].get("base_weights_hash")
+    b = evaluated["policy"].get("weights_hash")
+    return not (a and b and a != b)
+
+
+def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult], list[int]]:
+    """A's seeds, less those whose result names the base weights it refined (`base_weights_hash`) and B's result
+    of that seed names other weights (`weights_hash`); and those seeds. Unrecorded hashes are not checked."""
+    evaluated = {seed_result(r).train_seed: r for r in rb.results}
+    keep, mismatch = [], []
+    for r in ra.results:
+        s = seed_result(r)
+        if s.train_seed in evaluated and not same_base_weights(r, evaluated[s.train_seed]):
+            mismatch.append(s.train_seed)
+        else:
+            keep.append(s)
+    return keep, mismatch
+
+
+def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
+    """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
+    out, refused = [], []
+    by_kv = defaultdict(dict)  # (kind, variant, "cpu budget[, execute N]") -> task -> Row
+    for (kind, variant, scope), by_task in rows.items():
+        if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope and " guidance" not in scope:
+            by_kv[(kind, variant, scope.split(", ", 1)[1])].update(by_task)
+    for (a, b, claim) in COMPARISONS:
+        for (kind, variant, setting), by_task in sorted(by_kv.items()):
+            if (kind, variant) != a:
+                continue
+            profile = setting.split(", ")[0].removesuffix(" budget")
+            other = by_kv.get((*b, setting), {})
+            for task in TASKS:
+                ra, rb = by_task.get(task), other.get(task)
+                label = f"{name_of(*a)} vs {name_of(*b)} on {SHORT[task]} ({setting.replace(' budget', ' profile')})"
+                elsewhere = sorted(st.split(", ", 1)[1] if ", " in st else "today's"
+                                   for (k, v, st), rows_b in by_kv.items()
+                                   if (k, v) == b and st != setting and task in rows_b
+                                   and st.split(", ")[0] == setting.split(", ")[0])
+                if ra is not None and rb is None and elsewhere:
+                    refused.append(f"{label}: {name_of(*b)} has rows only under other settings "
+                                   f"({'; '.join(elsewhere)}; `scvla reproduce` re-makes the stale rows)")
+                    continue
+                if ra is None or rb is None:
+                    continue
+                if ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
+                    refused.append(f"{label}: demo sets differ or are unrecorded "
+                                   f"({sorted(map(str, ra.demo_hashes))} vs {sorted(map(str, rb.demo_hashes))})")
+                    continue
+                sa, mismatch = _refining_the_evaluated_weights(ra, rb)
+                if mismatch:
+                    refused.append(f"{label}, base seed(s) {mismatch}: OAR refined other base weights than the "
+                                   "base row evaluated (the base was re-trained since): re-run that OAR row")
+                c = paired_comparison(sa, rb.seeds)
+                if c is None:
+                    refused.append(f"{label}: no training seed and evaluation seed in common")
+                    continue
+                lengths = paired_length(sa, rb.seeds) or dict(length_diff=None, length_ci95=None,
+                                                                     length_p_value=None, length_pairs=0)
+                out.append(dict(a=name_of(*a), b=name_of(*b), task=task, profile=profile, claim=claim, **c,
+                                **lengths))
+    return out, refused
+
+
+def summary(results: list[dict]) -> dict:
+    """results/summary.json: every row with its seeds and interval, every paired comparison with its verdict."""
+    rows = collect_rows(results)
+    out_rows = []
+    for (kind, variant, scope), by_task in sorted_rows(rows):
+        for task in TASKS + sorted(set(by_task) - set(TASKS)):
+            if task not in by_task:
+                continue
+            row = by_task[task]
+            st = row.stats()
+            out_rows.append(dict(method=method_of(kind, variant), variant=variant or "full", task=task,
+                                 profile=row.results[0]["policy"].get("budget") or "?", scope=scope,
+                                 seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
+                                 success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
+                                 length_mean=st["length_mean"], milestones_reached=row.milestones(),
+                                 demo_hash=row.demo_hash,
+                                 sources=[r["_path"] for r in row.results],
+                                 left_out=[dict(source=r["_path"], demo_hash=r["policy"].get("demo_hash"))
+                                           for r in row.left_out]))
+    comps, refused = comparisons(rows)
+    return dict(rows=out_rows, comparisons=comps, refused=refused)
+
+
+def is_final(r: dict) -> bool:
+    """Evaluated on test seeds (a final row), not on development seeds (a recipe choice)."""
+    return seed_range(r.get("config", {}).get("seed", TEST_SEED_START)) == "test"
+
+
+def fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
+    """Per task, the residual runs (test seeds: development studies are not figures) whose learning curves are
+    embedded, when there are at least two."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for r in results:
+        if (is_final(r) and r["policy"].get("kind") == "residual" and direction_of(r) == "learned"
+                and (r["policy"].get("curves") or {}).get("train")):
+            groups[r["task"]].append(r)
+    return {t: sorted(g, key=lambda r: (r["policy"]["variant"] != "full", r["policy"]["variant"],
+                                        r["policy"]["steps"]))
+            for t, g in sorted(groups.items()) if len(g) >= 2}
+
+
+def dev_comparisons(results: list[dict]) -> list[dict]:
+    """Design choices made on development seeds: every result in a <results>/dev/<study>/ folder that holds a
+    `base.json`, against that base, paired by evaluation seed (e.g. `scripts/dev_oar.sh`'s Stage II options)."""
+    studies: dict[str, dict[str, dict]] = defaultdict(dict)
+    for r in results:
+        parts = Path(r["_path"]).parts
+        if len(parts) == 3 and parts[0] == "dev":
+            studies[parts[1]][Path(parts[2]).stem] = r
+    out = []
+    for study, files in sorted(studies.items()):
+        base = files.get("base")
+        if base is None:
+            continue
+        for option, other in sorted(files.items()):
+            if option == "base" or not same_base_weights(other, base):
+                continue
+            a, b = seed_result(other), seed_result(base)
+            c = paired_comparison([a], [b], min_seeds=1)  # a choice made on this one checkpoint
+            if c is None:
+                continue
+            c = {k: v for k, v in c.items() if k != "seeds"}  # one training seed: the pairs are evaluation seeds
+            sa, sb = other["summary"], base["summary"]
+            out.append(dict(study=study, option=option, task=other["task"],
+                            seeds=[min(a.success), max(a.success)], success=sa["success_rate"],
+                            base_success=sb["success_rate"], length=sa.get("mean_length_success"),
+                            base_length=sb.get("mean_length_success"), **c))
+    return out
