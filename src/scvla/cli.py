@@ -10,23 +10,24 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
-from scvla.bench.env_bench import EnvBenchConfig
-from scvla.bench.model_bench import ModelBenchConfig
-from scvla.baselines.export import ExportLeRobotConfig
-from scvla.baselines.train_lerobot import TrainLeRobotConfig
-from scvla.bench.rl_bench import RLBenchConfig
-from scvla.data.demos import DemoConfig
+from scvla.baselines.export import ExportLeRobotConfig, export_lerobot
+from scvla.baselines.train_lerobot import TrainLeRobotConfig, train_lerobot
+from scvla.bench.env_bench import EnvBenchConfig, run_env_bench
+from scvla.bench.model_bench import ModelBenchConfig, bench_latency, bench_train
+from scvla.bench.rl_bench import RLBenchConfig, run_rl_bench
+from scvla.bench.serve_bench import ServeBenchConfig, run_serve_bench
+from scvla.data.demos import DemoConfig, make_demos
+from scvla.data.format import load_manifest
 from scvla.errors import ScvlaError
-from scvla.eval.curve import CurveConfig
-from scvla.eval.report import ReportConfig
-from scvla.eval.rollout import EvalConfig
-from scvla.pipeline.main_job import PipelineConfig
-from scvla.pipeline.reproduce import ReproduceConfig
-from scvla.train.diagnose import DiagnoseConfig
-from scvla.bench.serve_bench import ServeBenchConfig
-from scvla.serve.server import ServeConfig
-from scvla.train.base import TrainBaseConfig
-from scvla.train.residual import TrainResidualConfig
+from scvla.eval.curve import CurveConfig, run_curve
+from scvla.eval.report import ReportConfig, write_report
+from scvla.eval.rollout import EvalConfig, run_eval
+from scvla.pipeline.main_job import PipelineConfig, run_pipeline
+from scvla.pipeline.reproduce import ReproduceConfig, run_reproduce
+from scvla.serve.server import ServeConfig, run_server
+from scvla.train.base import TrainBaseConfig, train_base
+from scvla.train.diagnose import DiagnoseConfig, run_diagnose
+from scvla.train.residual import TrainResidualConfig, train_residual
 
 
 @dataclass(frozen=True)
@@ -34,9 +35,6 @@ class Demos(DemoConfig):
     """Make N successful pd_ee_delta_pose demonstrations with ManiSkill's motion planners."""
 
     def run(self) -> None:
-        from scvla.data.demos import make_demos
-        from scvla.data.format import load_manifest
-
         folder = make_demos(self, progress=self.progress)
         m = load_manifest(folder)
         s = m["stats"]
@@ -64,24 +62,14 @@ class Bench:
 
     def run(self) -> None:
         if self.what == "env":
-            from scvla.bench.env_bench import run_env_bench
-
             run_env_bench(self.env)
         elif self.what == "latency":
-            from scvla.bench.model_bench import bench_latency
-
             bench_latency(self.model)
         elif self.what == "rl":
-            from scvla.bench.rl_bench import run_rl_bench
-
             run_rl_bench(self.rl)
         elif self.what == "serve":
-            from scvla.bench.serve_bench import run_serve_bench
-
             run_serve_bench(self.serve)
         else:
-            from scvla.bench.model_bench import bench_train
-
             bench_train(self.model)
 
 
@@ -90,8 +78,6 @@ class TrainBase(TrainBaseConfig):
     """Train the Stage I SPI base policy (flow-matching DiT with progress / delta-state heads)."""
 
     def run(self) -> None:
-        from scvla.train.base import train_base
-
         train_base(self)
 
 
@@ -100,8 +86,6 @@ class TrainResidual(TrainResidualConfig):
     """Train the Stage II residual SAC policy (online action refinement) on top of a frozen SPI base policy."""
 
     def run(self) -> None:
-        from scvla.train.residual import train_residual
-
         train_residual(self)
 
 
@@ -110,8 +94,6 @@ class Eval(EvalConfig):
     """Closed-loop evaluation in ManiSkill: success rate (95% interval), completion length, imagination error."""
 
     def run(self) -> None:
-        from scvla.eval.rollout import run_eval
-
         run_eval(self)
 
 
@@ -120,8 +102,6 @@ class Curve(CurveConfig):
     """Success on development seeds against training samples, from a run's snapshots (table, plot, JSON)."""
 
     def run(self) -> None:
-        from scvla.eval.curve import run_curve
-
         run_curve(self)
 
 
@@ -131,8 +111,6 @@ class Diagnose(DiagnoseConfig):
     residual, and how far the residual moves actions, read from the run's checkpoint (no simulation)."""
 
     def run(self) -> None:
-        from scvla.train.diagnose import run_diagnose
-
         run_diagnose(self)
 
 
@@ -141,8 +119,6 @@ class Serve(ServeConfig):
     """Serve a checkpoint to a robot: openpi's websocket protocol (msgpack + numpy), metadata on connect, /healthz."""
 
     def run(self) -> None:
-        from scvla.serve.server import run_server
-
         run_server(self)
 
 
@@ -151,8 +127,6 @@ class Report(ReportConfig):
     """Rebuild results/README.md (tables next to the paper's numbers) from the result JSON alone."""
 
     def run(self) -> None:
-        from scvla.eval.report import write_report
-
         write_report(self)
 
 
@@ -161,8 +135,6 @@ class Pipeline(PipelineConfig):
     """The main job on one task: demos -> SPI -> eval -> OAR -> eval -> report; every stage cached and resumable."""
 
     def run(self) -> None:
-        from scvla.pipeline.main_job import run_pipeline
-
         run_pipeline(self)
 
 
@@ -171,8 +143,6 @@ class Reproduce(ReproduceConfig):
     """The paper's Tables 1-3 and Fig. 6 at a named budget profile, as cached stages (resumable in pieces)."""
 
     def run(self) -> None:
-        from scvla.pipeline.reproduce import run_reproduce
-
         run_reproduce(self)
 
 
@@ -181,8 +151,6 @@ class ExportLeRobot(ExportLeRobotConfig):
     """Write a demo folder as a LeRobotDataset with LeRobot's own writer (in the isolated LeRobot venv)."""
 
     def run(self) -> None:
-        from scvla.baselines.export import export_lerobot
-
         export_lerobot(self)
 
 
@@ -191,8 +159,6 @@ class TrainLeRobot(TrainLeRobotConfig):
     """Train LeRobot's Diffusion Policy or ACT (`lerobot-train`, isolated venv) on a task's demos; resumable."""
 
     def run(self) -> None:
-        from scvla.baselines.train_lerobot import train_lerobot
-
         train_lerobot(self)
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
+from scvla.runtime import quiet_maniskill
 
 ObsMode = Literal["state", "rgb"]
 # panda_wristcam is the Panda with a hand camera: the same arm and TCP as `panda`, and
@@ -64,8 +65,6 @@ def _np(x: Any) -> np.ndarray:
 def make_maniskill_env(cfg: EnvConfig, control_mode: str | None = None, obs_mode: str | None = None) -> gym.Env:
     """The bare ManiSkill env for `cfg` (batched torch I/O, as ManiSkill returns it)."""
     import mani_skill.envs  # noqa: F401  (registers the tasks)
-
-    from scvla.runtime import quiet_maniskill
 
     quiet_maniskill()
 

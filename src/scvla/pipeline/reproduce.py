@@ -33,8 +33,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from scvla.data.shipped import shipped_folder, shipped_hash
 from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
 from scvla.errors import ScvlaError
+from scvla.eval.report import ReportConfig, write_report
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
@@ -209,8 +211,6 @@ def current_demo_hash(tasks: list[str], demos: int | None = None) -> str | None:
 
     With `demos` (the plan's `scvla demos --num`), a set not made yet counts as the shipped one where that command
     will install it: on a fresh clone the committed rows are adopted, not re-trained before the demos stage runs."""
-    from scvla.data.shipped import shipped_folder, shipped_hash
-
     hashes = []
     for t in tasks:
         manifest = Path("data/demos") / t / "manifest.json"
@@ -249,8 +249,6 @@ def demo_set_notes(tasks: list[str], shipped: Path | None = None) -> list[str]:
     Motion planning is a pure function of (task, seed, settings) on one machine, but not across machines, so the
     committed rows train on the shipped sets; a set planned here (`scvla demos --plan`) re-runs every row rather
     than being compared with them. Say it before the first stage starts."""
-    from scvla.data.shipped import shipped_hash
-
     notes = []
     for t in tasks:
         here, recorded = current_demo_hash([t]), shipped_hash([t], shipped)
@@ -297,8 +295,6 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)
     if cfg.report:
-        from scvla.eval.report import ReportConfig, write_report
-
         write_report(ReportConfig())
     return stages
 

@@ -34,7 +34,7 @@ from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE
 from scvla.serve import codec
 from scvla.serve import protocol as P
-from scvla.serve.sessions import ServedPolicy, Session
+from scvla.serve.sessions import ServedPolicy, Session, load_served
 
 log = logging.getLogger("scvla.serve")
 HEALTH_PATH = "/healthz"
@@ -258,8 +258,6 @@ def run_server(cfg: ServeConfig) -> None:
     import os
 
     import torch
-
-    from scvla.serve.sessions import load_served
 
     if cfg.api_key is None and os.environ.get("SCVLA_API_KEY"):
         import dataclasses
