@@ -56,3 +56,25 @@ def test_rgb_env_two_views():
     obs, _ = env.reset(seed=0)
     assert obs["rgb"].shape == (2, 48, 48, 3) and obs["rgb"].dtype == np.uint8
     env.close()
+
+
+def test_the_render_cameras_matrices_project_like_the_renderer():
+    """A point on the render camera's optical axis lands on its principal point; the gripper lands in the image."""
+    from scvla.envs import EnvConfig
+    from scvla.envs.factory import ScvlaEnv
+    from scvla.eval.overlay import camera_matrices, project
+
+    env = ScvlaEnv(EnvConfig(task="PlaceSphere-v1", render_mode="rgb_array"))
+    obs, _ = env.reset(seed=0)
+    frame = env.render_frame()
+    K, E = camera_matrices(env)
+    R, t = E[:, :3], E[:, 3]
+    centre = -R.T @ t  # the camera's position in the world
+    ahead = centre + 0.7 * R.T @ np.array([0, 0, 1.0])
+    (uv,), (z,) = project(ahead, K, E)
+    np.testing.assert_allclose(uv, K[:2, 2], atol=1e-6)
+    assert z == pytest.approx(0.7)
+    (tcp_uv,), (tcp_z,) = project(obs["tcp_pose"][:3], K, E)
+    h, w = frame.shape[:2]
+    assert 0 < tcp_uv[0] < w and 0 < tcp_uv[1] < h and tcp_z > 0
+    env.close()

@@ -5,8 +5,9 @@ import pytest
 
 from scvla.eval.overlay import PlanMark, draw_frame, plan_marks, project, quat_wxyz_to_matrix
 
+pytestmark = pytest.mark.unit  # the real render camera is checked in test_envs.py
 
-@pytest.mark.unit
+
 def test_projection_of_a_known_pinhole_camera():
     K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
     E = np.hstack([np.eye(3), [[0.0], [0.0], [2.0]]])  # camera 2 m behind the world origin, looking along +z
@@ -15,7 +16,6 @@ def test_projection_of_a_known_pinhole_camera():
     np.testing.assert_allclose(z, [2, 2, 4])
 
 
-@pytest.mark.unit
 def test_marks_rotate_the_local_prediction_into_the_world():
     yaw90 = np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])  # wxyz, +90 deg about z
     np.testing.assert_allclose(quat_wxyz_to_matrix(yaw90) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
@@ -29,7 +29,6 @@ def test_marks_rotate_the_local_prediction_into_the_world():
     np.testing.assert_allclose(marks[4].real, tcp[6][:3])
 
 
-@pytest.mark.unit
 def test_drawing_marks_the_pixels_where_the_geometry_says():
     K = np.array([[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]])
     E = np.hstack([np.eye(3), [[0.0], [0.0], [1.0]]])
@@ -45,26 +44,3 @@ def test_drawing_marks_the_pixels_where_the_geometry_says():
     assert tuple(img[124, 20]) == (40, 200, 60) and tuple(img[124, 100]) != (40, 200, 60)  # t / T = 0.25
     bar = img[120, :, :]
     assert (bar == (255, 140, 0)).all(-1)[:60].all() and not (bar == (255, 140, 0)).all(-1)[70:].any()
-
-
-@pytest.mark.sim
-def test_the_render_cameras_matrices_project_like_the_renderer():
-    """A point on the render camera's optical axis lands on its principal point; the gripper lands in the image."""
-    from scvla.envs import EnvConfig
-    from scvla.envs.factory import ScvlaEnv
-    from scvla.eval.overlay import camera_matrices
-
-    env = ScvlaEnv(EnvConfig(task="PlaceSphere-v1", render_mode="rgb_array"))
-    obs, _ = env.reset(seed=0)
-    frame = env.render_frame()
-    K, E = camera_matrices(env)
-    R, t = E[:, :3], E[:, 3]
-    centre = -R.T @ t  # the camera's position in the world
-    ahead = centre + 0.7 * R.T @ np.array([0, 0, 1.0])
-    (uv,), (z,) = project(ahead, K, E)
-    np.testing.assert_allclose(uv, K[:2, 2], atol=1e-6)
-    assert z == pytest.approx(0.7)
-    (tcp_uv,), (tcp_z,) = project(obs["tcp_pose"][:3], K, E)
-    h, w = frame.shape[:2]
-    assert 0 < tcp_uv[0] < w and 0 < tcp_uv[1] < h and tcp_z > 0
-    env.close()
