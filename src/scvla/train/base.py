@@ -102,7 +102,8 @@ class TrainBaseConfig:
         if self.out is not None:
             return self.out
         name = "all" if self.task == "all" else self.task.replace(",", "+")
-        return base_run_dir(name, self.policy.ablation, self.seed, self.resolved()["state_noise"])
+        return base_run_dir(name, self.policy.ablation, self.seed, self.resolved()["state_noise"],
+                            self.data.state_features)
 
     def resolved(self) -> dict:
         b = dataclasses.asdict(PROFILES[self.budget].base)
@@ -112,15 +113,16 @@ class TrainBaseConfig:
         return b
 
 
-def base_run_tag(state_noise: float) -> str:
+def base_run_tag(state_noise: float, state_features: str = "raw") -> str:
     """What a run folder adds for a recipe beyond the paper's, so a base trained otherwise keeps its own folder
-    (and is never resumed as this one): '' or '__noise0.1'."""
-    return "" if state_noise == 0 else f"__noise{state_noise:g}"
+    (and is never resumed as this one): '', '__noise0.1', '__relative', '__relative__noise0.1'."""
+    return ("" if state_features == "raw" else f"__{state_features}") + (
+        "" if state_noise == 0 else f"__noise{state_noise:g}")
 
 
-def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float) -> Path:
-    """runs/base/<task>__<ablation>__s<seed>[__noise<std>]: the default folder of a Stage I training."""
-    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise)}"
+def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float, state_features: str = "raw") -> Path:
+    """runs/base/<task>__<ablation>__s<seed>[__relative][__noise<std>]: the default folder of a Stage I training."""
+    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise, state_features)}"
 
 
 EMA_POWER, EMA_MAX = 0.75, 0.9999
