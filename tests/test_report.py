@@ -434,3 +434,27 @@ def test_an_evaluation_under_another_execution_option_is_its_own_row(tmp_path, k
     rows = json.loads((root / "summary.json").read_text())["rows"]
     assert sorted(r["scope"] for r in rows) == ["per-task, cpu budget", f"per-task, cpu budget, {scope}"]
     assert all(r["seeds"] == [42, 43] for r in rows)
+
+
+def test_relative_state_rows_stand_apart_paired_with_their_raw_twin_and_show_their_gap(tmp_path):
+    root = tmp_path / "results"
+    (root / "a").mkdir(parents=True)
+    for seed in (42, 43):
+        raw = _result("StackCube-v1", "full", [0, 0, 1, 0, 0, 0], [800] * 2 + [150] + [800] * 3)
+        rel = _result("StackCube-v1", "full", [1, 1, 1, 1, 0, 1], [120] * 6)
+        for r, feats, w in ((raw, "raw", "w_raw"), (rel, "relative", "w_rel")):
+            r["policy"] |= dict(state_features=feats, train_seed=seed, demo_hash="sha256:x", weights_hash=f"{w}{seed}")
+            (root / "a" / f"{feats}_s{seed}.json").write_text(json.dumps(r))
+    demo = _result("StackCube-v1", "full", [1] * 4, [110] * 4)
+    demo["policy"] |= dict(state_features="relative", train_seed=42, demo_hash="sha256:x", weights_hash="w_rel42")
+    demo["config"] |= dict(states="demos", seed_range="demo")
+    (root / "a" / "demo_states.json").write_text(json.dumps(demo))
+    text = write_report(ReportConfig(results=root)).read_text()
+    rel_row = next(l for l in text.splitlines() if "relative state (beyond the paper)" in l and l.startswith("| ours"))
+    assert "0.83" in rel_row  # 5/6 per seed; the demo-state run is not pooled into the test row
+    cmp_line = next(l for l in text.splitlines() if "relative state features beat" in l)
+    assert "+0.67" in cmp_line  # 5/6 - 1/6, paired on both seeds
+    summary = json.loads((root / "summary.json").read_text())
+    (gap,) = summary["generalisation_gap"]
+    assert gap["demo_states"] == 1.0 and gap["new_states"] == pytest.approx(5 / 6)
+    assert gap["gap"] == pytest.approx(1 / 6) and "Generalisation: the demos' own initial states" in text

@@ -16,7 +16,8 @@ from pathlib import Path
 from scvla import checks
 from scvla.eval.plots import curve_from_rows, plot_learning_curves
 from scvla.eval.rows import (CONTROLS, SHORT, TASKS, Row, collect_rows, comparisons, dev_comparisons, execute_of,
-                             fig6_groups, is_final, load_results, period_note, row_key, sorted_rows, summary)
+                             fig6_groups, generalisation_gap, is_final, load_results, period_note,
+                             recipe_comparisons, row_key, sorted_rows, summary)
 from scvla.io import atomic_path
 from scvla.runfolder.variants import LABELS as VARIANT_LABELS
 
@@ -133,6 +134,7 @@ def build_tables(results: list[dict]) -> str:
             avg = f"{sum(by[t] for t in TASKS) / 4:.2f}" if all(t in by for t in TASKS) else "—"
             lines.append(f"| {label} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
     comps, refused = comparisons(rows)
+    comps = comps + recipe_comparisons(rows)
     lines += ["", "## Paired comparisons (the paper's claims)", "",
               "Paired by training seed and evaluation seed; 95% interval from a two-level bootstrap (seeds, then "
               "episodes); p from a sign-flip randomisation test within pairs, which treats every pair alike and so "
@@ -334,6 +336,23 @@ def diagnosis_section(root: Path) -> list[str]:
     return lines + [""] if lines else []
 
 
+def gap_section(results: list[dict]) -> list[str]:
+    gaps = generalisation_gap(results)
+    if not gaps:
+        return []
+    lines = ["", "## Generalisation: the demos' own initial states against new ones (`scvla eval --states demos`)", "",
+             "The same weights from the initial states of the demonstrations they were trained on, and from new test "
+             "states: a large gap is a policy that memorises its demos instead of generalising from them.", "",
+             "| task | policy | train seed | demo states | new states (test seeds) | gap | source |",
+             "|---|---|---|---|---|---|---|"]
+    for g in gaps:
+        new = "—" if g["new_states"] is None else f"{g['new_states']:.2f}"
+        gap = "—" if g["gap"] is None else f"{g['gap']:+.2f}"
+        lines.append(f"| {SHORT.get(g['task'], g['task'])} | {g['method']} ({g['scope']}) | {g['train_seed']} | "
+                     f"{g['demo_states']:.2f} (n={g['demo_episodes']}) | {new} | {gap} | `{g['source']}` |")
+    return lines
+
+
 def write_report(cfg: ReportConfig) -> Path:
     results = load_results(cfg.results)
     out = cfg.out_path()
@@ -355,7 +374,7 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        sections = (diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
+        sections = (gap_section(results) + diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
                     + dev_milestone_section(results))
         tmp.write_text(head + build_tables(results) + "\n".join(sections))
     with atomic_path(out.parent / "summary.json") as tmp:

@@ -49,17 +49,24 @@ def period_note(r: dict) -> str:
     return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
 
 
+RELATIVE_NOTE = ", relative state (beyond the paper)"
+
+
 def _recipe_note(r: dict) -> str:
     """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
-    budget's today (blank for today's): such rows are their own, compared only with rows of the same recipe."""
+    budget's today (blank for today's), and RELATIVE_NOTE for one that saw relative state features
+    (`--data.state-features relative`): such rows are their own, compared only with rows of the same recipe (and
+    each with its paper-recipe twin, `recipe_comparisons`)."""
     pol = r["policy"]
+    features = pol.get("base_state_features" if pol.get("kind") == "residual" else "state_features") or "raw"
+    note = RELATIVE_NOTE if features == "relative" else ""
     noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")
     default = profile.base.state_noise if profile is not None else 0.0
     if noise == default:
-        return ""
-    return ", no state noise" if noise == 0 else f", state noise {noise:g}"
+        return note
+    return note + (", no state noise" if noise == 0 else f", state noise {noise:g}")
 
 
 def row_key(r: dict) -> tuple[str, str, str]:
@@ -299,6 +306,30 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
     return out, refused
 
 
+def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
+    """Each relative-state row against its twin on ManiSkill's raw state (same method, variant, budget and
+    settings otherwise), paired by training seed and evaluation seed: what the observation design buys."""
+    out = []
+    for (kind, variant, scope), by_task in sorted(rows.items()):
+        if RELATIVE_NOTE not in scope:
+            continue
+        twin = rows.get((kind, variant, scope.replace(RELATIVE_NOTE, "")), {})
+        for task in TASKS:
+            ra, rb = by_task.get(task), twin.get(task)
+            if ra is None or rb is None or ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
+                continue
+            c = paired_comparison(ra.seeds, rb.seeds)
+            if c is None:
+                continue
+            lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
+                                                                 length_p_value=None, length_pairs=0)
+            out.append(dict(a=name_of(kind, variant) + " relative state", b=name_of(kind, variant) + " raw state",
+                            task=task, profile=scope.split(", ")[1].removesuffix(" budget"),
+                            claim="relative state features beat ManiSkill's raw state (beyond the paper)", **c,
+                            **lengths))
+    return out
+
+
 def summary(results: list[dict]) -> dict:
     """results/summary.json: every row with its seeds and interval, every paired comparison with its verdict."""
     rows = collect_rows(results)
@@ -319,12 +350,37 @@ def summary(results: list[dict]) -> dict:
                                  left_out=[dict(source=r["_path"], demo_hash=r["policy"].get("demo_hash"))
                                            for r in row.left_out]))
     comps, refused = comparisons(rows)
-    return dict(rows=out_rows, comparisons=comps, refused=refused)
+    return dict(rows=out_rows, comparisons=comps + recipe_comparisons(rows), refused=refused,
+                generalisation_gap=generalisation_gap(results))
 
 
 def is_final(r: dict) -> bool:
-    """Evaluated on test seeds (a final row), not on development seeds (a recipe choice)."""
-    return seed_range(r.get("config", {}).get("seed", TEST_SEED_START)) == "test"
+    """Evaluated on test seeds (a final row), not on development seeds (a recipe choice) nor on the demos' own
+    initial states (`scvla eval --states demos`, a generalisation probe)."""
+    cfg = r.get("config", {})
+    return cfg.get("states", "new") == "new" and seed_range(cfg.get("seed", TEST_SEED_START)) == "test"
+
+
+def generalisation_gap(results: list[dict]) -> list[dict]:
+    """Every evaluation on a checkpoint's own demo states (`--states demos`) beside the same weights on new test
+    states: success there minus success here is how much the policy memorises instead of generalising."""
+    new = {}
+    for r in results:
+        if is_final(r) and r["policy"].get("weights_hash"):
+            new.setdefault((r["task"], r["policy"]["weights_hash"]), r)
+    out = []
+    for r in results:
+        if r.get("config", {}).get("states") != "demos":
+            continue
+        twin = new.get((r["task"], r["policy"].get("weights_hash")))
+        s = r["summary"]
+        out.append(dict(task=r["task"], method=name_of(*row_key(r)[:2]), scope=row_key(r)[2],
+                        train_seed=r["policy"].get("train_seed"), source=r["_path"],
+                        demo_states=s["success_rate"], demo_episodes=s["episodes"],
+                        new_states=None if twin is None else twin["summary"]["success_rate"],
+                        new_source=None if twin is None else twin["_path"],
+                        gap=None if twin is None else s["success_rate"] - twin["summary"]["success_rate"]))
+    return out
 
 
 def fig6_groups(results: list[dict]) -> dict[str, list[dict]]:
