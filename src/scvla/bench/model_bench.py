@@ -32,6 +32,10 @@ class ModelBenchConfig:
     batch_size: int = 32
     data: Path | None = None
     """Demo folder for `bench train` (default: synthetic batches, data loading excluded)."""
+    contention: bool = False
+    """`bench train`: also time the step beside one busy core (a spinning process), under OpenMP's two wait
+    policies (ACTIVE: idle threads spin, libgomp's behaviour unset; PASSIVE: they sleep, what scvla sets), each in
+    a fresh process: shows whether a busy machine slows a job in proportion or by an order of magnitude."""
 
     def __post_init__(self):
         from scvla.errors import ScvlaError
@@ -95,7 +99,52 @@ def bench_latency(cfg: ModelBenchConfig) -> dict:
     return res
 
 
+def _busy_core():
+    """A process that keeps one core busy until killed (what another training beside ours looks like)."""
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def bench_contention(cfg: ModelBenchConfig) -> dict:
+    """ms/step alone and beside one busy core, under OMP_WAIT_POLICY ACTIVE and PASSIVE (fresh processes)."""
+    import dataclasses
+    import json
+    import os
+    import subprocess
+    import sys
+
+    child = {k: (None if v is None else str(v) if isinstance(v, Path) else v)
+             for k, v in dataclasses.asdict(dataclasses.replace(cfg, contention=False)).items()}
+    code = ("import json, os; from pathlib import Path; from scvla.bench.model_bench import ModelBenchConfig, "
+            "bench_train; c = json.loads(os.environ['SCVLA_BENCH_CFG']); c['data'] = c['data'] and Path(c['data']); "
+            "print('RESULT ' + json.dumps(bench_train(ModelBenchConfig(**c))))")
+    res: dict = {}
+    for policy in ("ACTIVE", "PASSIVE"):
+        for busy in (False, True):
+            hog = _busy_core() if busy else None
+            try:
+                env = {**os.environ, "OMP_WAIT_POLICY": policy, "SCVLA_BENCH_CFG": json.dumps(child)}
+                out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                     check=True).stdout
+            finally:
+                if hog is not None:
+                    hog.kill()
+                    hog.wait()
+            ms = json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[7:])["ms_per_step"]
+            res[f"{policy.lower()}_{'busy' if busy else 'alone'}_ms"] = ms
+        slow = res[f"{policy.lower()}_busy_ms"] / res[f"{policy.lower()}_alone_ms"]
+        res[f"{policy.lower()}_slowdown"] = slow
+        print(f"OMP_WAIT_POLICY={policy}: {res[f'{policy.lower()}_alone_ms']:.1f} ms/step alone, "
+              f"{res[f'{policy.lower()}_busy_ms']:.1f} beside one busy core: x{slow:.1f} slower "
+              f"({cfg.threads} thread(s))")
+    return res
+
+
 def bench_train(cfg: ModelBenchConfig) -> dict:
+    if cfg.contention:
+        return bench_contention(cfg)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
     from scvla.train.base import _collate
