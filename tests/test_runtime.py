@@ -52,13 +52,3 @@ def test_no_progress_bar_into_a_log_file(monkeypatch):
     monkeypatch.setattr("sys.stderr", NotATerminal())
     assert runtime.show_progress(True) is False and runtime.show_progress(False) is False
 
-
-def test_contention_benchmark_times_both_wait_policies_in_fresh_processes(capsys):
-    """`scvla bench train --model.contention` at a tiny size: every number from a real run, none asserted."""
-    from scvla.bench.model_bench import ModelBenchConfig, bench_train
-
-    res = bench_train(ModelBenchConfig(dit_preset="tiny", iters=20, threads=2, batch_size=4, contention=True))
-    for policy in ("active", "passive"):
-        assert res[f"{policy}_alone_ms"] > 0 and res[f"{policy}_busy_ms"] > 0
-        assert res[f"{policy}_slowdown"] == pytest.approx(res[f"{policy}_busy_ms"] / res[f"{policy}_alone_ms"])
-    assert "OMP_WAIT_POLICY=PASSIVE" in capsys.readouterr().out

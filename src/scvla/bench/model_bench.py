@@ -164,7 +164,7 @@ def bench_train(cfg: ModelBenchConfig) -> dict:
         get = lambda: fixed  # noqa: E731
     model = SPIPolicyModel(PolicyConfig(dit_preset=cfg.dit_preset), norm, instr)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    n = max(20, cfg.iters // 10)
+    n = max(5, cfg.iters // 10)
 
     def step():
         loss = model.loss(get())["loss"]
