@@ -111,7 +111,11 @@ CASES: dict[str, Case] = {
     "train-residual-max-episode-steps-0": Case(f"{TR} --max-episode-steps 0", "--max-episode-steps 0"),
     "train-residual-num-threads-0": Case(f"{TR} --num-threads 0", "--num-threads 0"),
     "train-residual-w-guide-negative": Case(f"{TR} --w-guide -1", "--w-guide must be finite and >= 0"),
-    "train-residual-scale-nan": Case(f"{TR} --residual-scale-train nan", "--residual-scale-train must be finite"),
+    "train-residual-scale-nan": Case(f"{TR} --residual-scale-train nan",
+                                     "--residual-scale-train nan: must be a finite number >= 0"),
+    "train-residual-scale-eval-negative": Case(f"{TR} --residual-scale-eval -0.1",
+                                               "--residual-scale-eval -0.1: must be a finite number >= 0"),
+    "train-residual-scale-rule-choice": Case(f"{TR} --residual-scale-rule half", "--residual-scale-rule", usage=True),
     "train-residual-seed-negative": Case(f"{TR} --seed -1", "--seed -1"),
     "train-residual-eta-typo": Case(f"{TR} --eta constnat", "Did you mean 'constant'"),
     "train-residual-r-env-choice": Case(f"{TR} --r-env dense", "--r-env", usage=True),
@@ -129,7 +133,8 @@ CASES: dict[str, Case] = {
     "eval-workers-0": Case(f"{EV} {BASE} --workers 0", "--workers 0"),
     "eval-seed-negative": Case(f"{EV} {BASE} --seed -1", "--seed -1"),
     "eval-gripper-unknown": Case(f"{EV} {BASE} --gripper half", "--gripper 'half'"),
-    "eval-residual-scale-negative": Case(f"{EV} {BASE} --residual-scale -0.1", "--residual-scale must be a finite"),
+    "eval-residual-scale-negative": Case(f"{EV} {BASE} --residual-scale -0.1",
+                                         "--residual-scale -0.1: must be a finite number >= 0"),
     "eval-residual-scale-on-a-base": Case(f"{EV} {BASE} --residual-scale 0.01", "applies to base + residual"),
     "eval-flow-noise-negative": Case(f"{EV} {BASE} --flow-noise -1", "--flow-noise must be a finite number >= 0"),
     "eval-flow-noise-remote": Case(f"eval --task PlaceSphere-v1 --out {{out}}/e.json --remote ws://127.0.0.1:9 "
@@ -163,6 +168,9 @@ CASES: dict[str, Case] = {
                                 "afile is a file, not a folder"),
     "eval-out-read-only": Case(f"eval --task {TASK} --checkpoint {BASE} --out {{ro}}/e.json", "cannot create it in"),
     "eval-out-too-long": Case(f"eval --task {TASK} --checkpoint {BASE} --out {{out}}/{LONG}.json", "bytes long"),
+    # serve (the same --residual-scale as eval)
+    "serve-residual-scale-negative": Case(f"serve --checkpoint {BASE} --residual-scale -1",
+                                          "--residual-scale -1.0: must be a finite number >= 0"),
     # curve
     "curve-no-run": Case("curve --run {in}/nothing --out {out}/c", "does not exist"),
     "curve-no-snapshots": Case("curve --run {in}/base --out {out}/c", "has no snapshots/"),

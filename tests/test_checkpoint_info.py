@@ -101,6 +101,11 @@ def test_residual_and_lerobot_checkpoints(tmp_path, spi_ckpt):
     info = describe(res)
     assert (info.kind, info.execute, info.ds_horizon, info.trained.seed, info.trained.step) == (RESIDUAL, 5, 5, 3, 320)
     assert info.residual.variant == "no_guidance+sparse" and info.residual.base_checkpoint == spi_ckpt
+    # lambda to run at (`scvla eval` and `scvla serve` --residual-scale): given, else the evaluation scale
+    assert (info.residual.scale(), info.residual.scale(0.0), info.residual.scale(0.02)) == (0.005, 0.0, 0.02)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ScvlaError, match="--residual-scale .*: must be a finite number >= 0"):
+            info.residual.scale(bad)
     lr = tmp_path / "lr"
     lr.mkdir()
     (lr / META).write_text(json.dumps(dict(kind="lerobot", policy_type="act", n_action_steps=20, tasks=[TASK],

@@ -233,7 +233,7 @@ def test_checkpoint_evaluates_through_the_harness(residual_run):
     policy = build_policy(PolicySpec("residual", str(ckpt)), TASK, "state")
     assert policy.lam == 0.005 and policy.execute == SPI_EXECUTE  # Table 8's eval scale; the base's period
     torch.testing.assert_close(policy.actor.mean.weight, load_file(str(ckpt / WEIGHTS))["mean.weight"], rtol=0, atol=0)
-    assert build_policy(PolicySpec("residual", str(ckpt), lam=0.0), TASK, "state").lam == 0.0
+    assert build_policy(PolicySpec("residual", str(ckpt), residual_scale=0.0), TASK, "state").lam == 0.0
     summary, records = evaluate(PolicySpec("residual", str(ckpt)), EnvConfig(task=TASK, max_episode_steps=40),
                                 episodes=2, seed=EVAL_SEED_START, workers=1, progress=False)
     assert summary["episodes"] == 2 and [r["seed"] for r in records] == [EVAL_SEED_START, EVAL_SEED_START + 1]
@@ -361,7 +361,7 @@ def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
     assert dataclasses.replace(cfg, guide_origin="heading").guidance == "heading"
     std = np.array([0.06, 0.05, 0.08, 0.01, 0.02, 0.3, 1.0])
     assert spread_scales(std) == (0.00950, 0.00475)
-    spread = dataclasses.replace(cfg, residual_scale="spread").sac_config(action_std=std).schedule
+    spread = dataclasses.replace(cfg, residual_scale_rule="spread").sac_config(action_std=std).schedule
     assert (spread.residual_scale_train, spread.residual_scale_eval) == (0.0095, 0.00475)
     table8 = sac_config_for("PegInsertionSide-v1", "cpu").schedule
     assert (table8.residual_scale_train, table8.residual_scale_eval) == (0.1, 0.03)

@@ -40,6 +40,17 @@ def positive(option: str, value) -> None:
         raise _bad(option, value, "must be a finite number > 0")
 
 
+def residual_scale(option: str, value) -> None:
+    """lambda, the residual scale of a = clip(a_base + lambda a_res): a finite number >= 0 (None passes: the default,
+    e.g. the checkpoint's evaluation scale). The one check of lambda wherever it comes in: `scvla eval` and
+    `scvla serve` --residual-scale, `train-residual --residual-scale-train / --residual-scale-eval`,
+    `ResidualPolicy`, `ResidualSchedule`."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value >= 0):
+        raise _bad(option, value, "must be a finite number >= 0")
+
+
 def finite(option: str, value) -> None:
     if value is not None and not math.isfinite(value):
         raise _bad(option, value, "must be finite")

@@ -23,8 +23,8 @@ class PolicySpec:
     kind: str  # "spi", "residual", "lerobot" or "remote"
     checkpoint: str
     """The checkpoint folder; for "remote" the server's ws://HOST:PORT."""
-    lam: float | None = None
-    """residual only: the residual scale (default: the checkpoint's evaluation scale)."""
+    residual_scale: float | None = None
+    """"residual" only: lambda, the residual scale (default: the checkpoint's evaluation scale)."""
     gripper: str = "continuous"
     """"binary": the gripper command snapped to -1 / +1 (`BinaryGripper`); "latch": binary with hysteresis
     (`GripperLatch`); "continuous": as the policy gives it."""
@@ -60,8 +60,8 @@ def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     if spec.kind == "spi":
         return load_policy(spec.checkpoint, task, obs_mode=obs_mode, noise_scale=spec.flow_noise)
     if spec.kind == "residual":
-        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, lam=spec.lam, flow_noise=spec.flow_noise,
-                                    direction=spec.residual_direction)
+        return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, residual_scale=spec.residual_scale,
+                                    flow_noise=spec.flow_noise, direction=spec.residual_direction)
     if spec.kind == "lerobot":
         return LeRobotPolicy(spec.checkpoint, task)
     if spec.kind == "remote":  # one connection, so one server-side policy state, per worker

@@ -213,8 +213,9 @@ class EvalConfig:
     """Actions executed from each chunk before re-planning (default: SPI 8 of 16, SPI_EXECUTE; LeRobot
     policies their own n_action_steps, DP 8, ACT 20)."""
     residual_scale: float | None = None
-    """Base + residual checkpoints only: lambda at evaluation (default: the checkpoint's `residual_scale_eval`,
-    Table 8's half of the training scale). An evaluation-time choice: pick it on development seeds."""
+    """Base + residual checkpoints only: lambda, the residual scale, at evaluation (default: the checkpoint's
+    evaluation scale `residual_scale_eval`, Table 8's half of the training scale; `scvla serve` takes the same
+    --residual-scale). An evaluation-time choice: pick it on development seeds."""
     gripper: str = "continuous"
     """"binary": execute the gripper command snapped to -1 / +1, the only two values the motion-planned demos use
     (`scvla.policies.base.BinaryGripper`); "latch": binary, closing at once but opening only after the policy has
@@ -256,8 +257,7 @@ class EvalConfig:
         checks.at_least("--seed", self.seed, 0)
         checks.at_least("--execute", self.execute, 1)
         checks.at_least("--workers", self.workers, 1)
-        if self.residual_scale is not None and not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
-            raise ScvlaError(f"--residual-scale must be a finite number >= 0, got {self.residual_scale}")
+        checks.residual_scale("--residual-scale", self.residual_scale)
         checks.one_of("--obs", self.obs, ["state", "rgb"])
         checks.one_of("--states", self.states, list(INITIAL_STATES))
         if self.states == "demos" and self.remote is not None:
@@ -333,14 +333,15 @@ def run_eval(cfg: EvalConfig) -> dict:
         policy_record = dict(kind="remote", remote=cfg.remote, served=served)
         ds_horizon = served["ds_horizon"]
     else:
-        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), lam=cfg.residual_scale, gripper=cfg.gripper,
-                          execute=execute, flow_noise=cfg.flow_noise, residual_direction=cfg.residual_direction)
+        spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), residual_scale=cfg.residual_scale,
+                          gripper=cfg.gripper, execute=execute, flow_noise=cfg.flow_noise,
+                          residual_direction=cfg.residual_direction)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
-        if cfg.residual_scale is not None:
-            if spec.kind != "residual":
-                raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
-                                 f"{info.kind!r} checkpoint: drop --residual-scale")
-            policy_record["residual_scale_eval"] = cfg.residual_scale  # what ran, not the checkpoint's default
+        if cfg.residual_scale is not None and spec.kind != "residual":
+            raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
+                             f"{info.kind!r} checkpoint: drop --residual-scale")
+        if spec.kind == "residual":  # the lambda that ran: --residual-scale, else the checkpoint's evaluation scale
+            policy_record["residual_scale_eval"] = info.residual.scale(cfg.residual_scale)
     if spec.kind in ("spi", "residual"):
         build_policy(spec, cfg.task, obs_mode)  # a checkpoint that cannot load fails here, before workers start
     seeds = None
@@ -389,7 +390,7 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
                     demo_hash=base_hash, base_state_noise=base_noise, base_weights_hash=res.base_weights_hash,
                     guidance=res.guidance,
-                    residual_scale_eval=res.sac["residual_scale_eval"], train_code=t.code, tasks=info.tasks,
+                    residual_scale_eval=res.scale(), train_code=t.code, tasks=info.tasks,
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,

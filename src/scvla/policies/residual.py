@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from scvla import checks
 from scvla.checkpoint import load_weights
 from scvla.errors import ScvlaError
 from scvla.policies.base import RESIDUAL_DIRECTIONS as DIRECTIONS
@@ -67,8 +68,7 @@ class ResidualPolicy(BatchedPolicy):
                  action_low: float = -1.0, action_high: float = 1.0, num_envs: int = 1,
                  deterministic: bool = True, generator: torch.Generator | None = None, hold: bool = False,
                  direction: str = "learned"):
-        if not lam >= 0:
-            raise ValueError(f"ResidualPolicy.lam must be >= 0, got {lam!r}")
+        checks.residual_scale("ResidualPolicy.lam", lam)
         self.base = ChunkExecutor(base, execute, num_envs)
         self.actor, self.lam, self.execute, self.num_envs = actor, float(lam), execute, num_envs
         self.low, self.high = action_low, action_high
@@ -171,9 +171,10 @@ def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execu
 
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
-                         lam: float | None = None, flow_noise: float = 1.0,
+                         residual_scale: float | None = None, flow_noise: float = 1.0,
                          direction: str = "learned") -> ResidualPolicy:
-    """Base (from the path recorded in the checkpoint) + the trained actor; lam defaults to the eval scale,
+    """Base (from the path recorded in the checkpoint) + the trained actor; residual_scale (lambda) defaults to the
+    checkpoint's evaluation scale (`ResidualInfo.scale`),
     flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), direction a control (`ResidualPolicy`)."""
     info = describe(folder, (RESIDUAL,))
     res = info.residual
@@ -187,7 +188,5 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
     except (KeyError, TypeError, ValueError) as e:
         raise ScvlaError(f"{Path(folder) / 'config.json'}: 'sac' is incomplete or malformed ({type(e).__name__}: {e}); "
                          "use another checkpoint or re-train") from None
-    sac = res.sac
-    lam = sac["residual_scale_eval"] if lam is None else lam
     load_weights(folder, actor)
-    return from_record(base, actor.eval(), sac, lam, info.execute, direction=direction)
+    return from_record(base, actor.eval(), res.sac, res.scale(residual_scale), info.execute, direction=direction)

@@ -279,15 +279,15 @@ def spread_scales(action_std) -> tuple[float, float]:
     return train, float(f"{train / 2:.3g}")
 
 
-def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", action_std=None) -> SACConfig:
+def sac_config_for(task: str, budget: str = "paper", scale_rule: str = "table8", action_std=None) -> SACConfig:
     """The SAC configuration for `task` at a named budget ("paper", "cpu" or "tiny").
 
-    scale "table8": Table 8's residual scales; "spread": from the base's action spread (`spread_scales`, needs
-    `action_std`). A task outside Table 8 uses StackCube's schedule and the "spread" scales whatever `scale` says.
+    scale_rule "table8": Table 8's residual scales; "spread": from the base's action spread (`spread_scales`, needs
+    `action_std`). A task outside Table 8 uses StackCube's schedule and the "spread" scales whatever the rule says.
     """
     budgeted = get_profile(budget).residual
-    if scale not in SCALE_RULES:
-        raise KeyError(f"unknown residual scale rule {scale!r}; known: {list(SCALE_RULES)}")
+    if scale_rule not in SCALE_RULES:
+        raise KeyError(f"unknown residual scale rule {scale_rule!r}; known: {list(SCALE_RULES)}")
     known = task in TABLE8
     hint = did_you_mean(task, TABLE8, n=1, cutoff=0.8)
     if not known and hint:  # a typo of a Table 8 task, not another task
@@ -295,8 +295,8 @@ def sac_config_for(task: str, budget: str = "paper", scale: str = "table8", acti
     if known:
         total, starts, explore, scale_train, scale_eval = TABLE8[task]
     else:
-        (total, starts, explore), scale = DEFAULT_SCHEDULE, "spread"
-    if scale == "spread":
+        (total, starts, explore), scale_rule = DEFAULT_SCHEDULE, "spread"
+    if scale_rule == "spread":
         if action_std is None:
             raise KeyError(f"{task!r} is not in Table 8: its residual scale comes from the base policy's action "
                            "spread, so pass the base's action std")

@@ -14,6 +14,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from scvla import checks
+
 
 class Phase(enum.IntEnum):
     WARMUP = 1
@@ -37,10 +39,8 @@ class ResidualSchedule:
             raise ValueError(f"ResidualSchedule.learning_starts must be >= 0, got {self.learning_starts!r}")
         if self.exploration_steps < 0:
             raise ValueError(f"ResidualSchedule.exploration_steps must be >= 0, got {self.exploration_steps!r}")
-        if not self.train_scale >= 0:
-            raise ValueError(f"ResidualSchedule.train_scale must be >= 0, got {self.train_scale!r}")
-        if not self.eval_scale >= 0:
-            raise ValueError(f"ResidualSchedule.eval_scale must be >= 0, got {self.eval_scale!r}")
+        checks.residual_scale("ResidualSchedule.train_scale", self.train_scale)
+        checks.residual_scale("ResidualSchedule.eval_scale", self.eval_scale)
 
     @classmethod
     def from_config(cls, cfg) -> "ResidualSchedule":

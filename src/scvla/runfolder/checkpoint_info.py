@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from scvla import checks
 from scvla.checkpoint import META, read_meta, require
 from scvla.data.normalize import Normalizer
 from scvla.errors import ScvlaError
@@ -84,6 +85,12 @@ class ResidualInfo:
     """`scvla.checkpoint.weights_hash` of the base when training started (None: recorded before it was hashed)."""
     guidance: str = "step"
     """Guidance reward geometry it trained with (`TrainResidualConfig.guidance`; older runs: the reference 'step')."""
+
+    def scale(self, residual_scale: float | None = None) -> float:
+        """lambda to run the residual at: `residual_scale` where given (`--residual-scale` of `scvla eval` and
+        `scvla serve`), else the checkpoint's evaluation scale (`residual_scale_eval`: Table 8's, or its override)."""
+        checks.residual_scale("--residual-scale", residual_scale)
+        return float(self.sac["residual_scale_eval"] if residual_scale is None else residual_scale)
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from scvla import checks
 from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE
 from scvla.serve import codec
@@ -102,15 +103,15 @@ class ServeConfig(ServerConfig):
     """Task to serve (default: the checkpoint's only task)."""
     execute: int = SPI_EXECUTE
     """SPI only: actions a client should execute from each 16-action chunk before re-planning (in the metadata)."""
-    lam: float | None = None
-    """Residual only: residual scale (default: the checkpoint's evaluation scale)."""
+    residual_scale: float | None = None
+    """Residual only: lambda, the residual scale (default: the checkpoint's evaluation scale; as `scvla eval
+    --residual-scale`)."""
 
     def __post_init__(self):
         super().__post_init__()
         if self.execute < 1:
             raise ScvlaError(f"execute={self.execute}: must be >= 1")
-        if self.lam is not None and not self.lam >= 0:
-            raise ScvlaError(f"lam={self.lam}: must be >= 0")
+        checks.residual_scale("--residual-scale", self.residual_scale)
 
 
 class PolicyServer:
@@ -264,7 +265,7 @@ def run_server(cfg: ServeConfig) -> None:
 
         cfg = dataclasses.replace(cfg, api_key=os.environ["SCVLA_API_KEY"])
     torch.set_num_threads(cfg.threads)
-    served = load_served(cfg.checkpoint, cfg.task, execute=cfg.execute, lam=cfg.lam)
+    served = load_served(cfg.checkpoint, cfg.task, execute=cfg.execute, residual_scale=cfg.residual_scale)
 
     async def main() -> None:
         server = PolicyServer(served, cfg)

@@ -119,12 +119,12 @@ def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> S
 
 
 def load_served(checkpoint: str | Path, task: str | None = None, execute: int = SPI_EXECUTE,
-                lam: float | None = None) -> ServedPolicy:
+                residual_scale: float | None = None) -> ServedPolicy:
     """An SPI base checkpoint (`scvla train-base`) or a residual one (`scvla train-residual`), ready to serve.
 
     execute: for an SPI checkpoint, the actions a client should run from each chunk (recommended in the
     metadata; the server cannot enforce it). A residual checkpoint re-plans at its own training period.
-    lam: the residual scale (default: the checkpoint's evaluation scale).
+    residual_scale: lambda (default: the checkpoint's evaluation scale, `ResidualInfo.scale`).
     """
     folder = Path(checkpoint)
     info = describe(folder, (SPI_BASE, RESIDUAL), hint="serve a LeRobot baseline with LeRobot's own policy server")
@@ -142,7 +142,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     actor = build_actor(sac)
     load_weights(folder, actor)
     actor.eval()
-    scale = sac["residual_scale_eval"] if lam is None else float(lam)
+    scale = res.scale(residual_scale)
     record = dict(kind="residual", name=folder.parent.name, step=t.step, tasks=info.tasks, obs_mode=info.obs_mode,
                   variant=res.variant, budget=t.budget, residual_scale=scale, execute=info.execute,
                   ds_horizon=info.ds_horizon, train_code=t.code, rl_seed=t.seed, train_seed=record["train_seed"],

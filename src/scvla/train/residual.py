@@ -100,9 +100,10 @@ class TrainResidualConfig:
     exploration_steps: int | None = None
     """Override the residual-injection ramp (phase 2: lambda from 0 to the train scale)."""
     residual_scale_train: float | None = None
-    """Override lambda of the main phase (Table 8: 0.01, PegInsertionSide 0.1)."""
+    """Override lambda, the residual scale, of the main phase (Table 8: 0.01, PegInsertionSide 0.1)."""
     residual_scale_eval: float | None = None
-    """Override lambda of evaluation rollouts (Table 8: 0.005, PegInsertionSide 0.03)."""
+    """Override lambda of evaluation rollouts, and the checkpoint's default for `scvla eval` and `scvla serve`
+    (their --residual-scale; Table 8: 0.005, PegInsertionSide 0.03)."""
     batch_size: int | None = None
     """Override the SAC batch size."""
     utd: float | None = None
@@ -132,8 +133,9 @@ class TrainResidualConfig:
     residual_hold: bool = False
     """Beyond the paper: one residual per base chunk, held for its executed actions, learned from chunk-level
     (semi-MDP) targets (`SACAlgorithm.residual_hold`; 'paper' recipe: off)."""
-    residual_scale: Literal["table8", "spread"] = "table8"
-    """Residual scales from Table 8, or from the base's demo action spread (tasks outside Table 8: always spread)."""
+    residual_scale_rule: Literal["table8", "spread"] = "table8"
+    """Where the residual scales come from: Table 8, or the base's demo action spread (tasks outside Table 8: always
+    spread); --residual-scale-train / --residual-scale-eval override either."""
     eta: str = "reference"
     """Progress schedule eta(p_hat) of the guidance weight (`scvla.rl.ETA_SCHEDULES`); 'constant' is an ablation."""
     use_guidance: bool = True
@@ -176,6 +178,8 @@ class TrainResidualConfig:
         checks.at_least("--num-threads", self.num_threads, 0)
         checks.at_least("--seed", self.seed, 0)
         checks.finite("--time-penalty", self.time_penalty)
+        checks.residual_scale("--residual-scale-train", self.residual_scale_train)
+        checks.residual_scale("--residual-scale-eval", self.residual_scale_eval)
         try:
             get_eta_schedule(self.eta)
         except KeyError as e:
@@ -209,7 +213,7 @@ class TrainResidualConfig:
         over = {k: getattr(self, k) for k in SAC_OVERRIDES if getattr(self, k) is not None}
         paper = self.recipe == "paper"
         try:
-            base = sac_config_for(self.task, self.budget, scale="table8" if paper else self.residual_scale,
+            base = sac_config_for(self.task, self.budget, scale_rule="table8" if paper else self.residual_scale_rule,
                                   action_std=action_std)
             return base.override(seed=self.seed, eta_schedule=self.eta, use_guidance=self.use_guidance,
                                  time_penalty=self.time_penalty,
@@ -295,12 +299,16 @@ class Transition:
     decision: np.ndarray  # (N,) bool: a_res was drawn at t (always, unless held for a chunk)
 
 
+RENAMED = {"residual_scale": "residual_scale_rule"}  # train-residual options renamed since a run recorded them
+
+
 def _comparable(record: dict) -> dict:
     """A run's identity. An option the recorded run predates counts at its default (what that run ran with), so
     adding an option never strands a run in progress as 'another config'."""
     defaults = {f.name: f.default for f in dataclasses.fields(TrainResidualConfig)
                 if f.default is not dataclasses.MISSING}
-    cfg = with_defaults(record["cfg"], json.loads(json.dumps(defaults, default=str)))
+    recorded = {RENAMED.get(k, k): v for k, v in record["cfg"].items()}  # an option renamed since: its new name
+    cfg = with_defaults(recorded, json.loads(json.dumps(defaults, default=str)))
     cfg = {k: v for k, v in cfg.items() if k not in NOT_IDENTITY}
     sac = {k: v for k, v in SACConfig.from_record(record["sac"]).to_record().items() if k != "total_steps"}
     # (the base's weights hash is checked on its own, with its own message: `train_residual`)
