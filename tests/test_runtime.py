@@ -32,16 +32,22 @@ def test_openmp_threads_sleep_when_idle():
     assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.strip() == "ACTIVE"
 
 
-def test_only_the_known_harmless_maniskill_warnings_are_dropped(caplog):
+def test_only_the_known_harmless_maniskill_warnings_are_dropped():
     runtime.quiet_maniskill()
     runtime.quiet_maniskill()  # idempotent
-    log = logging.getLogger("mani_skill")
+    from mani_skill.utils.logging_utils import logger as log
     assert sum(isinstance(f, runtime._DropHarmless) for f in log.filters) == 1
-    with caplog.at_level(logging.WARNING, logger="mani_skill"):
-        log.warning("panda is not in the task's list of supported robots. Code may not run as intended")
+    seen = []
+    probe = logging.Handler()
+    probe.emit = lambda record: seen.append(record.getMessage())
+    log.addHandler(probe)  # ManiSkill's logger does not propagate: listen on it directly
+    try:
+        log.warning("panda_wristcam is not in the task's list of supported robots. Code may not run as intended")
         log.warning("No initial pose set for actor builder of sphere, setting to default pose")
         log.warning("something else went wrong")
-    assert [r.getMessage() for r in caplog.records] == ["something else went wrong"]
+    finally:
+        log.removeHandler(probe)
+    assert seen == ["something else went wrong"]
 
 
 def test_no_progress_bar_into_a_log_file(monkeypatch):

@@ -52,7 +52,10 @@ class _DropHarmless(logging.Filter):
 
 def quiet_maniskill() -> None:
     """Idempotent; called wherever an env is made (also in worker processes)."""
-    logger = logging.getLogger("mani_skill")
+    try:  # ManiSkill 3.0.1 names its logger "mani_skill " (a trailing space): take the object itself
+        from mani_skill.utils.logging_utils import logger
+    except ImportError:
+        logger = logging.getLogger("mani_skill")
     if not any(isinstance(f, _DropHarmless) for f in logger.filters):
         logger.addFilter(_DropHarmless())
     # ManiSkill 3.0.1 calls the deprecated Logger.warn for those same messages
