@@ -610,3 +610,10 @@ def test_a_run_recorded_before_an_option_existed_resumes_as_the_same_config():
     assert _comparable(older) != _comparable(record(critic_warmup=100))
     assert _comparable(older) != _comparable(record(critic_layernorm=True))
     assert _comparable(older) != _comparable(record(n_step=5))
+    # an option renamed since (the rule `--residual-scale` is `--residual-scale-rule`): read under its new name
+    def as_recorded_before(rec):
+        return dict(rec, cfg={("residual_scale" if k == "residual_scale_rule" else k): v for k, v in rec["cfg"].items()})
+
+    spread = record(residual_scale_rule="spread")
+    assert _comparable(as_recorded_before(now)) == _comparable(now)
+    assert _comparable(as_recorded_before(spread)) == _comparable(spread) != _comparable(now)
