@@ -9,8 +9,9 @@ from scvla.data.state_features import LAYOUTS, raw_width, transform
 from scvla.envs import make_env
 from scvla.errors import ScvlaError
 
+pytestmark = pytest.mark.sim  # the layouts are checked against live ManiSkill; two checks need no simulator
 
-@pytest.mark.sim
+
 @pytest.mark.parametrize("task", sorted(LAYOUTS))
 def test_layout_is_maniskills_flat_state(task):
     env = make_env(task=task)
@@ -26,7 +27,6 @@ def test_layout_is_maniskills_flat_state(task):
     env.close()
 
 
-@pytest.mark.sim
 def test_stackcube_offsets_equal_maniskills():
     """ManiSkill gives tcp_to_cubeA_pos and cubeA_to_cubeB_pos itself: our offsets must equal them."""
     env = make_env(task="StackCube-v1")
@@ -43,7 +43,6 @@ def test_stackcube_offsets_equal_maniskills():
     env.close()
 
 
-@pytest.mark.unit
 def test_relative_drops_what_identifies_an_episode():
     rng = np.random.default_rng(0)
     s = rng.normal(size=(5, raw_width("LiftPegUpright-v1"))).astype(np.float32)
@@ -57,7 +56,6 @@ def test_relative_drops_what_identifies_an_episode():
     assert transform("LiftPegUpright-v1", "raw", s) is s
 
 
-@pytest.mark.unit
 def test_bad_input_is_one_clear_line():
     with pytest.raises(ScvlaError, match="no state layout for 'PickCube-v1'"):
         transform("PickCube-v1", "relative", np.zeros((3, 10), np.float32))
@@ -69,7 +67,6 @@ def test_bad_input_is_one_clear_line():
         DatasetConfig(state_features="rel")
 
 
-@pytest.mark.sim
 def test_training_and_eval_see_the_features(demo_root, tmp_path):
     """A tiny base trained on relative features carries them in its checkpoint and drives the env with them."""
     from scvla.data.dataset import DatasetConfig
@@ -91,7 +88,6 @@ def test_training_and_eval_see_the_features(demo_root, tmp_path):
     env.close()
 
 
-@pytest.mark.sim
 def test_eval_on_demo_states_uses_the_demos_own_seeds(tiny_base, place_sphere_demos, demo_root, tmp_path):
     """`scvla eval --states demos`: the episodes start from the checkpoint's own demos' initial states."""
     from scvla.eval.rollout import EvalConfig, run_eval

@@ -382,13 +382,15 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     budget_changes=info.lerobot.budget_changes, train_code=t.code, tasks=info.tasks)
     if info.kind == RESIDUAL:
         res = info.residual
-        base_seed, base_hash, base_noise = None, None, None  # the base may be gone: the record still names it
+        base_seed, base_hash, base_noise, base_features = None, None, None, None  # the base may be gone
         if res.base_checkpoint.exists():
             base = describe(res.base_checkpoint, (SPI_BASE,))
             base_seed, base_hash, base_noise = base.trained.seed, base.trained.demo_hash, base.spi.state_noise
+            base_features = base.spi.normalizer.state_features
         return dict(kind="residual", variant=res.variant, checkpoint=ckpt, steps=t.step, budget=t.budget,
                     base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
-                    demo_hash=base_hash, base_state_noise=base_noise, base_weights_hash=res.base_weights_hash,
+                    demo_hash=base_hash, base_state_noise=base_noise, base_state_features=base_features,
+                    base_weights_hash=res.base_weights_hash,
                     guidance=res.guidance,
                     residual_scale_eval=res.scale(), train_code=t.code, tasks=info.tasks,
                     curves=training_curves(info.folder.parent))
