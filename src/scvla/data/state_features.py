@@ -6,6 +6,8 @@
               the arm's joint angles and all joint velocities are dropped (the finger openings stay), every
               object position becomes its offset from the TCP, and each pair of objects gets its offset too;
               orientations, sizes and flags stay as they are.
+    relative_joints  `relative`, keeping the arm's joint angles (velocities still dropped): where the arm's
+              configuration matters (reorienting a peg near joint limits) and is not an episode's fingerprint.
 
 Why: a state policy trained on 100 motion-planned paths memorises them (StackCube: 0.79 from its own demos'
 initial states, 0.22 from new ones). With absolute poses and velocities every frame of every demo is unique,
@@ -24,8 +26,8 @@ import numpy as np
 
 from scvla.errors import ScvlaError
 
-StateFeatures = Literal["raw", "relative"]
-STATE_FEATURES = ("raw", "relative")
+StateFeatures = Literal["raw", "relative", "relative_joints"]
+STATE_FEATURES = ("raw", "relative", "relative_joints")
 
 # (key, width) in flattened order. Object keys end in `_pose` (position 3 + quaternion 4) or `_pos` (position 3).
 _AGENT = (("agent/qpos", 9), ("agent/qvel", 9))
@@ -42,9 +44,9 @@ LAYOUTS: dict[str, tuple[tuple[str, int], ...]] = {
 _ARM_JOINTS = 7  # qpos[:7] is the arm, qpos[7:9] the two fingers
 
 
-def _slices(task: str) -> dict[str, slice]:
+def _slices(task: str, features: str = "relative") -> dict[str, slice]:
     if task not in LAYOUTS:
-        raise ScvlaError(f"--data.state-features relative has no state layout for {task!r}: "
+        raise ScvlaError(f"--data.state-features {features} has no state layout for {task!r}: "
                          f"it knows {sorted(LAYOUTS)}; use --data.state-features raw")
     out, i = {}, 0
     for key, width in LAYOUTS[task]:
@@ -67,14 +69,15 @@ def transform(task: str, features: StateFeatures, state: np.ndarray) -> np.ndarr
     """(..., D_raw) ManiSkill state -> (..., D) the policy's state input, in env units."""
     if features == "raw":
         return state
-    if features != "relative":
+    if features not in STATE_FEATURES:
         raise ScvlaError(f"--data.state-features {features!r}: use one of {', '.join(STATE_FEATURES)}")
-    sl = _slices(task)
+    sl = _slices(task, features)
     if state.shape[-1] != raw_width(task):
         raise ScvlaError(f"a {task} state vector has {raw_width(task)} values in ManiSkill 3.0.1, got "
                          f"{state.shape[-1]}: the demos or the env come from another ManiSkill version")
     tcp = state[..., sl["extra/tcp_pose"]][..., :3]
-    parts = [state[..., sl["agent/qpos"]][..., _ARM_JOINTS:], state[..., sl["extra/tcp_pose"]][..., 3:]]
+    joints = 0 if features == "relative_joints" else _ARM_JOINTS  # keep the arm's angles, or the fingers only
+    parts = [state[..., sl["agent/qpos"]][..., joints:], state[..., sl["extra/tcp_pose"]][..., 3:]]
     objects = []
     for key, _ in LAYOUTS[task]:
         if key.startswith("agent/") or key == "extra/tcp_pose":

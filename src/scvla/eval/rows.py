@@ -19,6 +19,7 @@ from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row
 from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
 from scvla.profiles import PROFILES
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
+from scvla.data.state_features import STATE_FEATURES
 from scvla.seeds import TEST_SEED_START, seed_range
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
@@ -49,7 +50,12 @@ def period_note(r: dict) -> str:
     return f", execute {ex}" if ex is not None and ex != SPI_EXECUTE else ""
 
 
-RELATIVE_NOTE = ", relative state (beyond the paper)"
+def features_note(features: str) -> str:
+    """', relative state (beyond the paper)' for a base trained on other state features than ManiSkill's raw vector."""
+    return "" if features == "raw" else f", {features.replace('_', ' ')} state (beyond the paper)"
+
+
+RELATIVE_NOTE = features_note("relative")
 
 
 def _recipe_note(r: dict) -> str:
@@ -59,7 +65,7 @@ def _recipe_note(r: dict) -> str:
     each with its paper-recipe twin, `recipe_comparisons`)."""
     pol = r["policy"]
     features = pol.get("base_state_features" if pol.get("kind") == "residual" else "state_features") or "raw"
-    note = RELATIVE_NOTE if features == "relative" else ""
+    note = features_note(features)
     noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")
@@ -310,10 +316,12 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
     """Each relative-state row against its twin on ManiSkill's raw state (same method, variant, budget and
     settings otherwise), paired by training seed and evaluation seed: what the observation design buys."""
     out = []
+    notes = [features_note(f) for f in STATE_FEATURES if f != "raw"]
     for (kind, variant, scope), by_task in sorted(rows.items()):
-        if RELATIVE_NOTE not in scope:
+        note = next((n for n in notes if n in scope), None)
+        if note is None:
             continue
-        twin = rows.get((kind, variant, scope.replace(RELATIVE_NOTE, "")), {})
+        twin = rows.get((kind, variant, scope.replace(note, "")), {})
         for task in TASKS:
             ra, rb = by_task.get(task), twin.get(task)
             if ra is None or rb is None or ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
@@ -323,9 +331,10 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
                 continue
             lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
                                                                  length_p_value=None, length_pairs=0)
-            out.append(dict(a=name_of(kind, variant) + " relative state", b=name_of(kind, variant) + " raw state",
+            what = note.split(", ", 1)[1].split(" state")[0]
+            out.append(dict(a=name_of(kind, variant) + f" {what} state", b=name_of(kind, variant) + " raw state",
                             task=task, profile=scope.split(", ")[1].removesuffix(" budget"),
-                            claim="relative state features beat ManiSkill's raw state (beyond the paper)", **c,
+                            claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)", **c,
                             **lengths))
     return out
 
