@@ -55,7 +55,8 @@ def test_relative_drops_what_identifies_an_episode():
     np.testing.assert_allclose(transform("LiftPegUpright-v1", "relative", moved), f, atol=1e-6)
     assert transform("LiftPegUpright-v1", "raw", s) is s
     kept = transform("LiftPegUpright-v1", "relative_joints", s)  # the arm's angles stay, velocities still go
-    np.testing.assert_allclose(kept[:, :9], s[:, :9]) and np.testing.assert_allclose(kept[:, 9:], f[:, 2:], atol=1e-6)
+    np.testing.assert_allclose(kept[:, :9], s[:, :9])
+    np.testing.assert_allclose(kept[:, 9:], f[:, 2:], atol=1e-6)
 
 
 def test_bad_input_is_one_clear_line():
