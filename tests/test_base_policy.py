@@ -237,6 +237,13 @@ def test_learning_curve_from_snapshots(place_sphere_demos, tmp_path):
     assert (out / data["points"][0]["source"]).stat().st_mtime_ns == first
     with pytest.raises(ScvlaError, match="development seeds"):
         CurveConfig(run=ckpt.parent, seed=1_000_000)
+    both = run_curve(CurveConfig(run=ckpt.parent, episodes=1, max_episode_steps=15, out=tmp_path / "curve",
+                                 demo_states=True, demos=place_sphere_demos, progress=False))
+    pts = json.loads((both / "curve.json").read_text())["points"]
+    assert all(0.0 <= p["demo_success"] <= 1.0 for p in pts)  # each snapshot also ran from its demos' states
+    first_demo = json.loads((place_sphere_demos / "manifest.json").read_text())["episodes"][0]["seed"]
+    res = json.loads((both / "step_0000010__PlaceSphere-v1__demo_states__n1.json").read_text())
+    assert [e["seed"] for e in res["episodes"]] == [first_demo] and "demo states |" in (both / "curve.md").read_text()
 
 
 def test_the_budget_names_the_model(place_sphere_demos, tmp_path):
