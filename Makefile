@@ -21,8 +21,10 @@ DEMO_OUT := outputs/demo
 demo: setup
 	$(BIN)/scvla pipeline --out $(DEMO_OUT)
 
+# Both cores: two pytest-xdist workers, each with its own session fixtures (the demos it plans once).
+TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 # The fast loop while editing: no simulator, no training (under a minute). Tiers: unit, sim, e2e (pyproject.toml).
 test-unit: setup
