@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 from pathlib import Path
 
@@ -35,9 +36,17 @@ def demo_root(tmp_path_factory) -> Path:
     """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task."""
     # SCVLA_TEST_DEMO_CACHE=/some/dir reuses demos across local runs (CI always makes them afresh).
     cache = os.environ.get("SCVLA_TEST_DEMO_CACHE")
-    root = Path(cache) if cache else tmp_path_factory.mktemp("demos")
-    for task in PAPER_TASK_SPECS:
-        make_demos(DemoConfig(task=task, num=2, out=root / task, workers=2), progress=False)
+    if cache:
+        root = Path(cache)
+    elif os.environ.get("PYTEST_XDIST_WORKER"):  # `make test`'s workers share one set, planned by the first
+        root = tmp_path_factory.getbasetemp().parent / "shared_demos"
+    else:
+        root = tmp_path_factory.mktemp("demos")
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other worker waits, then finds every set finished (make_demos resumes)
+        for task in PAPER_TASK_SPECS:
+            make_demos(DemoConfig(task=task, num=2, out=root / task, workers=2), progress=False)
     return root
 
 
