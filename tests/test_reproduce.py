@@ -204,3 +204,14 @@ def test_a_profile_whose_recipe_adds_state_noise_trains_and_refines_bases_in_the
     assert res.argv[res.argv.index("--base") + 1] == "runs/base/StackCube-v1__full__s42__noise0.1/checkpoint"
     assert "__b42__noise0.1__e" in res.argv[res.argv.index("--out") + 1]
     assert stages["eval-residual/StackCube-v1/full/b42"].expect["policy.base_state_noise"] == 0.1
+
+
+def test_the_relative_state_group_is_beyond_the_paper_and_only_runs_when_named():
+    assert not any("/relative" in s.name for s in build_plan(ReproduceConfig(profile="cpu")))
+    stages = build_plan(ReproduceConfig(profile="cpu", only=("relative",), tasks="StackCube-v1"))
+    train = next(s for s in stages if s.name == "train-base/StackCube-v1/full/s43/relative")
+    assert train.argv[train.argv.index("--data.state-features") + 1] == "relative"
+    ev = next(s for s in stages if s.name == "eval-base/StackCube-v1/no_both/s44/relative")
+    assert ev.argv[ev.argv.index("--checkpoint") + 1] == "runs/base/StackCube-v1__no_both__s44__relative/checkpoint"
+    assert ev.argv[ev.argv.index("--out") + 1] == "results/base_cpu_relative/StackCube-v1__no_both__s44.json"
+    assert ev.expect["policy.state_features"] == "relative"

@@ -44,7 +44,10 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative")
+PAPER_GROUPS = GROUPS[:5]
+"""The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
+`--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named."""
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 
 
@@ -54,8 +57,8 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines"], ...] = GROUPS
-    """Groups of runs to include."""
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative"], ...] = PAPER_GROUPS
+    """Groups of runs to include (default: the paper's; `relative` is beyond the paper)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -107,24 +110,30 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                                                                                   "manifest.json"], owned=False))
         return f"demos/{t}"
 
-    def base(t: str, ablation: str, seed: int = 42) -> str:
+    def base(t: str, ablation: str, seed: int = 42, features: str = "raw") -> str:
         needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
-        run = base_run_dir(t, ablation, seed, noise)
-        name = f"train-base/{t}/{ablation}/s{seed}"
+        run = base_run_dir(t, ablation, seed, noise, features)
+        name = f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}")
+        extra = [] if features == "raw" else ["--data.state-features", features]
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
-                         "--seed", str(seed), "--no-progress"],
+                         "--seed", str(seed), *extra, "--no-progress"],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False,
                   expect={"steps": base_steps}))
         return name
 
-    def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42) -> None:
-        trained = base(t, ablation, seed)
+    def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw") -> None:
+        trained = base(t, ablation, seed, features)
         on = on or t
-        out = res_base / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
-        add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else ""), trained,
-                  base_run_dir(t, ablation, seed, noise) / "checkpoint", on, out, prof,
-                  {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
-                   "policy.state_noise": noise}, assume={"policy.state_noise": 0.0}))
+        folder = res_base if features == "raw" else Path(f"{res_base}_{features}")
+        out = folder / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
+        expect = {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
+                  "policy.state_noise": noise}
+        if features != "raw":
+            expect["policy.state_features"] = features
+        add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else "")
+                  + ("" if features == "raw" else f"/{features}"), trained,
+                  base_run_dir(t, ablation, seed, noise, features) / "checkpoint", on, out, prof,
+                  expect, assume={"policy.state_noise": 0.0}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
         trained = base(t, "full", seed)
@@ -181,6 +190,10 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             elif group == "baselines":
                 baseline(t, "diffusion")
                 baseline(t, "act")
+            elif group == "relative":  # beyond the paper: the same rows on relative state features
+                for seed in prof.seeds:
+                    eval_base(t, "no_both", seed=seed, features="relative")
+                    eval_base(t, "full", seed=seed, features="relative")
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
@@ -299,4 +312,4 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     return stages
 
 
-__all__ = ["GROUPS", "ReproduceConfig", "adopt_existing", "build_plan", "demo_set_notes", "run_reproduce"]
+__all__ = ["GROUPS", "PAPER_GROUPS", "ReproduceConfig", "adopt_existing", "build_plan", "demo_set_notes", "run_reproduce"]
