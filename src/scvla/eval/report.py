@@ -148,7 +148,9 @@ def build_tables(results: list[dict]) -> str:
         for c in comps:
             ln = ("-" if c["length_diff"] is None else f"{c['length_diff']:+.1f} [{c['length_ci95'][0]:+.1f}, "
                   f"{c['length_ci95'][1]:+.1f}], p {_p(c['length_p_value'])} ({c['length_pairs']})")
-            lines.append(f"| {c['a']} vs {c['b']}: {c['claim']} | {SHORT[c['task']]} | {c['diff']:+.2f} | "
+            extra = c.get("setting", "").split(", ", 1)[1] if ", " in c.get("setting", "") else ""
+            claim = c["claim"] + (f" ({extra})" if extra else "")  # rows made under another setting say which
+            lines.append(f"| {c['a']} vs {c['b']}: {claim} | {SHORT[c['task']]} | {c['diff']:+.2f} | "
                          f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] | {c['p_value']:.3f} | {c['seeds']} | "
                          f"**{c['verdict']}** | {ln} |")
     else:

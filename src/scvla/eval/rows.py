@@ -308,7 +308,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                 lengths = paired_length(sa, rb.seeds) or dict(length_diff=None, length_ci95=None,
                                                                      length_p_value=None, length_pairs=0)
                 out.append(dict(a=name_of(*a), b=name_of(*b), task=task, profile=profile, claim=claim, **c,
-                                **lengths))
+                                **lengths, setting=setting))
     return out, refused
 
 
