@@ -458,3 +458,36 @@ def test_relative_state_rows_stand_apart_paired_with_their_raw_twin_and_show_the
     (gap,) = summary["generalisation_gap"]
     assert gap["demo_states"] == 1.0 and gap["new_states"] == pytest.approx(5 / 6)
     assert gap["gap"] == pytest.approx(1 / 6) and "Generalisation: the demos' own initial states" in text
+
+
+def test_table8_runs_stand_apart_paired_with_their_own_bases_per_base_and_pooled(tmp_path):
+    """results/oar_table8/: each OAR run against its base's 100-episode re-evaluation, never in Table 1's rows."""
+    root = tmp_path / "results"
+    rng = __import__("numpy").random.default_rng(0)
+    table1 = _result("PlaceSphere-v1", "full", [1, 1], [130, 128])
+    table1["policy"].update(train_seed=42, weights_hash="sha256:b42")
+    _write(root, "base_cpu/PlaceSphere-v1__full__s42.json", table1)
+    for seed in (42, 43):
+        ok = [bool(x) for x in rng.random(100) < 0.95]
+        base = _result("PlaceSphere-v1", "full", ok, [130 + int(x) for x in rng.integers(-5, 5, 100)])
+        base["policy"].update(train_seed=seed, weights_hash=f"sha256:b{seed}")
+        oar = _residual("PlaceSphere-v1", "full", 500_000, ok, [[1000.0, 1.0, 120.0]])
+        oar["episodes"] = [dict(e, length=e["length"] - 15) for e in base["episodes"]]  # 15 steps shorter each
+        oar["policy"].update(train_seed=seed, base_weights_hash=f"sha256:b{seed}", budget="paper", batch_size=256,
+                             learner="async")
+        _write(root, f"oar_table8/PlaceSphere-v1__base__s{seed}.json", base)
+        _write(root, f"oar_table8/PlaceSphere-v1__full__b{seed}.json", oar)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    comps = summary["oar_table8"]
+    assert [c["base_seeds"] for c in comps] == [[42], [43], [42, 43]]
+    for c in comps:
+        assert c["length_diff"] == pytest.approx(-15) and c["diff"] == 0 and c["verdict"] == "not shown"
+        assert c["length_rel"] == pytest.approx(-15 / c["base_length_on_pairs"])
+        assert c["shorter_verdict"] == "reproduced" and (c["batch_size"], c["learner"]) == (256, "async")
+    assert "## OAR at Table 8's env steps" in text and "| PlaceSphere | 42, 43 | 500,000 | 256 | async |" in text
+    # the 100-episode base re-evaluations do not join Table 1's row of seed 42 (n stays 2)
+    row = next(r for r in summary["rows"] if r["method"] == "spi" and r["task"] == "PlaceSphere-v1")
+    assert row["episodes"] == 2 and row["sources"] == ["base_cpu/PlaceSphere-v1__full__s42.json"]
+    assert not any(r["scope"].startswith("per-task, paper") for r in summary["rows"])
+    assert (root / "figures" / "table8_PlaceSphere-v1.png").exists()

@@ -89,7 +89,8 @@ def _bare_rate(task: str, n: int, max_episode_steps: int, seed: int = 0) -> floa
     return rate
 
 
-def _loop_rate(cfg: RLBenchConfig, base: Path, workers: int, updates: bool, root: Path) -> float:
+def _loop_rate(cfg: RLBenchConfig, base: Path, workers: int, updates: bool, root: Path,
+               learner: str = "sync") -> float:
     from scvla.train.residual import TrainResidualConfig, train_residual
 
     from scvla.rl import sac_config_for
@@ -97,10 +98,10 @@ def _loop_rate(cfg: RLBenchConfig, base: Path, workers: int, updates: bool, root
     sac = sac_config_for(cfg.task, cfg.budget)
     # with updates: from the first full batch on, at the budget's batch size / UTD / frequency; without: none
     starts = max(sac.algo.batch_size, sac.algo.training_freq) if updates else cfg.steps
-    tr = TrainResidualConfig(base=base, task=cfg.task, budget=cfg.budget, out=root / f"w{workers}_u{int(updates)}",
+    tr = TrainResidualConfig(base=base, task=cfg.task, budget=cfg.budget, out=root / f"w{workers}_u{int(updates)}_{learner}",
                              num_envs=workers, total_steps=cfg.steps, learning_starts=starts, exploration_steps=0,
                              eval_episodes=1, eval_every=10 * cfg.steps, max_episode_steps=cfg.max_episode_steps,
-                             save_buffer=False, progress=False)
+                             save_buffer=False, progress=False, learner=learner)
     train_residual(tr)
     return json.loads((tr.run_dir() / "train_summary.json").read_text())["env_steps_per_s"]
 
@@ -155,6 +156,10 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
         res[f"train_x{w}_steps_per_s"] = rate
         print(f"training (collection + SAC updates, batch {algo.batch_size}, UTD {algo.utd}), {w} worker(s): "
               f"{rate:.1f} steps/s   ratio to bare {rate / res['bare_steps_per_s']:.2f}", flush=True)
+        rate = _loop_rate(cfg, base, w, updates=True, root=Path(tmp), learner="async")
+        res[f"train_async_x{w}_steps_per_s"] = rate
+        print(f"training with --learner async (updates in a learner process), {w} worker(s): {rate:.1f} steps/s   "
+              f"x{rate / res[f'train_x{w}_steps_per_s']:.2f} the sync loop", flush=True)
     if len(cfg.workers) >= 2:
         lo, hi = min(cfg.workers), max(cfg.workers)
         res["collect_scaling"] = res[f"collect_x{hi}_steps_per_s"] / res[f"collect_x{lo}_steps_per_s"]
@@ -180,22 +185,29 @@ def run_rl_bench(cfg: RLBenchConfig) -> dict:
         res[f"bound2_steps_per_s_batch{bs}"] = min(2.0 / (collect_s + upd_s), 1.0 / upd_s)
     b1, b2 = res[f"bound1_steps_per_s_batch{algo.batch_size}"], res[f"bound2_steps_per_s_batch{algo.batch_size}"]
     res["bound2_over_train"] = b2 / res[f"train_x{w}_steps_per_s"]
+    res["bound2_over_train_async"] = b2 / res[f"train_async_x{w}_steps_per_s"]
     print(f"bound with the base policy (collect step + SAC updates, batch {algo.batch_size}): one core {b1:.1f}, "
-          f"two cores {b2:.1f} steps/s; the loop ({w} worker(s)) runs at {res[f'train_x{w}_steps_per_s']:.1f}: "
-          f"two-core bound / loop = {res['bound2_over_train']:.2f}x (target <= 1.3x)")
+          f"two cores {b2:.1f} steps/s; the loop ({w} worker(s)) runs at {res[f'train_x{w}_steps_per_s']:.1f} (sync) "
+          f"and {res[f'train_async_x{w}_steps_per_s']:.1f} (async): two-core bound / loop = "
+          f"{res['bound2_over_train']:.2f}x sync, {res['bound2_over_train_async']:.2f}x async (target <= 1.3x)")
     from scvla.rl.config import TABLE8
 
     total = TABLE8[cfg.task][0] if cfg.task in TABLE8 else None  # (total, starts, exploration, scales)
     if total:
-        loop = res[f"train_x{w}_steps_per_s"]
-        # at batch 1024: the same loop, with the update's extra cost per env step added
-        extra = (res["update_ms_batch1024"] - res[f"update_ms_batch{algo.batch_size}"]) * algo.utd / 1e3
-        loop1024 = 1.0 / (1.0 / loop + extra)
         res["table8_total_steps"] = total
-        res["table8_hours"] = {f"batch{algo.batch_size}": total / loop / 3600, "batch1024": total / loop1024 / 3600}
-        print(f"a Table 8 run of {cfg.task} ({total:,} env steps) on this machine: "
-              f"{res['table8_hours'][f'batch{algo.batch_size}']:.1f} h at batch {algo.batch_size}, "
-              f"{res['table8_hours']['batch1024']:.1f} h at the paper's batch 1024 (this loop, {w} worker(s))")
+        res["table8_hours"], res["table8_hours_async"] = {}, {}
+        for key, loop in (("table8_hours", res[f"train_x{w}_steps_per_s"]),
+                          ("table8_hours_async", res[f"train_async_x{w}_steps_per_s"])):
+            # at batch 1024: the sync loop with the update's extra cost per env step added; the async loop is
+            # bound by its learner there, so its rate scales with the update cost
+            extra = (res["update_ms_batch1024"] - res[f"update_ms_batch{algo.batch_size}"]) * algo.utd / 1e3
+            loop1024 = (1.0 / (1.0 / loop + extra) if key == "table8_hours"
+                        else loop * res[f"update_ms_batch{algo.batch_size}"] / res["update_ms_batch1024"])
+            res[key] = {f"batch{algo.batch_size}": total / loop / 3600, "batch1024": total / loop1024 / 3600}
+        for key, name in (("table8_hours", "sync"), ("table8_hours_async", "--learner async")):
+            print(f"a Table 8 run of {cfg.task} ({total:,} env steps) on this machine, {name}: "
+                  f"{res[key][f'batch{algo.batch_size}']:.1f} h at batch {algo.batch_size}, "
+                  f"{res[key]['batch1024']:.1f} h at the paper's batch 1024 ({w} worker(s))")
     if cfg.out:
         write_json_atomic(cfg.out, res)
     return res

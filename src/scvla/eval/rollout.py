@@ -393,6 +393,7 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     base_weights_hash=res.base_weights_hash,
                     guidance=res.guidance,
                     residual_scale_eval=res.scale(), train_code=t.code, tasks=info.tasks,
+                    batch_size=res.sac.get("batch_size"), learner=res.train_cfg.get("learner", "sync"),
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, weights=info.spi.weights, weights_hash=weights_hash(info.folder), steps=t.step,

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from scvla.data.shipped import shipped_hash
-from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats
+from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats, verdict
 from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
 from scvla.profiles import PROFILES
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
@@ -361,6 +361,54 @@ def summary(results: list[dict]) -> dict:
     comps, refused = comparisons(rows)
     return dict(rows=out_rows, comparisons=comps + recipe_comparisons(rows), refused=refused,
                 generalisation_gap=generalisation_gap(results))
+
+
+TABLE8_FOLDER = "oar_table8"  # `scvla reproduce --only table8`: OAR at Table 8's env steps, beside its bases
+
+
+def in_tables(r: dict) -> bool:
+    """False for the Table 8 budget study, whose base re-evaluations (100 episodes) would otherwise join the
+    Table 1 rows as extra results of the same seeds; `table8_comparisons` reads it on its own."""
+    return Path(r["_path"]).parts[0] != TABLE8_FOLDER
+
+
+def table8_comparisons(results: list[dict]) -> list[dict]:
+    """OAR at Table 8's env steps against the very base it refines, on the same test episodes: per base (a claim
+    about that checkpoint) and pooled over the bases (a claim about the method, two seeds or more). Success and
+    the length on the episodes both succeed in (the paper's Table 2: PlaceSphere 128 -> 110 steps, -14%)."""
+    study = [r for r in results if not in_tables(r) and is_final(r)]
+    by_task: dict[str, dict[str, dict[int, dict]]] = defaultdict(lambda: defaultdict(dict))
+    for r in study:
+        kind = r["policy"].get("kind")
+        if kind in ("spi", "residual"):
+            by_task[r["task"]][kind][seed_result(r).train_seed] = r
+    out = []
+    for task, kinds in sorted(by_task.items()):
+        pairs = [(s, kinds["residual"][s], kinds["spi"][s]) for s in sorted(kinds["residual"])
+                 if s in kinds["spi"] and same_base_weights(kinds["residual"][s], kinds["spi"][s])]
+        groups = [([s], [(oar, base)]) for s, oar, base in pairs]
+        if len(pairs) >= 2:
+            groups.append(([s for s, _, _ in pairs], [(oar, base) for _, oar, base in pairs]))
+        for seeds, rs in groups:
+            a, b = [seed_result(o) for o, _ in rs], [seed_result(x) for _, x in rs]
+            c = paired_comparison(a, b, min_seeds=1 if len(seeds) == 1 else 2)
+            if c is None:
+                continue
+            lengths = paired_length(a, b) or dict(length_diff=None, length_ci95=None, length_p_value=None,
+                                                 length_pairs=0)
+            both = [(sa.length[e], sb.length[e]) for sa, sb in zip(a, b) for e in sa.success
+                    if e in sb.success and sa.success[e] and sb.success[e]]
+            base_len = float(sum(x for _, x in both) / len(both)) if both else None
+            rel = (lengths["length_diff"] / base_len) if base_len and lengths["length_diff"] is not None else None
+            lo_hi = lengths["length_ci95"]
+            shorter = (verdict(-lo_hi[1], -lo_hi[0], lengths["length_p_value"], len(seeds),
+                               1 if len(seeds) == 1 else 2) if lo_hi else "not shown")
+            oar = rs[0][0]["policy"]
+            out.append(dict(task=task, base_seeds=seeds, steps=oar.get("steps"), batch_size=oar.get("batch_size"),
+                            learner=oar.get("learner", "sync"), **c, **lengths, base_length_on_pairs=base_len,
+                            length_rel=rel, shorter_verdict=shorter,
+                            sources=[x["_path"] for pair in rs for x in pair]))
+    return out
 
 
 def is_final(r: dict) -> bool:

@@ -58,6 +58,9 @@ class PipelineConfig:
     """Render one rollout of the final policy (mp4; a PNG strip without an mp4 writer)."""
     dry_run: bool = False
     """Print the stages and whether each is cached, then stop."""
+    progress: bool = True
+    """Progress bars of the stages, where they run one at a time on a terminal (their stage keys and cached
+    results do not depend on it: stages are recorded with --no-progress)."""
 
     def __post_init__(self):
         resolve_tasks(self.task)  # a wrong task name fails here, in one line
@@ -236,7 +239,7 @@ def write_report(cfg: PipelineConfig, stages: list[Stage]) -> Path:
 
 def run_pipeline(cfg: PipelineConfig) -> Path | None:
     stages = plan(cfg)
-    runner = StageRunner(cfg.out / "stages.json", jobs=1)
+    runner = StageRunner(cfg.out / "stages.json", jobs=1, progress=cfg.progress)
     if cfg.dry_run:
         assign_keys(stages)
         for i, s in enumerate(stages, 1):

@@ -14,6 +14,10 @@ Groups (`--only`):
                with a constant guidance weight, next to the full OAR run (Fig. 6)
     baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
                isolated LeRobot venv: `make lerobot-env`), evaluated by the same harness (Tables 1 and 2)
+    table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
+               the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
+               row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
+               of its base, paired by seed, into results/oar_table8/ (about 1.5 h of both cores a run)
 
 Profiles: `paper` uses the paper's budgets (Stage I 50k steps; Stage II Table 8's 0.5M-3M env steps;
 sized for a GPU); `cpu` what fits a 2-core machine (Stage I 12k steps of the 1.6M-parameter DiT,
@@ -44,11 +48,16 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "table8")
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named."""
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
+TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
+TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
+# Table 8's schedule (`--budget paper`) with what this machine changes: batch 256 (1024's updates cost ~3x), the
+# updates in a learner process (`--learner async`), 20 development episodes per in-training evaluation (50k apart).
+TABLE8_FLAGS = ["--budget", "paper", "--batch-size", "256", "--learner", "async", "--eval-episodes", "20"]
 
 
 @dataclass(frozen=True)
@@ -57,12 +66,15 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative"], ...] = PAPER_GROUPS
-    """Groups of runs to include (default: the paper's; `relative` is beyond the paper)."""
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "table8"], ...] = PAPER_GROUPS
+    """Groups of runs to include (default: the paper's; `relative` is beyond the paper, `table8` a long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
     """Stages run at once (one torch thread each); with > 1 each stage logs to runs/reproduce_<profile>/logs/."""
+    progress: bool = True
+    """Progress bars of the stages, where they run one at a time on a terminal (their stage keys and cached
+    results do not depend on it: stages are recorded with --no-progress)."""
     dry_run: bool = False
     """Print every stage with its state (done / todo / changed) and stop."""
     report: bool = True
@@ -79,8 +91,9 @@ class ReproduceConfig:
 
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
-          expect: dict[str, object], assume: dict[str, object] | None = None) -> Stage:
-    return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(prof.episodes),
+          expect: dict[str, object], assume: dict[str, object] | None = None, episodes: int | None = None) -> Stage:
+    episodes = prof.episodes if episodes is None else episodes
+    return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(episodes),
                         "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False,
                  expect=expect, assume=assume or {})
 
@@ -157,6 +170,23 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                    "policy.guidance": DEFAULT_GUIDANCE, "policy.base_state_noise": noise},
                   assume={"policy.guidance": REFERENCE_GUIDANCE, "policy.base_state_noise": 0.0}))
 
+    def oar_table8(t: str, seed: int) -> None:
+        """OAR at Table 8's env steps (TABLE8_FLAGS) on the profile's base, and both evaluated on 100 test episodes."""
+        trained = base(t, "full", seed)
+        ckpt = base_run_dir(t, "full", seed, noise) / "checkpoint"
+        run = Path("runs/residual") / f"{t}__full__b{seed}{base_run_tag(noise)}__e{SPI_EXECUTE}__table8__s0"
+        out = Path("results/oar_table8")
+        add(Stage(f"train-residual/{t}/table8/b{seed}",
+                  ["train-residual", "--base", str(ckpt), "--task", t, *TABLE8_FLAGS, "--execute", str(SPI_EXECUTE),
+                   "--out", str(run), "--no-progress"],
+                  [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False,
+                  expect={"steps": TABLE8[t][0]}))
+        add(_eval(f"eval-base/{t}/table8/s{seed}", trained, ckpt, t, out / f"{t}__base__s{seed}.json", prof,
+                  {"policy.steps": base_steps, "config.execute": SPI_EXECUTE}, episodes=TABLE8_EPISODES))
+        add(_eval(f"eval-residual/{t}/table8/b{seed}", f"train-residual/{t}/table8/b{seed}", run / "checkpoint", t,
+                  out / f"{t}__full__b{seed}.json", prof,
+                  {"policy.steps": TABLE8[t][0], "config.execute": SPI_EXECUTE}, episodes=TABLE8_EPISODES))
+
     def baseline(t: str, policy: str) -> None:
         short = {"diffusion": "dp", "act": "act"}[policy]
         run = Path("runs/lerobot") / f"{t}__{short}__s42"
@@ -190,6 +220,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             elif group == "baselines":
                 baseline(t, "diffusion")
                 baseline(t, "act")
+            elif group == "table8" and t in TABLE8_TASKS:
+                for seed in prof.oar_base_seeds:
+                    oar_table8(t, seed)
             elif group == "relative":  # beyond the paper: the same rows on relative state features
                 for seed in prof.seeds:
                     eval_base(t, "no_both", seed=seed, features="relative")
@@ -292,7 +325,8 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
         print(line)
     root = Path(f"runs/reproduce_{cfg.profile}")
     adopt = functools.partial(adopt_existing, demos=PROFILES[cfg.profile].reproduce.demos)
-    runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt)
+    runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt,
+                         progress=cfg.progress)
     if cfg.dry_run:
         assign_keys(stages)
         needed = runner.needed(stages)  # records adoptions of earlier results, runs nothing

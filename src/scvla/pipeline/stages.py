@@ -113,13 +113,14 @@ def _stop_on_sigterm():
 class StageRunner:
     def __init__(self, state_file: Path, jobs: int = 1, log_dir: Path | None = None,
                  adopt: Callable[[Stage], bool] | None = None, env: dict | None = None,
-                 program: list[str] | None = None):
+                 program: list[str] | None = None, progress: bool = False):
         self.state_file = Path(state_file)
         self.jobs = max(1, jobs)
         self.log_dir = Path(log_dir) if log_dir else self.state_file.parent / "logs"
         self.adopt = adopt
         self.env = env
         self.program = program or [sys.executable, "-m", "scvla.cli"]  # tests pass a stand-in
+        self.progress = progress  # stages are defined with --no-progress; one at a time on a terminal: bars on
         self.state = self._load()
 
     def _load(self) -> dict:
@@ -198,8 +199,15 @@ class StageRunner:
                         p.unlink()
             self.state.pop(s.name, None)
 
+    def argv_to_run(self, s: Stage, log: Path | None) -> list[str]:
+        """The stage's argv as it runs: its --no-progress turned into --progress where bars can be seen (the key
+        hashes the argv as defined, so a cached stage stays cached either way)."""
+        if not self.progress or log is not None:
+            return list(s.argv)
+        return ["--progress" if a == "--no-progress" else a for a in s.argv]
+
     def _spawn(self, s: Stage, log: Path | None) -> subprocess.Popen:
-        cmd = [*self.program, *s.argv]
+        cmd = [*self.program, *self.argv_to_run(s, log)]
         env = {**os.environ, **(self.env or {})}
         if log is None:
             return subprocess.Popen(cmd, env=env)

@@ -63,11 +63,13 @@ from scvla.provenance import code_version
 from scvla.rl import (ReplayBuffer, ResidualSchedule, SACAgent, SACConfig, final_reward, get_eta_schedule,
                       guidance_reward, rotate_to_world, sac_config_for)
 from scvla.rl.config import TABLE8
+from scvla.rl.learner import LEARNERS, AsyncLearner, train_round
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, GUIDE_ORIGINS, file_name, reward_variant, trained_guidance
 from scvla.runfolder.diagnostics import Diagnostics, plot_diagnostics
 from scvla.runfolder.runlog import RunLog
 from scvla.rl.sac import imagination_obs_stats
 
+COLLECT_STREAM = 0x5EED  # --learner async: the loop's residual samples are seeded apart from the learner's
 SAC_OVERRIDES = ("total_steps", "learning_starts", "exploration_steps", "residual_scale_train",
                  "residual_scale_eval", "batch_size", "utd", "training_freq", "buffer_size", "w_guide")
 PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
@@ -133,6 +135,10 @@ class TrainResidualConfig:
     residual_hold: bool = False
     """Beyond the paper: one residual per base chunk, held for its executed actions, learned from chunk-level
     (semi-MDP) targets (`SACAlgorithm.residual_hold`; 'paper' recipe: off)."""
+    learner: Literal["sync", "async"] = "sync"
+    """Where the SAC updates run (`scvla.rl.learner`): 'sync', in the loop between collection periods (the paper's
+    schedule); 'async', in a learner process beside the loop, so collection and updates use two cores; collection
+    then runs one training period (training_freq transitions) behind the updates."""
     residual_scale_rule: Literal["table8", "spread"] = "table8"
     """Where the residual scales come from: Table 8, or the base's demo action spread (tasks outside Table 8: always
     spread); --residual-scale-train / --residual-scale-eval override either."""
@@ -173,6 +179,7 @@ class TrainResidualConfig:
         checks.in_range("--execute", self.execute, 1, 16, hi_open=False)  # 16: the chunk length
         checks.one_of("--r-env", self.r_env, ["normalized_dense", "sparse"])
         checks.one_of("--guide-origin", self.guide_origin, list(GUIDE_ORIGINS))
+        checks.one_of("--learner", self.learner, list(LEARNERS))
         for f in ("eval_every", "eval_episodes", "ckpt_every", "max_episode_steps"):
             checks.at_least(_flag(f), getattr(self, f), 1)
         checks.at_least("--num-threads", self.num_threads, 0)
@@ -356,9 +363,15 @@ class OnlineRefinement:
         self.eval_env: ScvlaEnv | None = None
         self.last_eval: dict | None = None
         self.start = 0
+        self.learner: AsyncLearner | None = None  # --learner async: the updates run there
+        if cfg.learner == "async":  # the loop's residual samples get their own stream, the learner keeps the agent's
+            self.collect_generator = torch.Generator().manual_seed(sac.seed + COLLECT_STREAM)
+            self.policy.generator = self.collect_generator
 
     def restore(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
+        if self.cfg.learner == "async":
+            self.collect_generator.set_state(state["collect_generator"])
         self.base.generator.set_state(state["base_generator"])
         torch.set_rng_state(state["torch_rng"])
         if state["buffer"] is not None:
@@ -368,6 +381,12 @@ class OnlineRefinement:
         self.next_train, self.next_eval, self.next_ckpt = state["next_train"], state["next_eval"], state["next_ckpt"]
         self.ep_index = [k + 1 for k in state["ep_index"]]  # episodes in flight are dropped ...
         self.rb.end_episodes_in_flight()  # ... so no n-step window runs from them into the new ones
+
+    def start_learner(self, obs_stats) -> None:
+        """--learner async: the learner process, from the agent and buffer as they are now (fresh or restored)."""
+        if self.cfg.learner == "async":
+            self.learner = AsyncLearner(self.sac, obs_stats, self.rb.capacity, self.agent.state_dict(),
+                                        self.rb.state_dict())
 
     def open_logs(self, resumed: bool) -> None:
         from tqdm import tqdm
@@ -396,13 +415,17 @@ class OnlineRefinement:
             return
         p = self.pending
         o_w_next, a_base_next = self.policy.next_inputs(self.obs)
-        self.rb.add(p.o_w, p.a_base, p.a_res, p.reward, o_w_next, a_base_next, p.terminated.astype(np.float32),
-                    lam=np.full(self.n, p.lam), ended=p.ended.astype(np.float32),
-                    decision=p.decision.astype(np.float32))
+        row = dict(obs=p.o_w, a_base=p.a_base, a_res=p.a_res, reward=p.reward, next_obs=o_w_next,
+                   a_base_next=a_base_next, terminated=p.terminated.astype(np.float32), lam=np.full(self.n, p.lam),
+                   ended=p.ended.astype(np.float32), decision=p.decision.astype(np.float32))
+        self.rb.add(**row)
+        if self.learner is not None:
+            self.learner.add(**row)  # its copy of the buffer gets the same rows, in the same order
         self.pending = None
 
     def evaluate(self) -> None:
         t_eval = time.time()
+        self.sync_learner()  # the actor of every round submitted so far
         if self.eval_env is None:
             self.eval_env = ScvlaEnv(self.env_cfg)
         self.last_eval = evaluate_live(self.eval_env, self.eval_policy, self.eval_episodes, self.cfg.execute,
@@ -416,12 +439,17 @@ class OnlineRefinement:
         if not done:
             while self.next_ckpt <= self.step:
                 self.next_ckpt += self.ckpt_every
+        agent, buffer_rng, extra = self.agent.state_dict(), self.rb.rng.bit_generator.state, {}
+        if self.learner is not None:  # the learner holds the agent that trains and the buffer's sampler
+            self.sync_learner()
+            agent, buffer_rng = self.learner.state()
+            extra = dict(collect_generator=self.collect_generator.get_state())
         train_state = dict(step=self.step, updates=self.updates, episodes=self.episodes, next_train=self.next_train,
                            next_eval=self.next_eval, next_ckpt=self.next_ckpt, ep_index=self.ep_index,
-                           agent=self.agent.state_dict(), base_generator=self.base.generator.get_state(),
+                           agent=agent, base_generator=self.base.generator.get_state(),
                            torch_rng=torch.get_rng_state(),
                            buffer=self.rb.state_dict() if self.cfg.save_buffer else None,
-                           buffer_rng=self.rb.rng.bit_generator.state)
+                           buffer_rng=buffer_rng, **extra)
         save_checkpoint(self.ckpt, self.agent.actor, dict(self.meta, step=self.step, updates=self.updates, done=done),
                         train_state)
 
@@ -475,25 +503,41 @@ class OnlineRefinement:
         self.ep_ret[i] = self.ep_env[i] = self.ep_guide[i] = self.ep_len[i] = 0.0
 
     def update(self) -> None:
+        """The rounds of SAC updates now due: run here (sync), or handed to the learner process (async) once it
+        has returned the previous ones, whose actor the next period then collects with."""
         algo = self.sac.algo
         if not self.schedule.updates_allowed(self.step):
             return
+        due = []
         while self.step >= self.next_train:
             self.next_train += algo.training_freq
             if len(self.rb) < algo.batch_size:
                 continue  # resumed without the buffer: refill first
-            round_stats: dict[str, list[float]] = {}
-            for _ in range(algo.updates_per_train):
-                batch = (self.rb.sample_decisions(algo.batch_size, algo.gamma) if algo.residual_hold
-                         else self.rb.sample(algo.batch_size, n_step=algo.n_step, gamma=algo.gamma))
-                stats = self.agent.update(batch,
-                                          lam=self.schedule.lam(self.step))
-                for k, v in stats.items():
-                    round_stats.setdefault(k, []).append(v)
-                self.updates += 1
-            self.log.scalars({k: float(np.mean(v)) for k, v in round_stats.items()}, self.step)
-            for name, key in (("qf_loss", "losses/qf_loss"), ("q_mean", "losses/qf1_values"), ("alpha", "losses/alpha")):
-                self.diag.add(name, round_stats[key])
+            due.append((self.step, self.schedule.lam(self.step)))
+        if not due:
+            return
+        self.updates += len(due) * algo.updates_per_train
+        if self.learner is None:
+            for step, lam in due:
+                self.log_round(step, train_round(self.agent, self.rb, algo, lam))
+            return
+        self.sync_learner()
+        self.learner.submit(due)
+
+    def sync_learner(self) -> None:
+        """--learner async: wait for the round in flight, log it and load its actor into the loop's policy."""
+        if self.learner is None:
+            return
+        result = self.learner.wait()
+        for step, stats in result.rounds:
+            self.log_round(step, stats)
+        if result.actor is not None:
+            self.agent.actor.load_state_dict(result.actor)
+
+    def log_round(self, step: int, round_stats: dict[str, list[float]]) -> None:
+        self.log.scalars({k: float(np.mean(v)) for k, v in round_stats.items()}, step)
+        for name, key in (("qf_loss", "losses/qf_loss"), ("q_mean", "losses/qf1_values"), ("alpha", "losses/alpha")):
+            self.diag.add(name, round_stats[key])
 
     def log_period(self) -> None:
         """Reward terms, schedule and speed (steps/s without evaluation time); the progress bar."""
@@ -515,6 +559,8 @@ class OnlineRefinement:
         self.bar.set_postfix(post, refresh=False)
 
     def close(self) -> None:
+        if self.learner is not None:
+            self.learner.close()
         self.bar.close()
         self.venv.close()
         if self.eval_env is not None:
@@ -603,6 +649,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
                            (eval_every, eval_episodes, ckpt_every))
     if state is not None:
         oar.restore(state)
+    oar.start_learner(obs_stats)
     run.mkdir(parents=True, exist_ok=True)
     oar.open_logs(resumed=state is not None)
     if oar.start == 0:
@@ -633,7 +680,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             oar.collect()
             oar.update()
             oar.log_period()
+        oar.checkpoint(done=True)  # (async: the learner's state, so before it closes)
     finally:
         oar.close()
-    oar.checkpoint(done=True)
     return oar.finish()
