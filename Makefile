@@ -21,10 +21,11 @@ DEMO_OUT := outputs/demo
 demo: setup
 	$(BIN)/scvla pipeline --out $(DEMO_OUT)
 
-# Both cores: two pytest-xdist workers, each with its own session fixtures (the demos it plans once).
+# Both cores: two pytest-xdist workers, each with its own session fixtures (the demos it plans once); the 20 slowest
+# tests are listed at the end, so every CI log shows where the suite's time goes.
 TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=20
 
 # The fast loop while editing: no simulator, no training (under a minute). Tiers: unit, sim, e2e (pyproject.toml).
 test-unit: setup
