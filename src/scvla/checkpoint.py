@@ -17,6 +17,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from scvla.errors import ScvlaError
+from scvla.io import on_fault
 
 CHECKPOINT_FORMAT = 1
 WEIGHTS, META, TRAIN_STATE = "model.safetensors", "config.json", "train_state.pt"
@@ -104,17 +105,21 @@ def commit_folder(tmp: Path, folder: Path) -> None:
 
 
 def save_checkpoint(folder: str | Path, model: torch.nn.Module, meta: dict, train_state: dict | None = None) -> Path:
+    """Weights, config.json and the training state (optimiser, generators, a replay buffer) as one folder,
+    committed whole: a fault (a full disk: safetensors, torch.save and json each fail their own way) leaves the
+    previous checkpoint in place, removes the partial one, and is one line naming `folder`."""
     folder = Path(folder)
-    tmp = new_temp_folder(folder)
-    try:
-        state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-        save_file(state, str(tmp / WEIGHTS))
-        (tmp / META).write_text(json.dumps(dict(meta, checkpoint_format=CHECKPOINT_FORMAT), indent=2))
-        if train_state is not None:
-            torch.save(train_state, tmp / TRAIN_STATE)
-        commit_folder(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    with on_fault(folder):
+        tmp = new_temp_folder(folder)
+        try:
+            state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+            save_file(state, str(tmp / WEIGHTS))
+            (tmp / META).write_text(json.dumps(dict(meta, checkpoint_format=CHECKPOINT_FORMAT), indent=2))
+            if train_state is not None:
+                torch.save(train_state, tmp / TRAIN_STATE)
+            commit_folder(tmp, folder)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return folder
 
 

@@ -23,8 +23,9 @@ import numpy as np
 
 from scvla import checks
 from scvla.baselines.lerobot_env import run_side
-from scvla.data.format import load_dataset_episodes
+from scvla.data.format import load_dataset_episodes, load_manifest
 from scvla.errors import ScvlaError
+from scvla.io import on_fault
 
 CONTROL_FPS = 20  # ManiSkill pd_ee_delta_pose: sim 100 Hz, control 20 Hz
 
@@ -50,6 +51,13 @@ class ExportLeRobotConfig:
         if len(set(map(Path, self.data))) != len(self.data):
             raise ScvlaError(f"--data {' '.join(map(str, self.data))}: a folder is given twice; pass each once")
         checks.output_path("--out", self.out, "dir")
+
+    def out_dir(self) -> Path:
+        """--out, or exports/lerobot/<task> (exports/lerobot/all for several tasks), named from the manifests."""
+        if self.out is not None:
+            return Path(self.out)
+        tasks = [load_manifest(f)["task"] for f in self.data]
+        return Path("exports/lerobot") / (tasks[0] if len(tasks) == 1 else "all")
 
 
 def episodes_npz(folders: list[Path], path: Path) -> tuple[list[str], int]:
@@ -80,21 +88,28 @@ def export_lerobot(cfg: ExportLeRobotConfig) -> Path:
         raise ScvlaError("no demo folder given: pass --data data/demos/<task> (one or more)")
     with tempfile.TemporaryDirectory(prefix="scvla-export-") as tmp:
         npz = Path(tmp) / "episodes.npz"
-        tasks, n = episodes_npz(folders, npz)
+        with on_fault(npz):
+            tasks, n = episodes_npz(folders, npz)
         name = tasks[0] if len(tasks) == 1 else "all"
-        out = Path(cfg.out or Path("exports/lerobot") / name)
+        out = cfg.out_dir()
         if out.exists() and not cfg.overwrite:
             raise ScvlaError(f"{out} already exists: pass --overwrite to replace it, or choose another --out")
         repo_id = cfg.repo_id or f"scvla/{name}"
         out.parent.mkdir(parents=True, exist_ok=True)
         staging = out.parent / f".{out.name}.partial"
         shutil.rmtree(staging, ignore_errors=True)
-        res = run_side("dataset_io.py", "write", npz, staging, repo_id, CONTROL_FPS)
+        try:
+            with on_fault(staging):  # LeRobot's writer runs in its own venv: its fault comes back as its last line
+                res = run_side("dataset_io.py", "write", npz, staging, repo_id, CONTROL_FPS)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)  # half an export is never left for a reader
+            raise
         if res["episodes"] != n:
             raise ScvlaError(f"LeRobot wrote {res['episodes']} episodes, expected {n}")
-        if out.exists():
-            shutil.rmtree(out)
-        staging.rename(out)
+        with on_fault(out):
+            if out.exists():
+                shutil.rmtree(out)
+            staging.rename(out)
     print(f"[export-lerobot] {', '.join(tasks)}: {res['episodes']} episodes, {res['frames']} frames -> {out} "
           f"(LeRobotDataset({repo_id!r}, root={str(out)!r}))")
     return out

@@ -5,16 +5,20 @@
     <run>/diagnostics.csv   one row per logging period (`scvla.runfolder.diagnostics`)
     <run>/tb/               TensorBoard: losses/..., charts/..., eval/..., diagnostics/..., hyperparameters
 
-Every CSV is append-only and flushed per row; a resumed run cuts each back to the resumed step and
+Every CSV is append-only and written a whole row at a time; a resumed run cuts each back to the resumed step and
 TensorBoard purges what came after it, so a resumed run's logs read as one run's.
 """
 
 from __future__ import annotations
 
 import csv
+import io
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
-from scvla.io import atomic_path
+from scvla.errors import ScvlaError
+from scvla.io import append_whole, atomic_path, on_fault
 from scvla.runfolder.diagnostics import FIELDS as DIAG_FIELDS
 from scvla.runfolder.diagnostics import FILE as DIAG_FILE
 
@@ -23,8 +27,41 @@ EPISODE_FIELDS = ("env_step", "episode", "env", "seed", "success", "length", "re
 EVAL_FIELDS = ("env_step", "episodes", "success_rate", "mean_length", "mean_length_success", "lam")
 
 
+class TensorBoard:
+    """torch's SummaryWriter, whose failures are one line naming its folder: its event writer is a thread that
+    meets a full disk first, and the writer raises that (OSError without a path) at the next call."""
+
+    def __init__(self, folder: Path, purge_step: int | None = None):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.folder = folder
+        with self._faults():
+            self.writer = SummaryWriter(str(folder), purge_step=purge_step)
+
+    @contextmanager
+    def _faults(self) -> Iterator[None]:
+        try:
+            with on_fault(self.folder):
+                yield
+        except OSError as e:  # another file-system error (tb/ made a file, say): still one line, not a traceback
+            raise ScvlaError(f"TensorBoard log {self.folder}: {e.strerror or e}: fix it (or delete {self.folder}) "
+                             "and re-run the same command") from e
+
+    def add_scalar(self, tag: str, value, step: int) -> None:
+        with self._faults():
+            self.writer.add_scalar(tag, value, step)
+
+    def add_text(self, tag: str, text: str) -> None:
+        with self._faults():
+            self.writer.add_text(tag, text)
+
+    def close(self) -> None:
+        with self._faults():
+            self.writer.close()
+
+
 class CsvLog:
-    """Append-only CSV, flushed per row; on resume, rows after the resumed step are dropped."""
+    """Append-only CSV, written per row; on resume, rows after the resumed step are dropped."""
 
     def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None):
         self.path, self.fields = path, fields
@@ -36,15 +73,24 @@ class CsvLog:
                 w.writeheader()
                 w.writerows(rows)
         new = not path.exists()
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fields)
+        with on_fault(path):
+            self.file = open(path, "ab", buffering=0)  # unbuffered: each row reaches the file whole, or not at all
         if new:
-            self.writer.writeheader()
-            self.file.flush()
+            self._append(None)
+
+    def _append(self, row: dict | None) -> None:
+        """One row (None: the header), cut off again if a fault (a full disk) stops it part-way."""
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, self.fields)
+        if row is None:
+            w.writeheader()
+        else:
+            w.writerow(row)
+        with on_fault(self.path):
+            append_whole(self.file, buf.getvalue().encode(), sync=False)
 
     def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
+        self._append(row)
 
     def close(self) -> None:
         self.file.close()
@@ -56,14 +102,12 @@ class RunLog:
     def __init__(self, run: Path, start: int, resumed: bool):
         import shutil
 
-        from torch.utils.tensorboard import SummaryWriter
-
         if not resumed:  # a fresh run: logs left by one killed before its first checkpoint belong to no checkpoint
             for name in ("episodes.csv", "eval.csv", DIAG_FILE):
                 (run / name).unlink(missing_ok=True)
             shutil.rmtree(run / "tb", ignore_errors=True)
         # Everything logged at step <= start came before that checkpoint: purge only what came after it.
-        self.tb = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
+        self.tb = TensorBoard(run / "tb", purge_step=start + 1 if start else None)
         cut = start if resumed else None
         self.episodes = CsvLog(run / "episodes.csv", EPISODE_FIELDS, cut)
         self.evals = CsvLog(run / "eval.csv", EVAL_FIELDS, cut)

@@ -344,11 +344,11 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     if rank == 0:
         import shutil
 
-        from torch.utils.tensorboard import SummaryWriter
+        from scvla.runfolder.runlog import TensorBoard
 
         if start == 0:  # a fresh run: events of one killed before its first checkpoint belong to no checkpoint
             shutil.rmtree(run / "tb", ignore_errors=True)
-        writer = SummaryWriter(str(run / "tb"), purge_step=start if start else None)
+        writer = TensorBoard(run / "tb", purge_step=start if start else None)
         if start == 0:
             writer.add_text("config", "```\n" + json.dumps(config_record, indent=2) + "\n```")
             print(f"[train-base] {', '.join(tasks)}: {len(train_idx)} train / {len(val_idx)} val frames, "
