@@ -32,10 +32,10 @@ from scvla.data.targets import delta_state
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.milestones import MilestoneTracker
 from scvla.envs.tasks import get_task
-from scvla.errors import ScvlaError
+from scvla.errors import ScvlaError, environment_fault, is_environment_fault
 from scvla.eval.factory import PolicySpec, build_policy
 from scvla.eval.stats import wilson_interval
-from scvla.io import write_json_atomic
+from scvla.io import atomic_path, write_json_atomic
 from scvla.policies.base import GRIPPER_MODES, RESIDUAL_DIRECTIONS, SPI_EXECUTE, ChunkExecutor, Policy
 from scvla.provenance import code_version, portable_path
 from scvla.runfolder.checkpoint_info import LEROBOT, RESIDUAL, SPI_BASE, CheckpointInfo, describe
@@ -123,6 +123,8 @@ def _worker(args: tuple, todo, done) -> None:
         for rec in _episodes(*args, iter(todo.get, None)):
             done.put(rec)
     except BaseException as e:  # noqa: BLE001 - the parent re-raises it
+        if is_environment_fault(e):  # a failing disk is the machine's, not the policy's: its one line, not ours
+            e = environment_fault(e, doing="reading")
         done.put(e if isinstance(e, ScvlaError) else ScvlaError(f"evaluation worker: {type(e).__name__}: {e}"))
 
 
@@ -414,18 +416,21 @@ def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, pa
     frames: list = []
     run_episode(env, policy, seed, execute, ds_horizon=ds_horizon, frames=frames)
     env.close()
-    if frames:
-        plt.imsave(path.with_name(path.stem + "_still.png"), frames[len(frames) // 2])
+    if frames:  # each file written whole or not at all (a full disk leaves no half video for a report to copy)
+        with atomic_path(path.with_name(path.stem + "_still.png")) as tmp:
+            plt.imsave(tmp, frames[len(frames) // 2], format="png")
     try:
         import imageio.v2 as imageio
 
-        imageio.mimsave(path, frames, fps=20)
+        with atomic_path(path, keep_suffix=True) as tmp:  # ffmpeg picks the container from the name
+            imageio.mimsave(tmp, frames, fps=20)
         return path
-    except Exception:
-        import matplotlib.pyplot as plt
-
+    except Exception as e:
+        if is_environment_fault(e):
+            raise
         picks = np.linspace(0, len(frames) - 1, 8).astype(int)
         strip = np.concatenate([frames[i] for i in picks], axis=1)
         png = path.with_suffix(".png")
-        plt.imsave(png, strip)
+        with atomic_path(png) as tmp:
+            plt.imsave(tmp, strip, format="png")
         return png
