@@ -44,7 +44,7 @@ from scvla.data.format import (
 from scvla.data.shipped import install_shipped, planned_note, shipped_folder
 from scvla.envs.factory import EnvConfig, ScvlaEnv, make_maniskill_env
 from scvla.envs.tasks import get_task, motion_planning_solutions
-from scvla.errors import ScvlaError
+from scvla.errors import EnvironmentFault, ScvlaError, environment_fault, is_environment_fault
 from scvla.io import append_jsonl, atomic_path, read_jsonl, write_json_atomic
 
 
@@ -174,7 +174,9 @@ class DemoWorker:
         with contextlib.redirect_stdout(io.StringIO()):
             try:
                 res = self.solve(self.plan_env, seed=seed, debug=False, vis=False)
-            except Exception:
+            except Exception as e:
+                if is_environment_fault(e):  # the planner writing its cache on a full disk: not the seed's failure
+                    raise
                 return False
         if res == -1:
             return False
@@ -234,6 +236,7 @@ def _to_numpy_tree(d):
 # One per worker process, built by its initializer: a Pool worker's state can live nowhere else, and the Pool
 # gives the per-seed processes (rgb), submission-order results and error transport `make_demos` relies on.
 DART_STREAM = 0xDA27  # the noise stream of an episode: np.random.default_rng([seed, DART_STREAM])
+FAULT = "environment_fault"  # a per-seed child's report of a full disk (or the like) instead of its record
 _WORKER: DemoWorker | None = None
 
 
@@ -269,7 +272,13 @@ def _run_seed(seed: int) -> dict:
         try:
             os.close(read_fd)
             with os.fdopen(write_fd, "wb") as f:
-                f.write(json.dumps(_WORKER.run(seed)).encode())
+                try:
+                    rec = _WORKER.run(seed)
+                except BaseException as e:
+                    if not is_environment_fault(e):
+                        raise
+                    rec = {FAULT: str(environment_fault(e))}  # the machine's fault, not the seed's: sent, not logged
+                f.write(json.dumps(rec).encode())
         except BaseException:  # noqa: BLE001 - reported to the parent as a failed attempt
             import traceback
 
@@ -284,7 +293,10 @@ def _run_seed(seed: int) -> dict:
     if status != 0 or not data:
         # A crash inside the planner or simulator (a segfault in the child) is a failed seed, not a failed run.
         return dict(seed=seed, planned=False, replayed=False, length=0, crashed=True)
-    return json.loads(data)
+    rec = json.loads(data)
+    if FAULT in rec:  # stops the run (the Pool hands it to make_demos): this seed is tried again on resume
+        raise EnvironmentFault(rec[FAULT])
+    return rec
 
 
 def _fork_per_seed(cfg: DemoConfig) -> bool:

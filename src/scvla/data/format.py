@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from scvla.errors import ScvlaError
+from scvla.errors import ScvlaError, is_environment_fault
 from scvla.io import atomic_path
 
 FORMAT_VERSION = 1
@@ -108,11 +108,14 @@ def save_episode_file(path: Path, ep: Episode) -> None:
 
 
 def load_episode_file(path: Path) -> Episode | None:
-    """The episode in `path`, or None if the file is unreadable (it is then re-made)."""
+    """The episode in `path`, or None if the file is unreadable (it is then re-made); a failing disk is raised,
+    not taken for a bad file."""
     try:
         with h5py.File(path, "r") as f:
             return read_episode(f["traj_0"])
-    except Exception:
+    except Exception as e:
+        if is_environment_fault(e) and Path(path).exists():
+            raise
         return None
 
 

@@ -23,7 +23,7 @@ import tempfile
 from pathlib import Path
 
 from scvla.data.format import MANIFEST_FILE, TRAJ_FILE, DemoHasher, load_dataset_episodes
-from scvla.errors import ScvlaError
+from scvla.errors import ScvlaError, environment_fault, is_environment_fault
 from scvla.io import write_json_atomic
 
 SHIPPED_ROOT = Path(__file__).resolve().parents[3] / "datasets"
@@ -87,6 +87,8 @@ def install_shipped(src: Path, folder: Path) -> Path:
             with lzma.open(src / PACKED) as f, open(staged / TRAJ_FILE, "wb") as out:
                 shutil.copyfileobj(f, out)
         except (OSError, lzma.LZMAError) as e:
+            if is_environment_fault(e):  # a full disk while unpacking: the shipped file is fine
+                raise environment_fault(e, folder / TRAJ_FILE) from e
             raise ScvlaError(f"{src / PACKED} is unreadable ({e}): restore it with `git checkout datasets/`, or plan "
                              "the demos here with `scvla demos --plan`") from None
         shutil.copyfile(src / MANIFEST_FILE, staged / MANIFEST_FILE)
