@@ -1,12 +1,21 @@
-"""The `scvla` command: one entry point, one sub-command per pipeline stage."""
+"""The `scvla` command: one entry point, one sub-command per pipeline stage.
+
+Exit codes: 0 done; 2 a user error (bad input, a folder another process is writing), one line; 75 an environment
+fault (a full disk, a quota, a read-only or failing disk, a permission taken away): one line, nothing finished
+lost, the same command re-run after the fix resumes; 130 interrupted.
+"""
 
 from __future__ import annotations
 
 import errno
 import os
 import sys
+import threading
+import typing
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
-from typing import Annotated, Literal, Union
+from pathlib import Path
+from typing import Annotated, Iterator, Literal, Union
 
 import tyro
 
@@ -18,10 +27,12 @@ from scvla.bench.rl_bench import RLBenchConfig, run_rl_bench
 from scvla.bench.serve_bench import ServeBenchConfig, run_serve_bench
 from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_manifest
-from scvla.errors import ScvlaError
+from scvla.errors import EXIT_CODE as FAULT_EXIT_CODE
+from scvla.errors import ScvlaError, environment_fault, is_environment_fault
 from scvla.eval.curve import CurveConfig, run_curve
 from scvla.eval.report import ReportConfig, write_report
 from scvla.eval.rollout import EvalConfig, run_eval
+from scvla.io import single_writer
 from scvla.pipeline.main_job import PipelineConfig, run_pipeline
 from scvla.pipeline.reproduce import ReproduceConfig, run_reproduce
 from scvla.serve.server import ServeConfig, run_server
@@ -179,9 +190,64 @@ Commands = Union[
 ]
 
 
-# Errors of the file system the user controls (permissions, a read-only disk, a full disk, a name too long,
-# a file where a folder should be or the reverse): one line naming the path. Any other OSError, or one
-# without a path, is a bug and keeps its traceback.
+def _written(cmd) -> tuple[Path, bool] | None:
+    """The folder `cmd` writes and whether its lock lies beside it (a file, or a folder replaced whole) rather
+    than inside it; None for a reader (serve, diagnose, bench, eval without --out, pipeline --dry-run).
+    Locks are per folder: the stages `pipeline` and `reproduce` run as child processes each lock their own
+    folder, never the parent's, so nothing waits on an enclosing lock."""
+    match cmd:
+        case Demos():
+            return cmd.folder(), False
+        case TrainBase():  # under torchrun every rank runs this: rank 0 writes the run
+            return (cmd.run_dir(), False) if os.environ.get("RANK", "0") == "0" else None
+        case TrainResidual() | TrainLeRobot():
+            return cmd.run_dir(), False
+        case Eval():
+            return (cmd.out_path(), True) if cmd.out is not None else None
+        case Curve():
+            return cmd.out_dir(), False
+        case Report():
+            return cmd.out_path().parent, False  # README.md, summary.json, figures/
+        case ExportLeRobot():
+            return cmd.out_dir(), True
+        case Pipeline():
+            return (cmd.out, False) if not cmd.dry_run else None
+        case Reproduce():  # its stage record and logs (run_reproduce's root); --dry-run records adoptions too
+            return Path(f"runs/reproduce_{cmd.profile}"), False
+    return None
+
+
+NAMES = {typing.get_args(a)[0]: typing.get_args(a)[1].name for a in typing.get_args(Commands)}
+
+
+def _one_writer(cmd):
+    out = _written(cmd)
+    return nullcontext() if out is None else single_writer(out[0], f"scvla {NAMES[type(cmd)]}", beside=out[1])
+
+
+@contextmanager
+def _faults_of_threads() -> Iterator[list[BaseException]]:
+    """A thread's environment fault (TensorBoard's event writer, say) prints no traceback: the main thread
+    reports it as one line when it surfaces there, or at the end if it never does."""
+    faults: list[BaseException] = []
+    previous = threading.excepthook
+
+    def hook(args):
+        if is_environment_fault(args.exc_value):
+            faults.append(args.exc_value)
+        else:
+            previous(args)
+
+    threading.excepthook = hook
+    try:
+        yield faults
+    finally:
+        threading.excepthook = previous
+
+
+# Errors of the file system the user controls (a name too long, a file where a folder should be or the reverse;
+# permissions and full or read-only disks are environment faults, reported first): one line naming the path.
+# Any other OSError, or one without a path, is a bug and keeps its traceback.
 USER_FS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENAMETOOLONG,
                   errno.EISDIR, errno.ENOTDIR, errno.EEXIST, errno.ENOTEMPTY, errno.ELOOP, errno.EFBIG}
 
@@ -189,19 +255,26 @@ USER_FS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.ED
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
-        cmd = tyro.cli(Commands, args=argv, prog="scvla")
-        type(cmd).run(cmd)  # not cmd.run(): a config field may be called `run` (`scvla curve --run`)
-    except ScvlaError as e:
-        print(f"scvla: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        if e.filename is None or e.errno not in USER_FS_ERRORS:
-            raise
-        print(f"scvla: error: cannot access {e.filename}: {e.strerror}", file=sys.stderr)
-        return 2
+        with _faults_of_threads() as thread_faults:
+            cmd = tyro.cli(Commands, args=argv, prog="scvla")
+            with _one_writer(cmd):
+                type(cmd).run(cmd)  # not cmd.run(): a config field may be called `run` (`scvla curve --run`)
+        if thread_faults:
+            raise thread_faults[0]
     except KeyboardInterrupt:
         print("scvla: interrupted; re-run the same command to resume", file=sys.stderr)
         return 130
+    except Exception as e:
+        if is_environment_fault(e):  # before ScvlaError: a message built on a failed read ("is corrupt") misleads
+            print(f"scvla: error: {environment_fault(e)}", file=sys.stderr)
+            return FAULT_EXIT_CODE
+        if isinstance(e, ScvlaError):
+            print(f"scvla: error: {e}", file=sys.stderr)
+            return 2
+        if not isinstance(e, OSError) or e.filename is None or e.errno not in USER_FS_ERRORS:
+            raise
+        print(f"scvla: error: cannot access {e.filename}: {e.strerror}", file=sys.stderr)
+        return 2
     return 0
 
 
