@@ -192,8 +192,8 @@ Commands = Union[
 
 def _written(cmd) -> tuple[Path, bool] | None:
     """The folder `cmd` writes and whether its lock lies beside it (a file, or a folder replaced whole) rather
-    than inside it; None for a reader (serve, diagnose, bench, eval without --out, pipeline --dry-run).
-    Locks are per folder: the stages `pipeline` and `reproduce` run as child processes each lock their own
+    than inside it; None for a reader (serve, eval without --out, pipeline --dry-run, diagnose and bench without
+    --out). Locks are per folder: the stages `pipeline` and `reproduce` run as child processes each lock their own
     folder, never the parent's, so nothing waits on an enclosing lock."""
     match cmd:
         case Demos():
@@ -210,6 +210,10 @@ def _written(cmd) -> tuple[Path, bool] | None:
             return cmd.out_path().parent, False  # README.md, summary.json, figures/
         case ExportLeRobot():
             return cmd.out_dir(), True
+        case Diagnose() if cmd.out is not None:
+            return Path(cmd.out), True
+        case Bench() if cmd.what in ("rl", "serve") and getattr(cmd, cmd.what).out is not None:
+            return Path(getattr(cmd, cmd.what).out), True
         case Pipeline():
             return (cmd.out, False) if not cmd.dry_run else None
         case Reproduce():  # its stage record and logs (run_reproduce's root); --dry-run records adoptions too
