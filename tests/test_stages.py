@@ -18,6 +18,8 @@ import sys, pathlib
 out, tag, log = sys.argv[1], sys.argv[2], sys.argv[3]
 with open(log, "a") as f:
     f.write(tag + "\\n")
+if tag.startswith("fault"):
+    sys.exit(75)  # scvla's exit code for a fault of the machine (a full disk)
 if tag.startswith("fail"):
     sys.exit(3)
 pathlib.Path(out).write_text(tag[len("json:"):] if tag.startswith("json:") else tag)
@@ -76,6 +78,15 @@ def test_failure_stops_keeps_finished_stages_and_resumes(setup):
         runner().run(plan(b_tag="fail"))
     assert ran() == ["a1", "fail"] and not (tmp / "c.txt").exists()
     assert set(json.loads((tmp / "stages.json").read_text())) == {"a"}
+    assert runner().run(plan()) == {"a": "cached", "b": "ran", "c": "ran"}
+
+
+def test_a_stage_stopped_by_a_fault_of_the_machine_stops_the_plan_as_one(setup):
+    from scvla.errors import EnvironmentFault
+
+    tmp, plan, runner, ran = setup
+    with pytest.raises(EnvironmentFault, match="stage 'b' stopped on a fault of the machine.*re-run"):
+        runner().run(plan(b_tag="fault"))  # the CLI exits 75 for it, as the stage did
     assert runner().run(plan()) == {"a": "cached", "b": "ran", "c": "ran"}
 
 

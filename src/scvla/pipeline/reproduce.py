@@ -41,6 +41,7 @@ from scvla.data.shipped import shipped_folder, shipped_hash
 from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.eval.report import ReportConfig, write_report
+from scvla.io import single_writer
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
@@ -342,7 +343,9 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)
     if cfg.report:
-        write_report(ReportConfig())
+        report = ReportConfig()
+        with single_writer(report.out_path().parent, "scvla reproduce (report)"):  # as `scvla report` would
+            write_report(report)
     return stages
 
 

@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from scvla.errors import ScvlaError
+from scvla.errors import EXIT_CODE as FAULT_EXIT_CODE
+from scvla.errors import EnvironmentFault, ScvlaError
 from scvla.io import write_json_atomic
 
 
@@ -264,6 +265,9 @@ class StageRunner:
                     s = by_name[name]
                     if rc != 0:
                         where = f"; see {log}" if log else ""
+                        if rc == FAULT_EXIT_CODE:  # the machine failed (its one line is above): say so, exit 75 too
+                            raise EnvironmentFault(f"stage {name!r} stopped on a fault of the machine{where}. Fix "
+                                                   "it and re-run the same command: finished stages are kept")
                         raise ScvlaError(f"stage {name!r} failed (exit code {rc}){where}. Fix the cause and re-run "
                                          "the same command: finished stages are kept, this one resumes")
                     missing = [str(p) for p in s.outputs if not Path(p).exists()]
