@@ -184,6 +184,7 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     assert sum(r["ds_align_err_m"] != "" for r in diag) >= len(diag) // 2
     assert float(diag[0]["lam"]) == 0.0  # warm-up: the residual is not executed yet
     assert (out / "diagnostics.png").stat().st_size > 10_000
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"  # the curves so far, redrawn at every evaluation
 
     # A finished run is not re-run; another config in the same folder is refused.
     mtime = (ckpt / WEIGHTS).stat().st_mtime_ns

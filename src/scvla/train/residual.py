@@ -51,6 +51,7 @@ from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.envs.tasks import get_task
 from scvla.envs.vector import VectorEnv
 from scvla.errors import ScvlaError
+from scvla.eval.plots import plot_learning_curves, read_curve
 from scvla.eval.rollout import run_episode, summarize
 from scvla.seeds import DEV_SEED_START, RL_SEEDS_PER_RUN, RL_TRAIN_SEED_START
 from scvla.io import write_json_atomic
@@ -431,9 +432,21 @@ class OnlineRefinement:
         self.last_eval = evaluate_live(self.eval_env, self.eval_policy, self.eval_episodes, self.cfg.execute,
                                        self.ds_horizon)
         self.log.evaluation(self.step, self.last_eval, self.schedule.lam_eval())
+        self.plot_curves()
         while self.next_eval <= self.step:
             self.next_eval += self.eval_every
         self.eval_seconds += time.time() - t_eval
+
+    def plot_curves(self) -> None:
+        """<run>/curves.png, rewritten at every evaluation: the learning curves so far, readable while a long run
+        goes on (TensorBoard has the same under tb/)."""
+        run = self.cfg.run_dir()  # (the CSV logs are unbuffered: every row is on disk)
+        curves = {"evaluations (deterministic, eval scale)": read_curve(run, "eval")}
+        train = read_curve(run, "train")
+        if len(train["env_step"]):
+            curves["training episodes (trailing 20)"] = train
+        plot_learning_curves(curves, run / "curves.png", title=f"{self.cfg.task} Stage II, {self.step:,} of "
+                             f"{self.sac.schedule.total_steps:,} env steps")
 
     def checkpoint(self, done: bool = False) -> None:
         if not done:
