@@ -384,11 +384,12 @@ def table8_section(results: list[dict], root: Path) -> list[str]:
 
 
 def write_table8_figures(results: list[dict], root: Path) -> list[Path]:
-    """results/figures/table8_<task>.png: every Table 8 run's in-training evaluations (development seeds)."""
+    """results/figures/table8_<task>.png: every Table 8 run's in-training evaluations (development seeds); `results`
+    holds the Table 8 study's files only (`write_report` splits them off)."""
     out = []
     by_task: dict[str, dict] = {}
     for r in results:
-        if not in_tables(r) and r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("eval"):
+        if r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("eval"):
             by_task.setdefault(r["task"], {})[f"base s{r['policy'].get('train_seed')}"] = curve_from_rows(
                 r["policy"]["curves"]["eval"]["rows"], "eval")
     for task, runs in sorted(by_task.items()):

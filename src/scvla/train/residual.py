@@ -452,8 +452,9 @@ class OnlineRefinement:
         if not done:
             while self.next_ckpt <= self.step:
                 self.next_ckpt += self.ckpt_every
-        agent, buffer_rng, extra = self.agent.state_dict(), self.rb.rng.bit_generator.state, {}
-        if self.learner is not None:  # the learner holds the agent that trains and the buffer's sampler
+        if self.learner is None:
+            agent, buffer_rng, extra = self.agent.state_dict(), self.rb.rng.bit_generator.state, {}
+        else:  # the learner holds the agent that trains and the buffer's sampler
             self.sync_learner()
             agent, buffer_rng = self.learner.state()
             extra = dict(collect_generator=self.collect_generator.get_state())
