@@ -33,12 +33,13 @@ needs_lerobot = pytest.mark.skipif(not _have_lerobot(), reason="no LeRobot venv:
 
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory) -> Path:
-    """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task."""
+    """Two real motion-planned, pd_ee_delta_pose-converted demos of each paper task: the shipped sets' first two
+    (`scvla.data.shipped`), installed in a second; the tests of planning itself plan with `plan=True`."""
     # SCVLA_TEST_DEMO_CACHE=/some/dir reuses demos across local runs (CI always makes them afresh).
     cache = os.environ.get("SCVLA_TEST_DEMO_CACHE")
     if cache:
         root = Path(cache)
-    elif os.environ.get("PYTEST_XDIST_WORKER"):  # `make test`'s workers share one set, planned by the first
+    elif os.environ.get("PYTEST_XDIST_WORKER"):  # `make test`'s workers share one set, installed by the first
         root = tmp_path_factory.getbasetemp().parent / "shared_demos"
     else:
         root = tmp_path_factory.mktemp("demos")

@@ -32,7 +32,9 @@ def test_two_demos_per_task(demo_root, task):
     assert manifest["num_episodes"] == 2 and len(eps) == 2
     assert len({e.seed for e in eps}) == 2
     assert manifest["versions"]["mani-skill"] == "3.0.1"
-    assert 0 < manifest["stats"]["planner_success_rate"] <= 1
+    # the shipped set's first two (`scvla.data.shipped`): every seed up to the last kept one was tried
+    assert manifest["shipped_from"] == f"datasets/{task}" and manifest["subset_of"]["num_episodes"] == 100
+    assert manifest["stats"]["attempts"] == max(e.seed for e in eps) + 1
     for ep in eps:
         assert ep.success[-1], "every kept demo succeeds at its last step"
         assert ep.actions.shape == (ep.length, 7) and np.abs(ep.actions).max() <= 1.0 + 1e-6
@@ -59,7 +61,7 @@ def test_stored_actions_replay_to_the_same_states(place_sphere_demos):
 def _demos_killed_after_first_episode(out: Path, num: int) -> None:
     """`scvla demos` in a subprocess, SIGKILLed as soon as its first episode file exists."""
     cmd = [sys.executable, "-m", "scvla.cli", "demos", "--task", "StackCube-v1", "--num", str(num),
-           "--out", str(out), "--workers", "1"]
+           "--out", str(out), "--workers", "1", "--plan"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 180
     while time.time() < deadline and not list((out / "episodes").glob("*.h5")):
@@ -86,7 +88,7 @@ def test_resume_after_kill(tmp_path):
     log.write_text("".join(json.dumps(r) + "\n" for r in records if r["seed"] != last))
     with open(log, "a") as f:
         f.write('{"seed": 99, "plann')  # a torn last line, as a crash can leave
-    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1), progress=False)
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1, plan=True), progress=False)
     manifest, eps = load_dataset_episodes(out)
     seeds = [e.seed for e in eps]
     assert len(seeds) == 3 and len(set(seeds)) == 3
@@ -95,7 +97,7 @@ def test_resume_after_kill(tmp_path):
         assert p.stat().st_mtime_ns == mtimes[p.name]
     assert {int(p.stem.split("_")[1]) for p in first} <= set(seeds)
     # Asking again for the same number does nothing new; asking for more extends.
-    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1), progress=False)
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1, plan=True), progress=False)
     assert [e.seed for e in load_dataset_episodes(out)[1]] == seeds
 
 
@@ -105,13 +107,16 @@ def _episodes_equal(a, b) -> None:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"seed {a.seed}: {name}")
 
 
-def test_killed_and_resumed_demos_equal_an_uninterrupted_run(demo_root, tmp_path):
+def test_killed_and_resumed_demos_equal_an_uninterrupted_run(tmp_path):
     """kill -9 after the first episode, resume with another worker count: byte-identical episodes."""
     out = tmp_path / "StackCube-v1"
     _demos_killed_after_first_episode(out, num=2)
     assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
-    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2), progress=False)
-    resumed, fresh = load_dataset_episodes(out), load_dataset_episodes(demo_root / "StackCube-v1")
+    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2, plan=True), progress=False)
+    # planned here in one go (the shipped set was planned on another CPU: other last bits, `scvla.data.shipped`)
+    once = make_demos(DemoConfig(task="StackCube-v1", num=2, out=tmp_path / "once", workers=2, plan=True),
+                      progress=False)
+    resumed, fresh = load_dataset_episodes(out), load_dataset_episodes(once)
     assert [e.seed for e in resumed[1]] == [e.seed for e in fresh[1]]
     for a, b in zip(resumed[1], fresh[1]):
         _episodes_equal(a, b)
@@ -125,9 +130,10 @@ def test_demos_do_not_depend_on_what_ran_before(tmp_path):
     plan differently in the last float bits (so the episodes after differed by up to 0.01).
     """
     steps = tmp_path / "steps"
-    make_demos(DemoConfig(task="PlaceSphere-v1", num=2, out=steps, workers=1), progress=False)
-    make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=steps, workers=1), progress=False)
-    once = make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=tmp_path / "once", workers=2), progress=False)
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=2, out=steps, workers=1, plan=True), progress=False)
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=steps, workers=1, plan=True), progress=False)
+    once = make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=tmp_path / "once", workers=2, plan=True),
+                      progress=False)
     (m_steps, a), (m_once, b) = load_dataset_episodes(steps), load_dataset_episodes(once)
     assert [e.seed for e in a] == [e.seed for e in b]
     for x, y in zip(a, b):

@@ -341,7 +341,8 @@ def fake_planner(monkeypatch):
 
 
 def _demos(out: Path, capsys, num: int = 4) -> tuple[int, list[str]]:
-    return _cli(["demos", "--task", TASK, "--num", str(num), "--out", out, "--workers", "1", "--no-progress"], capsys)
+    return _cli(["demos", "--task", TASK, "--num", str(num), "--out", out, "--workers", "1", "--plan", "--no-progress"],
+                capsys)
 
 
 @pytest.fixture

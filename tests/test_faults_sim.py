@@ -52,7 +52,7 @@ def test_real_demos_after_a_full_disk_resume_to_the_uninterrupted_hash(demo_root
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return real_fsync(fd)
 
-    argv = ["demos", "--task", "StackCube-v1", "--num", "2", "--out", out, "--workers", "2", "--no-progress"]
+    argv = ["demos", "--task", "StackCube-v1", "--num", "2", "--out", out, "--workers", "2", "--plan", "--no-progress"]
     with monkeypatch.context() as m:
         m.setattr(os, "fsync", fsync)
         _fault_line(*_cli(argv, capsys), f"writing {log}: free space")

@@ -12,7 +12,7 @@ import scvla.data.demos as demos_mod
 import scvla.data.shipped as shipped_mod
 from scvla.cli import main
 from scvla.data.demos import DemoConfig, make_demos
-from scvla.data.format import load_dataset_episodes, load_manifest
+from scvla.data.format import demo_hash, load_dataset_episodes, load_manifest
 from scvla.data.shipped import SHIPPED_ROOT, install_shipped, planned_note, shipped_folder, verified_hash
 from scvla.envs import EnvConfig, make_env
 from scvla.errors import ScvlaError
@@ -56,7 +56,7 @@ def test_each_shipped_set_hashes_to_its_manifest(task, tmp_path):
 
 
 def test_other_requests_are_planned():
-    assert shipped_folder("StackCube-v1", 5, "state", 0) is None  # another number of demos
+    assert shipped_folder("StackCube-v1", 101, "state", 0) is None  # more demos than are shipped
     assert shipped_folder("StackCube-v1", 100, "rgb", 0) is None  # camera frames are not shipped
     assert shipped_folder("StackCube-v1", 100, "state", 7) is None  # other seeds
     assert shipped_folder("PickCube-v1", 100, "state", 0) is None  # a task not shipped
@@ -87,6 +87,32 @@ def test_demos_install_the_shipped_set_without_planning(tmp_path, no_planning, c
         assert info["success"]
     finally:
         env.close()
+
+
+def test_fewer_demos_are_the_shipped_sets_first_ones(tmp_path, no_planning, capsys):
+    """`--num 3` installs the shipped set's first three: what planning three gave where the set was planned."""
+    out = tmp_path / "StackCube-v1"
+    main(["demos", "--task", "StackCube-v1", "--num", "3", "--out", str(out)])
+    said = capsys.readouterr()
+    assert "installed the first 3 demos of the shipped set" in said.err and "3 demos in" in said.out
+    shipped = load_manifest(SHIPPED_ROOT / "StackCube-v1")
+    install_shipped(SHIPPED_ROOT / "StackCube-v1", tmp_path / "whole")
+    _, whole = load_dataset_episodes(tmp_path / "whole")
+    manifest, eps = load_dataset_episodes(out)
+    assert [e.seed for e in eps] == [e.seed for e in whole[:3]]
+    assert manifest["demo_hash"] == demo_hash(whole[:3]) == verified_hash(out) != shipped["demo_hash"]
+    assert manifest["subset_of"] == {"num_episodes": 100, "demo_hash": shipped["demo_hash"]}
+    assert manifest["episodes"] == shipped["episodes"][:3] and manifest["config"]["num"] == 3
+    assert manifest["stats"]["attempts"] == eps[-1].seed + 1 and manifest["stats"]["planner_success_rate"] is None
+    for a, b in zip(eps, whole):
+        np.testing.assert_array_equal(a.actions, b.actions)
+    before = (out / "trajectories.h5").stat().st_mtime_ns
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out), progress=False)  # again: nothing to do
+    assert (out / "trajectories.h5").stat().st_mtime_ns == before
+    make_demos(DemoConfig(task="StackCube-v1", num=5, out=out), progress=False)  # more: the first five
+    assert load_manifest(out)["demo_hash"] == demo_hash(whole[:5])
+    make_demos(DemoConfig(task="StackCube-v1", num=100, out=out), progress=False)  # all: the shipped set itself
+    assert load_manifest(out)["demo_hash"] == shipped["demo_hash"] and "subset_of" not in load_manifest(out)
 
 
 def test_plan_plans_even_where_a_set_is_shipped(tmp_path, no_planning):

@@ -49,11 +49,10 @@ class Demos(DemoConfig):
         folder = make_demos(self, progress=self.progress)
         m = load_manifest(folder)
         s = m["stats"]
-        print(
-            f"{m['task']}: {m['num_episodes']} demos in {folder}  mean length {m['mean_length']:.1f}  "
-            f"planner success {s['planner_success_rate']:.2f}  replay success {s['replay_success_rate']:.2f}  "
-            f"({s['attempts']} seeds tried)"
-        )
+        rates = ("" if s["planner_success_rate"] is None else  # None: the first N of a shipped set (`shipped.py`)
+                 f"planner success {s['planner_success_rate']:.2f}  replay success {s['replay_success_rate']:.2f}  ")
+        print(f"{m['task']}: {m['num_episodes']} demos in {folder}  mean length {m['mean_length']:.1f}  {rates}"
+              f"({s['attempts']} seeds tried)")
 
 
 @dataclass(frozen=True)

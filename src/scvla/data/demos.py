@@ -352,7 +352,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
     shipped = None if cfg.plan or cfg.action_noise else shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
     if shipped is not None:
         if not (log_path.exists() or any((folder / "episodes").glob("*.h5"))):  # nothing planned here yet
-            return install_shipped(shipped, folder)
+            return install_shipped(shipped, folder, cfg.num)
         if note := planned_note(folder, shipped):
             print(note, file=sys.stderr)
     attempts = {r["seed"]: r for r in read_jsonl(log_path)}
@@ -387,14 +387,19 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
             pending: list = []
 
             def submit() -> bool:
+                # Never more seeds in flight than demos still needed: a seed planned past the last one kept is
+                # wasted work (with rgb, a new process each). The set is the same either way: the first num
+                # successful seeds, all seeds before the last kept one tried.
+                if len(pending) >= min(cfg.workers * 2, cfg.num - len(successes)):
+                    return False
                 seed = next(todo, None)
                 if seed is None:
                     return False
                 pending.append(pool.apply_async(_run_seed, (seed,)))
                 return True
 
-            for _ in range(cfg.workers * 2):
-                submit()
+            while submit():
+                pass
             while pending:
                 res = pending.pop(0).get()
                 append_jsonl(log_path, res)
@@ -404,8 +409,8 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
                     bar.update(1 if len(successes) <= cfg.num else 0)
                 n_att = len(attempts)
                 bar.set_postfix(ok=f"{len(successes)}/{n_att}", planner=f"{sum(r['planned'] for r in attempts.values())}/{n_att}")
-                if len(successes) < cfg.num:
-                    submit()
+                while submit():
+                    pass
         bar.close()
         successes.sort()
 
