@@ -62,7 +62,13 @@ def tiny_base(place_sphere_demos, tmp_path_factory) -> Path:
     from scvla.models.policy_config import PolicyConfig
     from scvla.train.base import TrainBaseConfig, train_base
 
-    out = tmp_path_factory.mktemp("tiny_base") / "base"
-    return train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=place_sphere_demos.parent, out=out,
-                                      budget="tiny", progress=False,
-                                      policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # trained once for both workers: the second finds it finished
+        root = tmp_path_factory.getbasetemp().parent / "shared_tiny_base"
+        root.mkdir(parents=True, exist_ok=True)
+    else:
+        root = tmp_path_factory.mktemp("tiny_base")
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=place_sphere_demos.parent, out=root / "base",
+                                          budget="tiny", progress=False,
+                                          policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))

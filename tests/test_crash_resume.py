@@ -29,8 +29,6 @@ from safetensors.torch import load_file
 
 from scvla.checkpoint import META, WEIGHTS, load_train_state
 from scvla.cli import main
-from scvla.models.policy_config import PolicyConfig
-from scvla.train.base import TrainBaseConfig, train_base
 
 pytestmark = pytest.mark.e2e
 
@@ -126,10 +124,8 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_train_residual_kill9_resumes_like_a_clean_stop(place_sphere_demos, tmp_path, capsys):
-    base = train_base(TrainBaseConfig(task=TASK, data_root=place_sphere_demos.parent, out=tmp_path / "base",
-                                      budget="tiny", progress=False, policy=PolicyConfig(dit_preset="tiny",
-                                                                                         state_tokens=2)))
+def test_train_residual_kill9_resumes_like_a_clean_stop(tiny_base, tmp_path, capsys):
+    base = tiny_base
     argv = lambda out, *extra: ["train-residual", "--base", str(base), "--task", TASK, "--budget", "tiny",
                                 "--out", str(out), "--max-episode-steps", "50", "--no-progress", *extra]
     # The tiny budget: 320 steps, checkpoint and evaluation every 160.

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import shutil
 
+import matplotlib.pyplot as plt
 import pytest
 
 from scvla.cli import main
@@ -18,8 +19,10 @@ TASK = "PlaceSphere-v1"
 def tiny(place_sphere_demos, tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
     shutil.copytree(place_sphere_demos, out / "demos" / TASK)  # the demos stage finds them done and resumes
+    # one episode per in-training evaluation and a 128-pixel video: the stages are the main job's, at a tiny size
     cfg = PipelineConfig(task=TASK, out=out, demos=2, base_steps=30, base_threads=1, rl_steps=576,
-                         rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2, max_episode_steps=40)
+                         rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2, rl_eval_episodes=1,
+                         max_episode_steps=40, video_size=128)
     report = run_pipeline(cfg)
     return cfg, report
 
@@ -42,6 +45,8 @@ def test_pipeline_writes_the_report_folder(tiny):
     assert media and (rep / media[0]).stat().st_size > 1000
     state = json.loads((cfg.out / "stages.json").read_text())
     assert list(state) == ["demos", "train-base", "eval-base", "train-residual", "eval-residual", "video"]
+    assert "--eval-episodes 1 " in state["train-residual"]["command"] and "--video-size 128" in state["video"]["command"]
+    assert plt.imread(rep / "rollout_still.png").shape[:2] == (128, 128)  # the imagination overlay's still
 
 
 def test_rerun_is_cached_and_a_changed_stage_reruns_only_downstream(tiny, capsys):

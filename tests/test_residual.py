@@ -383,7 +383,7 @@ def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
 
     cfg = PipelineConfig(task="PickCube-v1", out=tmp_path, demos=2, demo_workers=1, base_steps=20, base_threads=1,
                          rl_steps=576, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=1,
-                         max_episode_steps=30, video=False)
+                         rl_eval_episodes=1, max_episode_steps=30, video=False)
     report = run_pipeline(cfg)
     res = json.loads((tmp_path / "report" / "results.json").read_text())
     assert res["residual"]["task"] == "PickCube-v1" and res["residual"]["summary"]["episodes"] == 1

@@ -43,6 +43,9 @@ class EnvConfig:
     """SAPIEN wants a string here: 'cpu' (lavapipe) or 'none'."""
     render_mode: str | None = None
     """'rgb_array' to render videos."""
+    render_size: int | None = None
+    """Width and height of the video camera (render_mode 'rgb_array'); None: the task's own (512 for the paper's
+    tasks). lavapipe renders on the CPU, so a frame costs about its pixel count (0.4 s at 512 here)."""
 
     def __post_init__(self):
         get_task(self.task)  # unknown task -> one clear error listing the supported ones
@@ -50,6 +53,8 @@ class EnvConfig:
             raise ScvlaError(f"obs_mode={self.obs_mode!r} is not supported: use 'state' or 'rgb'")
         if self.camera_size < 16:
             raise ScvlaError(f"camera_size={self.camera_size} is too small: use 16 or more")
+        if self.render_size is not None and self.render_size < 16:
+            raise ScvlaError(f"render_size={self.render_size} is too small: use 16 or more")
         if self.max_episode_steps is not None and not self.max_episode_steps >= 1:
             raise ScvlaError(f"max_episode_steps={self.max_episode_steps}: must be >= 1")
 
@@ -71,6 +76,8 @@ def make_maniskill_env(cfg: EnvConfig, control_mode: str | None = None, obs_mode
     kwargs: dict[str, Any] = {}
     if (obs_mode or cfg.obs_mode) == "rgb":
         kwargs["sensor_configs"] = dict(width=cfg.camera_size, height=cfg.camera_size)
+    if cfg.render_size is not None:
+        kwargs["human_render_camera_configs"] = dict(width=cfg.render_size, height=cfg.render_size)
     return gym.make(
         cfg.task,
         obs_mode=obs_mode or cfg.obs_mode,

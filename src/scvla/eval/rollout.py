@@ -247,6 +247,9 @@ class EvalConfig:
     """Result JSON (default: <checkpoint>/../eval/<task>__s<seed>__n<episodes>.json)."""
     video: bool = False
     """Also render the first episode to <out>.mp4 (rgb rendering; slow)."""
+    video_size: int | None = None
+    """Width and height of the video in pixels (default: the task's render camera, 512; a frame costs about its
+    pixel count on the CPU renderer)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -278,6 +281,10 @@ class EvalConfig:
         checks.output_path("--out", self.out_path(), "file")
         if self.video:
             checks.output_path("--out", self.out_path().with_suffix(".mp4"), "file")
+        if self.video_size is not None:
+            checks.at_least("--video-size", self.video_size, 16)
+            if not self.video:
+                raise ScvlaError("--video-size sets the size of --video: add --video or drop --video-size")
 
     def out_path(self) -> Path:
         if self.out is not None:
@@ -364,7 +371,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     out = cfg.out_path()
     write_json_atomic(out, result)
     if cfg.video:
-        save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"), ds_horizon)
+        save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"), ds_horizon,
+                   size=cfg.video_size)
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
     reached = "".join(f", {k} {v:.2f}" for k, v in s.get("milestones_reached", {}).items())
@@ -404,14 +412,14 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path,
-               ds_horizon: int = 5) -> Path:
+               ds_horizon: int = 5, size: int | None = None) -> Path:
     """Render one episode to an mp4 (falls back to a PNG strip without an mp4 writer), SPI's imagination drawn on
     it, and a still of its middle frame to <path stem>_still.png (what a report embeds)."""
     import dataclasses
 
     import matplotlib.pyplot as plt
 
-    env = ScvlaEnv(dataclasses.replace(env_cfg, render_mode="rgb_array"))
+    env = ScvlaEnv(dataclasses.replace(env_cfg, render_mode="rgb_array", render_size=size))
     policy = build_policy(spec, env_cfg.task, env_cfg.obs_mode)
     frames: list = []
     run_episode(env, policy, seed, execute, ds_horizon=ds_horizon, frames=frames)

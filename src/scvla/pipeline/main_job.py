@@ -50,12 +50,16 @@ class PipelineConfig:
     """Stage II ramp of lambda from 0 to the task's residual scale."""
     eval_episodes: int = 20
     """Episodes per evaluation (seeds 1000000 onwards; the paper: 50)."""
+    rl_eval_episodes: int = 5
+    """Episodes of each of Stage II's four in-training evaluations (its learning curve; development seeds)."""
     seed: int = 0
     """Seeds Stage I (seed + 42, the `train-base` default) and Stage II (seed)."""
     max_episode_steps: int | None = None
     """Episode limit of Stage II and the evaluations (default: the paper's limit for the task, 500 for PlaceSphere)."""
     video: bool = True
     """Render one rollout of the final policy (mp4; a PNG strip without an mp4 writer)."""
+    video_size: int | None = None
+    """Its width and height in pixels (default: the task's render camera, 512)."""
     dry_run: bool = False
     """Print the stages and whether each is cached, then stop."""
     progress: bool = True
@@ -66,12 +70,14 @@ class PipelineConfig:
         resolve_tasks(self.task)  # a wrong task name fails here, in one line
         if "," in self.task or self.task == "all":
             raise ScvlaError(f"--task {self.task!r}: scvla pipeline runs one task; use `scvla reproduce` for several")
-        for f in ("demos", "demo_workers", "base_steps", "rl_steps", "eval_episodes", "max_episode_steps"):
+        for f in ("demos", "demo_workers", "base_steps", "rl_steps", "eval_episodes", "rl_eval_episodes",
+                  "max_episode_steps"):
             checks.at_least("--" + f.replace("_", "-"), getattr(self, f), 1)
         checks.at_least("--base-threads", self.base_threads, 0)
         checks.at_least("--rl-learning-starts", self.rl_learning_starts, 0)
         checks.at_least("--rl-exploration-steps", self.rl_exploration_steps, 0)
         checks.at_least("--seed", self.seed, 0)
+        checks.at_least("--video-size", self.video_size, 16)
         checks.output_path("--out", self.out, "dir")
         # The Stage II settings as its stage will pass them: a bad combination fails now, not after Stage I.
         from scvla.train.residual import TrainResidualConfig
@@ -109,14 +115,17 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
                                  "--out", str(res), "--seed", str(cfg.seed), "--total-steps", str(cfg.rl_steps),
                                  "--learning-starts", str(cfg.rl_learning_starts),
                                  "--exploration-steps", str(cfg.rl_exploration_steps),
-                                 "--eval-every", str(max(cfg.rl_steps // 4, 1)), "--eval-episodes", "5", *limit],
+                                 "--eval-every", str(max(cfg.rl_steps // 4, 1)), "--eval-episodes",
+                                 str(cfg.rl_eval_episodes), *limit],
               [res / "checkpoint" / "config.json", res / "train_summary.json"], needs=["train-base"]),
         Stage("eval-residual", ["eval", "--checkpoint", str(res / "checkpoint"), *eval_args, "--out",
                                 str(ev / "residual.json")], [ev / "residual.json"], needs=["train-residual"]),
     ]
     if cfg.video:
         stages.append(Stage("video", ["eval", "--checkpoint", str(res / "checkpoint"), "--task", t, "--episodes", "1",
-                                      "--workers", "1", "--video", "--no-progress", *limit, "--out", str(ev / "video.json")],
+                                      "--workers", "1", "--video", "--no-progress", *limit,
+                                      *([] if cfg.video_size is None else ["--video-size", str(cfg.video_size)]),
+                                      "--out", str(ev / "video.json")],
                             [ev / "video.json"], needs=["train-residual"]))
     return stages
 
