@@ -4,6 +4,7 @@ renamed into place, so a crash never leaves a half checkpoint that loads."""
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -104,10 +105,24 @@ def commit_folder(tmp: Path, folder: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)  # the new one is in place (and on disk): the old one is no longer needed
 
 
+def cpu_tensors(tree):
+    """`tree` (dicts, lists, tuples) with every tensor on the CPU: a CUDA run's optimiser and network states, so
+    its checkpoint loads on any machine. CPU tensors are kept as they are (`Tensor.cpu` returns them itself)."""
+    if isinstance(tree, torch.Tensor):
+        return tree.cpu()
+    if isinstance(tree, dict):
+        out = copy.copy(tree)  # keeps the type and attributes (a module state_dict's _metadata)
+        out.update((k, cpu_tensors(v)) for k, v in tree.items())
+        return out
+    if type(tree) in (list, tuple):
+        return type(tree)(cpu_tensors(v) for v in tree)
+    return tree
+
+
 def save_checkpoint(folder: str | Path, model: torch.nn.Module, meta: dict, train_state: dict | None = None) -> Path:
-    """Weights, config.json and the training state (optimiser, generators, a replay buffer) as one folder,
-    committed whole: a fault (a full disk: safetensors, torch.save and json each fail their own way) leaves the
-    previous checkpoint in place, removes the partial one, and is one line naming `folder`."""
+    """Weights, config.json and the training state (optimiser, generators, a replay buffer) as one folder, every
+    tensor on the CPU, committed whole: a fault (a full disk: safetensors, torch.save and json each fail their own
+    way) leaves the previous checkpoint in place, removes the partial one, and is one line naming `folder`."""
     folder = Path(folder)
     with on_fault(folder):
         tmp = new_temp_folder(folder)
@@ -116,7 +131,7 @@ def save_checkpoint(folder: str | Path, model: torch.nn.Module, meta: dict, trai
             save_file(state, str(tmp / WEIGHTS))
             (tmp / META).write_text(json.dumps(dict(meta, checkpoint_format=CHECKPOINT_FORMAT), indent=2))
             if train_state is not None:
-                torch.save(train_state, tmp / TRAIN_STATE)
+                torch.save(cpu_tensors(train_state), tmp / TRAIN_STATE)
             commit_folder(tmp, folder)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

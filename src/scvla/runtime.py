@@ -3,6 +3,8 @@
     threads_for(requested)  torch threads: `requested`, or (0) the cores free to this process now
     quiet_maniskill()       drop ManiSkill's known-harmless warnings (and only those)
     show_progress(flag)     progress bars only where someone watches: the flag, and stderr a terminal
+    resolve_device(name)    `--device auto|cpu|cuda` as a torch.device, or one line saying why not
+    check_resume_device     a run resumes on the kind of device it started on
 
 The OpenMP wait policy is set in `scvla/__init__.py`, before anything imports torch.
 """
@@ -13,6 +15,12 @@ import logging
 import os
 import sys
 import warnings
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from scvla.errors import ScvlaError
 
 AUTO_THREADS = 0
 """`--num-threads 0`: as many threads as cores are free (affinity minus the load of other jobs), at least 1."""
@@ -65,3 +73,30 @@ def quiet_maniskill() -> None:
 def show_progress(flag: bool) -> bool:
     """A progress bar redraws with carriage returns: into a log file it is thousands of lines of noise."""
     return flag and sys.stderr.isatty()
+
+
+Device = Literal["auto", "cpu", "cuda"]
+"""`--device`: where a command's networks run. 'auto': CUDA where torch sees a GPU, else the CPU."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch.device of `--device name`. 'cuda' on a machine without one fails here in one line, rather than as
+    a CUDA traceback at the first tensor moved."""
+    if name not in ("auto", "cpu", "cuda"):
+        raise ScvlaError(f"--device {name!r}: use auto, cpu or cuda")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ScvlaError("--device cuda: no CUDA device is visible to torch (torch.cuda.is_available() is False); "
+                         "use --device cpu or auto")
+    return torch.device(name)
+
+
+def check_resume_device(run: Path, recorded: str | None, device: torch.device) -> None:
+    """A run resumes on the kind of device it started on: its random streams belong to that device (a CUDA
+    generator's state is not a CPU one's) and so do its numerics (Stage I trains in bf16 on CUDA). `recorded`:
+    the checkpoint's "device" (None: recorded before --device existed, when every run was on the CPU)."""
+    was = recorded or "cpu"
+    if was != device.type:
+        raise ScvlaError(f"{run} was trained on {was}, not {device.type}: resume it with --device {was} "
+                         "(or choose another --out)")

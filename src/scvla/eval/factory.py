@@ -35,6 +35,8 @@ class PolicySpec:
     residual_direction: str = "learned"
     """"residual" only: "reversed" (a_base - lam * a_res) or "random" (a per-episode random reflection of a_res),
     controls (`ResidualPolicy.direction`)."""
+    device: str = "cpu"
+    """"spi" and "residual" only: where the networks run, a resolved `--device` ("cpu", "cuda")."""
 
     def __post_init__(self):  # here, so a caller hears of it before any worker starts
         if self.flow_noise != 1.0 and self.kind not in ("spi", "residual"):
@@ -58,10 +60,11 @@ def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
 
 def _build(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     if spec.kind == "spi":
-        return load_policy(spec.checkpoint, task, obs_mode=obs_mode, noise_scale=spec.flow_noise)
+        return load_policy(spec.checkpoint, task, obs_mode=obs_mode, noise_scale=spec.flow_noise, device=spec.device)
     if spec.kind == "residual":
         return load_residual_policy(spec.checkpoint, task, obs_mode=obs_mode, residual_scale=spec.residual_scale,
-                                    flow_noise=spec.flow_noise, direction=spec.residual_direction)
+                                    flow_noise=spec.flow_noise, direction=spec.residual_direction,
+                                    device=spec.device)
     if spec.kind == "lerobot":
         return LeRobotPolicy(spec.checkpoint, task)
     if spec.kind == "remote":  # one connection, so one server-side policy state, per worker

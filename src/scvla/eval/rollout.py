@@ -25,7 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from scvla import checks
-from scvla.runtime import show_progress
+from scvla.runtime import Device, resolve_device, show_progress
 from scvla.checkpoint import weights_hash
 from scvla.data.format import MANIFEST_FILE
 from scvla.data.targets import delta_state
@@ -239,6 +239,9 @@ class EvalConfig:
     """With --states demos: the demo folder the checkpoint was trained on (default: data/demos/<task>); its
     content hash must be the checkpoint's."""
     workers: int = 2
+    device: Device = "auto"
+    """Where SPI and base + residual networks run, in every worker: 'auto' (CUDA if torch sees a GPU, else the CPU),
+    'cpu' or 'cuda' (LeRobot baselines run on the CPU in their own venv)."""
     obs: str | None = None
     """Observation mode (default: the checkpoint's)."""
     max_episode_steps: int | None = None
@@ -277,6 +280,9 @@ class EvalConfig:
         checks.one_of("--residual-direction", self.residual_direction, list(RESIDUAL_DIRECTIONS))
         if self.remote is not None and self.residual_direction != "learned":
             raise ScvlaError("--residual-direction is set where the policy runs: pass --checkpoint instead of --remote")
+        if self.remote is not None and self.device != "auto":
+            raise ScvlaError("--device is set where the policy runs: pass it to `scvla serve`, or --checkpoint "
+                             "instead of --remote")
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.output_path("--out", self.out_path(), "file")
         if self.video:
@@ -321,6 +327,7 @@ def residual_variant(train_cfg: dict) -> str:
 
 
 def run_eval(cfg: EvalConfig) -> dict:
+    device = resolve_device(cfg.device).type  # first: a missing GPU is one line before any checkpoint is read
     if cfg.remote is not None:
         served = served_checkpoint(cfg.remote)  # the served checkpoint's record: kind, tasks, obs_mode, execute, ...
         source, trained_obs, tasks, period = (cfg.remote, served.get("obs_mode"), served.get("tasks", []),
@@ -344,8 +351,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     else:
         spec = PolicySpec(SPEC_KINDS[info.kind], str(cfg.checkpoint), residual_scale=cfg.residual_scale,
                           gripper=cfg.gripper, execute=execute, flow_noise=cfg.flow_noise,
-                          residual_direction=cfg.residual_direction)
+                          residual_direction=cfg.residual_direction, device=device)
         policy_record, ds_horizon = checkpoint_record(info), info.ds_horizon
+        if cfg.device == "cuda" and spec.kind == "lerobot":
+            raise ScvlaError(f"--device cuda: {source} is a LeRobot baseline, which runs on the CPU in its own venv: "
+                             "drop --device")
         if cfg.residual_scale is not None and spec.kind != "residual":
             raise ScvlaError(f"--residual-scale applies to base + residual checkpoints; {source} is a "
                              f"{info.kind!r} checkpoint: drop --residual-scale")
@@ -364,7 +374,8 @@ def run_eval(cfg: EvalConfig) -> dict:
         kind="eval", task=cfg.task, policy=policy_record,
         summary=summary,
         config={k: (portable_path(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-        | {"execute": execute, "seed_range": "demo" if seeds is not None else seed_range(cfg.seed)},
+        | {"execute": execute, "seed_range": "demo" if seeds is not None else seed_range(cfg.seed)}
+        | ({"device": device} if cfg.remote is None else {}),  # the device that ran (remote: the server's)
         command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
         episodes=records,
     )

@@ -172,9 +172,9 @@ def from_record(base: Policy, actor: ResidualActor, sac: dict, lam: float, execu
 
 def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = None, seed: int = 0,
                          residual_scale: float | None = None, flow_noise: float = 1.0,
-                         direction: str = "learned") -> ResidualPolicy:
-    """Base (from the path recorded in the checkpoint) + the trained actor; residual_scale (lambda) defaults to the
-    checkpoint's evaluation scale (`ResidualInfo.scale`),
+                         direction: str = "learned", device: str | torch.device = "cpu") -> ResidualPolicy:
+    """Base (from the path recorded in the checkpoint) + the trained actor, both on `device`; residual_scale (lambda)
+    defaults to the checkpoint's evaluation scale (`ResidualInfo.scale`),
     flow_noise is the base's sampling temperature (`SPIPolicy.noise_scale`), direction a control (`ResidualPolicy`)."""
     info = describe(folder, (RESIDUAL,))
     res = info.residual
@@ -182,11 +182,12 @@ def load_residual_policy(folder: str | Path, task: str, obs_mode: str | None = N
         raise ScvlaError(f"{folder} was trained on {res.task!r}, not {task!r}")
     if not res.base_checkpoint.exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {res.base_checkpoint}, which no longer exists")
-    base = load_policy(res.base_checkpoint, task, obs_mode=obs_mode, seed=seed, noise_scale=flow_noise)
+    base = load_policy(res.base_checkpoint, task, obs_mode=obs_mode, seed=seed, noise_scale=flow_noise, device=device)
     try:
         actor = build_actor(res.sac)
     except (KeyError, TypeError, ValueError) as e:
         raise ScvlaError(f"{Path(folder) / 'config.json'}: 'sac' is incomplete or malformed ({type(e).__name__}: {e}); "
                          "use another checkpoint or re-train") from None
     load_weights(folder, actor)
-    return from_record(base, actor.eval(), res.sac, res.scale(residual_scale), info.execute, direction=direction)
+    return from_record(base, actor.to(device).eval(), res.sac, res.scale(residual_scale), info.execute,
+                       direction=direction)

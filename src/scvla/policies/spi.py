@@ -78,7 +78,9 @@ class SPIPolicy(BatchedPolicy):
                              "evaluate it on one of those tasks or train a policy for this one")
         self.model = model.eval()
         self.task, self.task_index = task, model.normalizer.tasks.index(task)
-        self.generator = torch.Generator().manual_seed(seed)
+        # the model's device (`load_policy(device=...)`): the flow noise is drawn where the model runs
+        self.device = next(model.parameters()).device
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.seed = seed
         self.noise_scale = noise_scale  # the flow's starting-noise temperature (`scvla eval --flow-noise`)
         self.info = PolicyInfo(chunk_length=model.dit_cfg.action_horizon)  # stateless between chunks: no reset
@@ -105,7 +107,9 @@ class SPIPolicy(BatchedPolicy):
     def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
         """One chunk for each observation, one forward pass (and one draw of flow noise) for all."""
         n = self.model.normalizer
-        out = self.model.sample(self.batch_from_obs(obs), generator=self.generator, noise_scale=self.noise_scale)
+        batch = {k: v.to(self.device) for k, v in self.batch_from_obs(obs).items()}  # on the CPU: the same tensors
+        out = {k: None if v is None else v.cpu() for k, v in
+               self.model.sample(batch, generator=self.generator, noise_scale=self.noise_scale).items()}
         return Chunks(actions=np.clip(n.action.unnormalize(out["actions"].numpy()), -1.0, 1.0),  # (B, H, 7)
                       progress=None if out["progress"] is None else np.clip(out["progress"].numpy(), 0.0, 1.0),
                       delta_state=None if out["delta_state"] is None else n.delta_state.unnormalize(

@@ -32,11 +32,13 @@ LEARNERS = ("sync", "async")
 
 
 def train_round(agent: SACAgent, rb: ReplayBuffer, algo: SACAlgorithm, lam: float) -> dict[str, list[float]]:
-    """`updates_per_train` SAC updates on batches from `rb`; each statistic's values, one per update."""
+    """`updates_per_train` SAC updates on batches from `rb`, sampled onto the agent's device; each statistic's
+    values, one per update."""
     stats: dict[str, list[float]] = {}
+    dev = agent.device
     for _ in range(algo.updates_per_train):
-        batch = (rb.sample_decisions(algo.batch_size, algo.gamma) if algo.residual_hold
-                 else rb.sample(algo.batch_size, n_step=algo.n_step, gamma=algo.gamma))
+        batch = (rb.sample_decisions(algo.batch_size, algo.gamma, device=dev) if algo.residual_hold
+                 else rb.sample(algo.batch_size, device=dev, n_step=algo.n_step, gamma=algo.gamma))
         for k, v in agent.update(batch, lam=lam).items():
             stats.setdefault(k, []).append(v)
     return stats
@@ -72,11 +74,11 @@ class RoundResult:
     actor: dict | None = None
 
 
-def _serve(conn, sac_record: dict, obs_stats, capacity: int, agent_state, buffer_state) -> None:
+def _serve(conn, sac_record: dict, obs_stats, capacity: int, agent_state, buffer_state, device: str) -> None:
     """The learner process: replays the loop's adds into its buffer and runs the rounds it is asked for."""
     torch.set_num_threads(1)
     sac = SACConfig.from_record(sac_record)
-    agent = SACAgent(sac, obs_stats=obs_stats)
+    agent = SACAgent(sac, device=device, obs_stats=obs_stats)
     agent.load_state_dict(to_torch(agent_state))
     rb = ReplayBuffer(capacity, seed=sac.seed)
     rb.load_state_dict(buffer_state)  # the loop's rows so far (none in a fresh run) and its sampler
@@ -100,14 +102,17 @@ def _serve(conn, sac_record: dict, obs_stats, capacity: int, agent_state, buffer
 
 
 class AsyncLearner:
-    """The learner process and the one request it may have in flight (module docstring)."""
+    """The learner process and the one request it may have in flight (module docstring). Its agent runs on
+    `device` (`scvla train-residual` passes its own --device)."""
 
-    def __init__(self, sac: SACConfig, obs_stats, capacity: int, agent_state: dict, buffer_state: dict):
-        ctx = mp.get_context("spawn")  # a fresh interpreter: no simulator state, no forked torch threads
+    def __init__(self, sac: SACConfig, obs_stats, capacity: int, agent_state: dict, buffer_state: dict,
+                 device: str = "cpu"):
+        # a fresh interpreter: no simulator state, no forked torch threads (and CUDA, unlike under fork, works there)
+        ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_serve, name="scvla-learner", daemon=True,
                                 args=(child, sac.to_record(), obs_stats, capacity, to_numpy(agent_state),
-                                      buffer_state))
+                                      buffer_state, device))
         self.proc.start()
         child.close()
         self.adds: list[dict] = []  # transitions stored since the last request

@@ -33,6 +33,7 @@ from websockets.http11 import Request, Response
 from scvla import checks
 from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE
+from scvla.runtime import Device, resolve_device
 from scvla.serve import codec
 from scvla.serve import protocol as P
 from scvla.serve.sessions import ServedPolicy, Session, load_served
@@ -106,6 +107,8 @@ class ServeConfig(ServerConfig):
     residual_scale: float | None = None
     """Residual only: lambda, the residual scale (default: the checkpoint's evaluation scale; as `scvla eval
     --residual-scale`)."""
+    device: Device = "auto"
+    """Where the networks run: 'auto' (CUDA if torch sees a GPU, else the CPU), 'cpu' or 'cuda'."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -264,8 +267,10 @@ def run_server(cfg: ServeConfig) -> None:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, api_key=os.environ["SCVLA_API_KEY"])
+    device = resolve_device(cfg.device)
     torch.set_num_threads(cfg.threads)
-    served = load_served(cfg.checkpoint, cfg.task, execute=cfg.execute, residual_scale=cfg.residual_scale)
+    served = load_served(cfg.checkpoint, cfg.task, execute=cfg.execute, residual_scale=cfg.residual_scale,
+                         device=device)
 
     async def main() -> None:
         server = PolicyServer(served, cfg)
@@ -274,9 +279,9 @@ def run_server(cfg: ServeConfig) -> None:
         except OSError as e:
             raise ScvlaError(f"cannot bind {cfg.host}:{cfg.port} ({e.strerror}): pick another --port") from None
         uri = ws_uri(cfg.host, server.port)
-        print(f"scvla serve: {served.kind} policy for {served.task} on {uri} (chunk {served.chunk_length} x 7, "
-              f"execute {served.execute}; health: {uri.replace('ws://', 'http://')}{HEALTH_PATH}); Ctrl-C stops",
-              flush=True)
+        print(f"scvla serve: {served.kind} policy for {served.task} on {uri} ({device.type}, chunk "
+              f"{served.chunk_length} x 7, execute {served.execute}; health: "
+              f"{uri.replace('ws://', 'http://')}{HEALTH_PATH}); Ctrl-C stops", flush=True)
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C, or a service manager stopping us
             asyncio.get_running_loop().add_signal_handler(sig, stop.set)

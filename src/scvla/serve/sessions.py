@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
 
 from scvla.checkpoint import load_weights
 from scvla.errors import ScvlaError
@@ -119,12 +120,13 @@ def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> S
 
 
 def load_served(checkpoint: str | Path, task: str | None = None, execute: int = SPI_EXECUTE,
-                residual_scale: float | None = None) -> ServedPolicy:
+                residual_scale: float | None = None, device: str | torch.device = "cpu") -> ServedPolicy:
     """An SPI base checkpoint (`scvla train-base`) or a residual one (`scvla train-residual`), ready to serve.
 
     execute: for an SPI checkpoint, the actions a client should run from each chunk (recommended in the
     metadata; the server cannot enforce it). A residual checkpoint re-plans at its own training period.
     residual_scale: lambda (default: the checkpoint's evaluation scale, `ResidualInfo.scale`).
+    device: where the networks run (every session shares them).
     """
     folder = Path(checkpoint)
     info = describe(folder, (SPI_BASE, RESIDUAL), hint="serve a LeRobot baseline with LeRobot's own policy server")
@@ -132,7 +134,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     base_folder = info.residual.base_checkpoint if info.kind == RESIDUAL else folder
     if not (base_folder / "config.json").exists():
         raise ScvlaError(f"{folder} refers to the base checkpoint {base_folder}, which no longer exists")
-    model, base_info = load_model(base_folder)
+    model, base_info = load_model(base_folder, device)
     record = _spi_record(base_info)
     if info.kind == SPI_BASE:
         return served_spi(model, task, base_info.obs_mode, execute, record)
@@ -141,7 +143,7 @@ def load_served(checkpoint: str | Path, task: str | None = None, execute: int = 
     sac = res.sac
     actor = build_actor(sac)
     load_weights(folder, actor)
-    actor.eval()
+    actor.to(device).eval()
     scale = res.scale(residual_scale)
     record = dict(kind="residual", name=folder.parent.name, step=t.step, tasks=info.tasks, obs_mode=info.obs_mode,
                   variant=res.variant, budget=t.budget, residual_scale=scale, execute=info.execute,

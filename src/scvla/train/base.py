@@ -1,9 +1,10 @@
 """Stage I training: the SPI base policy on demonstrations (`scvla train-base`).
 
 Single process by default; under `torchrun --nproc_per_node N` the same command trains
-with PyTorch DDP (gloo on CPU, nccl on GPUs), each rank drawing its own batches.
-Checkpoints hold the weights, config, normaliser and the full training state (optimiser,
-schedule, every random stream), so `--resume` continues exactly where it stopped.
+with PyTorch DDP (gloo on CPU, nccl on GPUs, one GPU per local rank), each rank drawing its own batches.
+`--device cuda` trains on the GPU with bf16 autocast; batches are drawn and augmented on the CPU either
+way (the same frames for a seed), then moved. Checkpoints hold the weights, config, normaliser and the
+full training state (optimiser, schedule, every random stream), so `--resume` continues exactly where it stopped.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import json
 import math
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.runtime import show_progress, threads_for
+from scvla.runtime import Device, check_resume_device, resolve_device, show_progress, threads_for
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
                               save_checkpoint, with_defaults)
@@ -63,6 +65,10 @@ class TrainBaseConfig:
     num_threads: int = 1
     """Torch threads per process (run independent trainings side by side, one thread each; 0: the cores free
     now, `scvla.runtime.threads_for`)."""
+    device: Device = "auto"
+    """Where the model, its weight average, the batches and the loss live: 'auto' (CUDA if torch sees a GPU, else
+    the CPU), 'cpu' or 'cuda' (bf16 autocast; under torchrun each rank takes the GPU of its local rank).
+    Checkpoints hold CPU tensors either way; a run resumes on the kind of device it started on."""
     state_noise: float | None = None
     """Beyond the paper: std of Gaussian noise added to the normalised state and proprio inputs of every training
     batch, targets untouched (0: off, the paper's; None: the budget's, `BaseBudget.state_noise`). Motion-planned
@@ -189,11 +195,13 @@ def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int
     idx = rng.choice(val_idx, size=min(n, len(val_idx)), replace=False)
     saved = ds.rng
     ds.rng = np.random.default_rng(seed)
-    batch = _collate(ds, idx)
+    batch = _collate(ds, idx)  # on the CPU, for the errors below; the model samples on its own device
     ds.rng = saved
     was_training = model.training
     model.eval()
-    out = model.sample(batch, generator=torch.Generator().manual_seed(seed))
+    device = next(model.parameters()).device
+    out = model.sample(_to(batch, device), generator=torch.Generator(device=device).manual_seed(seed))
+    out = {k: None if v is None else v.cpu() for k, v in out.items()}
     model.train(was_training)
     norm = ds.normalizer
     mask = batch[keys.ACTION_MASK].numpy()[..., None]
@@ -217,7 +225,7 @@ def _comparable(record: dict | None) -> dict | None:
         return None
     defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
     cfg = {k: v for k, v in with_defaults(record["cfg"], defaults).items()
-           if k not in ("progress", "resume", "num_threads", "snapshot_every")}
+           if k not in ("progress", "resume", "num_threads", "snapshot_every", "device")}
     # The noise a run trains with, however it was recorded: `--state-noise 0.1` and a budget default of 0.1 are the
     # same run.
     budget = dict(record.get("budget") or {}, state_noise=recorded_state_noise(record))
@@ -225,19 +233,35 @@ def _comparable(record: dict | None) -> dict | None:
     return dict(record, cfg=cfg, budget=budget)
 
 
-def _dist_info() -> tuple[int, int]:
+def _dist_info(device: torch.device) -> tuple[int, int, torch.device]:
+    """(rank, world size, this process's device): under torchrun a CUDA run takes its local rank's GPU, set as the
+    current one before the process group starts (nccl needs it); the backend follows the device, not the machine
+    (`--device cpu` on a GPU machine is gloo)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     if world > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
-    return rank, world
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world, device
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    """A batch on `device` (on the CPU: the very same tensors)."""
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _autocast(device: torch.device):
+    """bf16 autocast on CUDA (fp32 weights, optimiser and EMA; bf16 needs no loss scaling); nothing on the CPU,
+    where a run stays bit-identical to one made before --device existed."""
+    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
 
 
 def train_base(cfg: TrainBaseConfig) -> Path:
     """Train (or resume, or skip if finished) and return the checkpoint folder."""
     torch.set_num_threads(threads_for(cfg.num_threads))
-    rank, world = _dist_info()
+    rank, world, device = _dist_info(resolve_device(cfg.device))
     budget = cfg.resolved()
     steps, batch_size = budget["steps"], budget["batch_size"]
     if batch_size % world:
@@ -269,6 +293,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
             if rank == 0:
                 print(f"[train-base] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
+        check_resume_device(run, meta.get("device"), device)
         resume_state = load_train_state(ckpt)
         if resume_state is None:
             raise ScvlaError(f"{ckpt} has no training state to resume from: delete {run} to train from scratch, "
@@ -281,7 +306,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         raise ScvlaError(f"--val-fraction {cfg.val_fraction} holds out every episode of {', '.join(tasks)}: "
                          "lower it (or make more demos)")
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
-    model = SPIPolicyModel(policy_cfg, ds.normalizer, ds.instructions)
+    model = SPIPolicyModel(policy_cfg, ds.normalizer, ds.instructions).to(device)  # initialised on the CPU
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
     no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -302,6 +327,8 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         gen.set_state(resume_state["generators"][rank]["sampler"])
         ds.rng.bit_generator.state = resume_state["generators"][rank]["dataset"]
         torch.set_rng_state(resume_state["generators"][rank]["torch"])
+        if device.type == "cuda":  # the loss's flow noise and times are drawn on the GPU
+            torch.cuda.set_rng_state(resume_state["generators"][rank]["cuda"], device)
         start = resume_state["step"]
         prev_seconds = resume_state.get("train_seconds", 0.0)
         if rank == 0:
@@ -310,17 +337,21 @@ def train_base(cfg: TrainBaseConfig) -> Path:
         run.mkdir(parents=True, exist_ok=True)
     train_model = model
     if world > 1:
-        train_model = torch.nn.parallel.DistributedDataParallel(model)
+        train_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
 
     meta_base = dict(kind="spi_base", policy=dataclass_dict(policy_cfg), normalizer=ds.normalizer.to_dict(),
                      instructions=ds.instructions, tasks=ds.tasks, obs_mode=obs_mode, train_config=config_record,
                      num_parameters=sum(p.numel() for p in model.parameters()), code=code_version(),
+                     device=device.type,
                      weights="ema" if ema is not None else "raw",
                      demos=[dict(task=m["task"], episodes=m["num_episodes"], demo_hash=m.get("demo_hash"))
                             for m in ds.manifests])
 
     def gather_generators() -> list[dict]:
         mine = dict(sampler=gen.get_state(), dataset=ds.rng.bit_generator.state, torch=torch.get_rng_state())
+        if device.type == "cuda":
+            mine["cuda"] = torch.cuda.get_rng_state(device)
         if world == 1:
             return [mine]
         out = [None] * world
@@ -364,8 +395,9 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     t0 = time.time()
     for step in range(start, steps):
         idx = train_idx[torch.randint(len(train_idx), (per_rank,), generator=gen).numpy()]
-        batch = augment_states(_collate(ds, idx), budget["state_noise"], gen)
-        losses = train_model(batch)  # forward() is the loss, so DDP syncs the gradients
+        batch = _to(augment_states(_collate(ds, idx), budget["state_noise"], gen), device)
+        with _autocast(device):
+            losses = train_model(batch)  # forward() is the loss, so DDP syncs the gradients
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -56,7 +56,10 @@ def _load(run: Path) -> tuple[dict, SACConfig, SACAgent, dict]:
     # The observation statistics are buffers of the networks: placeholders here, overwritten by the state.
     stats = (np.zeros(OBS_DIM), np.ones(OBS_DIM)) if sac.algo.obs_norm == "base_stats" else None
     agent = SACAgent(sac, obs_stats=stats)
-    agent.load_state_dict(state["agent"])
+    agent_state = state["agent"]
+    if meta.get("device", "cpu") != agent.device.type:  # a CUDA run's sampler state fits no CPU generator; the
+        agent_state = dict(agent_state, generator=agent.generator.get_state())  # report draws from its own anyway
+    agent.load_state_dict(agent_state)
     return meta, sac, agent, state
 
 

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.runtime import show_progress, threads_for
+from scvla.runtime import Device, check_resume_device, resolve_device, show_progress, threads_for
 from scvla.checkpoint import (checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, weights_hash,
                               with_defaults)
 from scvla.runfolder.checkpoint_info import SPI_BASE, describe
@@ -77,7 +77,7 @@ PARSE_TIME_ACTION_STD = (0.1,) * 6 + (1.0,)
 TRAIN_SEED_START = RL_TRAIN_SEED_START  # training episodes never overlap demo, test or development seeds
 # Switches that do not change what a run computes (a resumed run may change them).
 NOT_IDENTITY = ("progress", "resume", "num_threads", "total_steps", "eval_every", "eval_episodes", "ckpt_every",
-                "save_buffer", "out", "base")
+                "save_buffer", "out", "base", "device")  # device: the one resolved is checked on its own
 
 
 @dataclass(frozen=True)
@@ -172,6 +172,9 @@ class TrainResidualConfig:
     """Continue the run found in the run folder (False: refuse to touch an existing run)."""
     num_threads: int = 1
     """Torch threads of the main process (each env worker uses one; 0: the cores free now)."""
+    device: Device = "auto"
+    """Where the frozen base policy, the SAC networks and their replay batches (and an async learner) run: 'auto'
+    (CUDA if torch sees a GPU, else the CPU), 'cpu' or 'cuda'. The simulator's env workers stay on the CPU."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -366,7 +369,7 @@ class OnlineRefinement:
         self.start = 0
         self.learner: AsyncLearner | None = None  # --learner async: the updates run there
         if cfg.learner == "async":  # the loop's residual samples get their own stream, the learner keeps the agent's
-            self.collect_generator = torch.Generator().manual_seed(sac.seed + COLLECT_STREAM)
+            self.collect_generator = torch.Generator(device=agent.device).manual_seed(sac.seed + COLLECT_STREAM)
             self.policy.generator = self.collect_generator
 
     def restore(self, state: dict) -> None:
@@ -387,7 +390,7 @@ class OnlineRefinement:
         """--learner async: the learner process, from the agent and buffer as they are now (fresh or restored)."""
         if self.cfg.learner == "async":
             self.learner = AsyncLearner(self.sac, obs_stats, self.rb.capacity, self.agent.state_dict(),
-                                        self.rb.state_dict())
+                                        self.rb.state_dict(), device=str(self.agent.device))
 
     def open_logs(self, resumed: bool) -> None:
         from tqdm import tqdm
@@ -604,6 +607,7 @@ class OnlineRefinement:
 
 def train_residual(cfg: TrainResidualConfig) -> Path:
     """Train (or resume, or skip if finished) and return the checkpoint folder."""
+    device = resolve_device(cfg.device)
     torch.set_num_threads(threads_for(cfg.num_threads))
     run, n_envs = cfg.run_dir(), cfg.num_envs
     ckpt = run / "checkpoint"
@@ -639,6 +643,7 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
         if meta["step"] >= total and (run / "train_summary.json").exists():
             print(f"[train-residual] {run} already finished ({meta['step']} steps); nothing to do")
             return ckpt
+        check_resume_device(run, meta.get("device"), device)  # its generators' states are that device's
         if meta["step"] >= total:  # killed after its last checkpoint, before its summary: evaluate and write it
             print(f"[train-residual] {run} finished ({meta['step']} steps) without its summary; completing it")
         state = load_train_state(ckpt)
@@ -649,13 +654,13 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
             print(f"[train-residual] resuming {run} from step {meta['step']} of {total}")
 
     # The frozen base policy (main process, batched over envs), the agent and the buffer.
-    base = load_policy(base_ckpt, cfg.task, seed=cfg.seed)
+    base = load_policy(base_ckpt, cfg.task, seed=cfg.seed, device=device)
     ds_horizon = base_info.ds_horizon
-    agent = SACAgent(sac, obs_stats=obs_stats)
+    agent = SACAgent(sac, device=device, obs_stats=obs_stats)
     rb = ReplayBuffer(sac.schedule.buffer_size, seed=sac.seed)
     meta = dict(kind=KIND, task=cfg.task, tasks=[cfg.task], base_checkpoint=str(base_ckpt),
                 obs_mode=base_info.obs_mode, execute=cfg.execute, sac=sac.to_record(),
-                train_config=record, num_parameters=agent.num_params(), code=code_version(),
+                train_config=record, num_parameters=agent.num_params(), code=code_version(), device=device.type,
                 residual_scale_check=scale_note, ds_horizon=ds_horizon)
     env_cfg = EnvConfig(task=cfg.task, obs_mode=base_info.obs_mode, max_episode_steps=cfg.max_episode_steps,
                         reward_mode=cfg.r_env)
