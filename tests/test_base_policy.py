@@ -253,3 +253,33 @@ def test_the_budget_names_the_model(place_sphere_demos, tmp_path):
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["policy"]["dit_preset"] == "tiny" and meta["num_parameters"] < 200_000
     assert PolicyConfig().dit_config().width == 128  # outside training: the cpu preset
+
+
+def test_device_cpu_trains_evaluates_and_serves_what_no_flag_does(place_sphere_demos, tmp_path, monkeypatch):
+    """Without CUDA, `--device auto` (no flag) is the CPU: `--device cpu` gives the same weights, chunks and served
+    replies, and the records name the device that ran."""
+    from scvla.checkpoint import weights_hash
+    from scvla.eval.factory import PolicySpec, build_policy
+    from scvla.serve.sessions import load_served
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # what "no flag" means is this machine's
+    plain = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "plain", steps=4))
+    cpu = train_base(_tiny_cfg(place_sphere_demos, tmp_path / "cpu", steps=4, device="cpu"))
+    assert weights_hash(cpu) == weights_hash(plain)
+    meta = json.loads((cpu / "config.json").read_text())
+    assert meta["device"] == "cpu" and meta["train_config"]["cfg"]["device"] == "cpu"
+
+    ep = DemoDataset([place_sphere_demos]).episodes[0]
+    obs = dict(state=ep.state[0], tcp_pose=ep.tcp_pose[0], gripper=ep.gripper[:1])
+    ref = load_policy(plain, "PlaceSphere-v1")
+    ref.reseed(3)
+    want = ref.infer(obs)["actions"]
+    policy = build_policy(PolicySpec("spi", str(cpu), device="cpu"), "PlaceSphere-v1", "state")
+    policy.reseed(3)
+    np.testing.assert_array_equal(policy.infer(obs)["actions"], want)
+    session = load_served(cpu, device=torch.device("cpu")).new_session()
+    session.reseed(3)
+    np.testing.assert_array_equal(session.step(obs)["actions"], want)
+    res = run_eval(EvalConfig(checkpoint=cpu, task="PlaceSphere-v1", episodes=1, workers=1, max_episode_steps=8,
+                              device="cpu", out=tmp_path / "e.json", progress=False))
+    assert res["config"]["device"] == "cpu" and res["summary"]["episodes"] == 1
