@@ -21,11 +21,12 @@ DEMO_OUT := outputs/demo
 demo: setup
 	$(BIN)/scvla pipeline --out $(DEMO_OUT)
 
-# Both cores: two pytest-xdist workers, each with its own session fixtures (the demos it plans once); the 20 slowest
-# tests are listed at the end, so every CI log shows where the suite's time goes.
+# Both cores: two pytest-xdist workers sharing the session fixtures (the shipped demos, one tiny base); work stealing
+# keeps both busy to the end, where one long test would otherwise leave a core idle. The 20 slowest tests are listed
+# at the end, so every CI log shows where the suite's time goes.
 TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=20
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal --durations=20
 
 # The fast loop while editing: no simulator, no training (under a minute). Tiers: unit, sim, e2e (pyproject.toml).
 test-unit: setup
