@@ -183,6 +183,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
     records: list[dict] = []
     bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not show_progress(progress), dynamic_ncols=True)
     args = (spec, env_cfg, execute, ds_horizon)
+    workers = min(workers, episodes)  # a worker with no episode would only import and build an env (~7 s)
     results = _episodes(*args, seeds) if workers <= 1 else _from_workers(args, seeds, workers)
     try:
         for rec in results:
