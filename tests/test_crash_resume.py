@@ -124,8 +124,10 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_train_residual_kill9_resumes_like_a_clean_stop(tiny_base, tmp_path, capsys):
-    base = tiny_base
+def test_train_residual_kill9_resumes_like_a_clean_stop(residual_run, tmp_path, capsys):
+    """kill -9 right after the first checkpoint, then the same command: the run equals the shared `residual_run`,
+    the same config stopped cleanly at that checkpoint (160) and resumed (`tests/conftest.py`)."""
+    base, clean = residual_run["base"], residual_run["out"]
     argv = lambda out, *extra: ["train-residual", "--base", str(base), "--task", TASK, "--budget", "tiny",
                                 "--out", str(out), "--max-episode-steps", "50", "--no-progress", *extra]
     # The tiny budget: 320 steps, checkpoint and evaluation every 160.
@@ -136,10 +138,6 @@ def test_train_residual_kill9_resumes_like_a_clean_stop(tiny_base, tmp_path, cap
               for name in ("episodes.csv", "eval.csv")}
     out = _main(argv(killed), capsys)
     assert f"resuming {killed} from step 160 of 320" in out
-
-    clean = tmp_path / "clean"
-    _main(argv(clean, "--total-steps", "160"), capsys)
-    _main(argv(clean), capsys)
 
     _same_weights(clean / "checkpoint", killed / "checkpoint")
     a, b = load_train_state(clean / "checkpoint"), load_train_state(killed / "checkpoint")

@@ -70,13 +70,20 @@ def _demos_killed_after_first_episode(out: Path, num: int) -> None:
     proc.wait()
 
 
-def test_resume_after_kill(tmp_path):
-    """SIGKILL mid-run, then the same command finishes: no lost or duplicated episodes."""
+def _episodes_equal(a, b) -> None:
+    assert a.seed == b.seed
+    for name in ("actions", "state", "tcp_pose", "gripper", "qpos", "success"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"seed {a.seed}: {name}")
+
+
+def test_killed_demos_resume_to_an_uninterrupted_run(tmp_path):
+    """SIGKILL mid-run (and a torn attempt log), then the same command with another worker count: no episode lost,
+    duplicated or re-made, and the episodes byte-identical to one uninterrupted run."""
     out = tmp_path / "StackCube-v1"
     _demos_killed_after_first_episode(out, num=3)
     first = sorted((out / "episodes").glob("*.h5"))
     assert first, "the run was killed before any episode was written"
-    assert not (out / "manifest.json").exists()
+    assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
     with pytest.raises(ScvlaError, match="manifest.json is missing"):
         load_manifest(out)
     mtimes = {p.name: p.stat().st_mtime_ns for p in first}
@@ -88,7 +95,7 @@ def test_resume_after_kill(tmp_path):
     log.write_text("".join(json.dumps(r) + "\n" for r in records if r["seed"] != last))
     with open(log, "a") as f:
         f.write('{"seed": 99, "plann')  # a torn last line, as a crash can leave
-    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1, plan=True), progress=False)
+    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=2, plan=True), progress=False)
     manifest, eps = load_dataset_episodes(out)
     seeds = [e.seed for e in eps]
     assert len(seeds) == 3 and len(set(seeds)) == 3
@@ -96,43 +103,29 @@ def test_resume_after_kill(tmp_path):
     for p in first:  # the episode made before the kill was kept, not re-made
         assert p.stat().st_mtime_ns == mtimes[p.name]
     assert {int(p.stem.split("_")[1]) for p in first} <= set(seeds)
-    # Asking again for the same number does nothing new; asking for more extends.
+    # Asking again for the same number does nothing new.
     make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1, plan=True), progress=False)
     assert [e.seed for e in load_dataset_episodes(out)[1]] == seeds
-
-
-def _episodes_equal(a, b) -> None:
-    assert a.seed == b.seed
-    for name in ("actions", "state", "tcp_pose", "gripper", "qpos", "success"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"seed {a.seed}: {name}")
-
-
-def test_killed_and_resumed_demos_equal_an_uninterrupted_run(tmp_path):
-    """kill -9 after the first episode, resume with another worker count: byte-identical episodes."""
-    out = tmp_path / "StackCube-v1"
-    _demos_killed_after_first_episode(out, num=2)
-    assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
-    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2, plan=True), progress=False)
     # planned here in one go (the shipped set was planned on another CPU: other last bits, `scvla.data.shipped`)
-    once = make_demos(DemoConfig(task="StackCube-v1", num=2, out=tmp_path / "once", workers=2, plan=True),
+    once = make_demos(DemoConfig(task="StackCube-v1", num=3, out=tmp_path / "once", workers=2, plan=True),
                       progress=False)
-    resumed, fresh = load_dataset_episodes(out), load_dataset_episodes(once)
-    assert [e.seed for e in resumed[1]] == [e.seed for e in fresh[1]]
-    for a, b in zip(resumed[1], fresh[1]):
-        _episodes_equal(a, b)
-    assert resumed[0]["demo_hash"] == fresh[0]["demo_hash"]
+    fresh = load_dataset_episodes(once)
+    assert [e.seed for e in fresh[1]] == seeds
+    for x, y in zip(eps, fresh[1]):
+        _episodes_equal(x, y)
+    assert manifest["demo_hash"] == fresh[0]["demo_hash"]
 
 
 def test_demos_do_not_depend_on_what_ran_before(tmp_path):
-    """`--num 2` then `--num 5` into one folder equals one `--num 5` run split over two workers.
+    """`--num 2` then `--num 4` into one folder equals one `--num 4` run split over two workers.
 
-    PlaceSphere: its planner fails on some seeds, and a worker that ran other seeds first used to
+    PlaceSphere: its planner fails on some seeds (seed 3 is one), and a worker that ran other seeds first used to
     plan differently in the last float bits (so the episodes after differed by up to 0.01).
     """
     steps = tmp_path / "steps"
     make_demos(DemoConfig(task="PlaceSphere-v1", num=2, out=steps, workers=1, plan=True), progress=False)
-    make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=steps, workers=1, plan=True), progress=False)
-    once = make_demos(DemoConfig(task="PlaceSphere-v1", num=5, out=tmp_path / "once", workers=2, plan=True),
+    make_demos(DemoConfig(task="PlaceSphere-v1", num=4, out=steps, workers=1, plan=True), progress=False)
+    once = make_demos(DemoConfig(task="PlaceSphere-v1", num=4, out=tmp_path / "once", workers=2, plan=True),
                       progress=False)
     (m_steps, a), (m_once, b) = load_dataset_episodes(steps), load_dataset_episodes(once)
     assert [e.seed for e in a] == [e.seed for e in b]

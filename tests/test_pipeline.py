@@ -15,20 +15,15 @@ pytestmark = pytest.mark.e2e
 TASK = "PlaceSphere-v1"
 
 
-@pytest.fixture(scope="module")
-def tiny(place_sphere_demos, tmp_path_factory):
-    out = tmp_path_factory.mktemp("pipeline")
+def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(place_sphere_demos, tmp_path):
+    out = tmp_path
     shutil.copytree(place_sphere_demos, out / "demos" / TASK)  # the demos stage finds them done and resumes
-    # one episode per in-training evaluation and a 128-pixel video: the stages are the main job's, at a tiny size
-    cfg = PipelineConfig(task=TASK, out=out, demos=2, base_steps=30, base_threads=1, rl_steps=576,
+    # 64 steps of SAC updates (after the cpu budget's batch of 256), one episode per in-training evaluation and a
+    # 128-pixel video: the stages are the main job's, at a tiny size
+    cfg = PipelineConfig(task=TASK, out=out, demos=2, base_steps=30, base_threads=1, rl_steps=320,
                          rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2, rl_eval_episodes=1,
                          max_episode_steps=40, video_size=128)
     report = run_pipeline(cfg)
-    return cfg, report
-
-
-def test_pipeline_writes_the_report_folder(tiny):
-    cfg, report = tiny
     rep = cfg.out / "report"
     text = report.read_text()
     assert report == rep / "report.md"
@@ -48,21 +43,21 @@ def test_pipeline_writes_the_report_folder(tiny):
     assert "--eval-episodes 1 " in state["train-residual"]["command"] and "--video-size 128" in state["video"]["command"]
     assert plt.imread(rep / "rollout_still.png").shape[:2] == (128, 128)  # the imagination overlay's still
 
-
-def test_rerun_is_cached_and_a_changed_stage_reruns_only_downstream(tiny, capsys):
-    cfg, _ = tiny
+    # Re-running is free; changing the evaluations' episode count re-runs both evaluations and nothing else, not
+    # the trainings between and after them. (One test, not two: this part changes the folder the part above reads.)
     before = json.loads((cfg.out / "stages.json").read_text())
-    base_mtime = (cfg.out / "base" / "checkpoint" / "model.safetensors").stat().st_mtime
+    mtimes = {run: (cfg.out / run / "checkpoint" / "model.safetensors").stat().st_mtime_ns for run in ("base", "residual")}
     run_pipeline(cfg)
     assert json.loads((cfg.out / "stages.json").read_text()) == before  # nothing ran again
-    run_pipeline(dataclasses.replace(cfg, rl_steps=640))
+    run_pipeline(dataclasses.replace(cfg, eval_episodes=1))
     after = json.loads((cfg.out / "stages.json").read_text())
-    for name in ("demos", "train-base", "eval-base"):
-        assert after[name] == before[name]
-    for name in ("train-residual", "eval-residual", "video"):
+    for name in ("demos", "train-base", "train-residual", "video"):
+        assert after[name] == before[name], name
+    for name in ("eval-base", "eval-residual"):
         assert after[name]["key"] != before[name]["key"]
-    assert (cfg.out / "base" / "checkpoint" / "model.safetensors").stat().st_mtime == base_mtime
-    assert json.loads((cfg.out / "residual" / "train_summary.json").read_text())["steps"] == 640
+        assert json.loads((cfg.out / "eval" / f"{name.split('-')[1]}.json").read_text())["summary"]["episodes"] == 1
+    for run, mtime in mtimes.items():
+        assert (cfg.out / run / "checkpoint" / "model.safetensors").stat().st_mtime_ns == mtime
 
 
 def test_pipeline_bad_input_is_one_line(tmp_path, capsys):

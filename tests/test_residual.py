@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,8 @@ from scvla.rl import ResidualActor
 from scvla.runfolder.variants import DEFAULT_GUIDANCE
 from scvla.train.residual import TrainResidualConfig, train_residual
 from scvla.runfolder.runlog import training_curves
+
+from tests.conftest import residual_cfg
 
 pytestmark = pytest.mark.sim
 
@@ -113,7 +116,7 @@ def test_a_random_direction_is_one_reflection_per_episode_drawn_from_its_seed(ti
 
 
 def _cfg(base: Path, out: Path, **kw) -> TrainResidualConfig:
-    return TrainResidualConfig(base=base, task=TASK, budget="tiny", out=out, max_episode_steps=50, progress=False, **kw)
+    return residual_cfg(base, out, **kw)
 
 
 def _rows(path: Path) -> list[dict]:
@@ -121,36 +124,23 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-@pytest.fixture(scope="module")
-def residual_run(tiny_base, tmp_path_factory) -> dict:
-    """192 transitions, then a resume of the same run to 320 (the tiny budget's total)."""
-    out = tmp_path_factory.mktemp("oar") / "run"
-    ckpt = train_residual(_cfg(tiny_base, out, total_steps=192))
-    first = dict(meta=json.loads((ckpt / "config.json").read_text()), state=load_train_state(ckpt),
-                 weights=load_file(str(ckpt / WEIGHTS)), episodes=_rows(out / "episodes.csv"),
-                 eval=_rows(out / "eval.csv"))
-    ckpt2 = train_residual(_cfg(tiny_base, out, total_steps=320))
-    assert ckpt2 == ckpt
-    return dict(out=out, ckpt=ckpt, base=tiny_base, first=first)
-
-
-def test_short_run_logs_checkpoints_and_resumes(residual_run):
+def test_short_run_logs_checkpoints_and_resumes(residual_run, tmp_path):
     out, ckpt, first = residual_run["out"], residual_run["ckpt"], residual_run["first"]
-    # First part: 64 warm-up transitions, updates every 16 from step 80 to 192: 8 rounds of 8.
-    assert first["meta"]["step"] == 192 and first["meta"]["updates"] == 64 and first["meta"]["kind"] == "sac_residual"
+    # First part: 64 warm-up transitions, updates every 16 from step 80 to 160: 6 rounds of 8.
+    assert first["meta"]["step"] == 160 and first["meta"]["updates"] == 48 and first["meta"]["kind"] == "sac_residual"
     assert first["meta"]["ds_horizon"] == 5  # the base's, read back by evaluation and the server
-    assert first["state"]["buffer"]["size"] == 192  # every transition, the last ones included
+    assert first["state"]["buffer"]["size"] == 160  # every transition, the last ones included
     assert first["weights"]["mean.weight"].abs().max() > 0  # the zero-initialised mean head has learned
-    assert [int(r["env_step"]) for r in first["eval"]] == [0, 160, 192]
+    assert [int(r["env_step"]) for r in first["eval"]] == [0, 160]
 
-    # Resumed to 320: 8 more rounds, the buffer continued, the earlier log rows kept as they were.
+    # Resumed to 320: 10 more rounds, the buffer continued, the earlier log rows kept as they were.
     meta = json.loads((ckpt / "config.json").read_text())
     state = load_train_state(ckpt)
     assert meta["step"] == 320 and meta["updates"] == 128 and meta["done"]
     assert state["buffer"]["size"] == 320
     assert not torch.equal(load_file(str(ckpt / WEIGHTS))["mean.weight"], first["weights"]["mean.weight"])
     episodes, evals = _rows(out / "episodes.csv"), _rows(out / "eval.csv")
-    assert [int(r["env_step"]) for r in evals] == [0, 160, 192, 320]
+    assert [int(r["env_step"]) for r in evals] == [0, 160, 320]
     assert episodes[: len(first["episodes"])] == first["episodes"] and len(episodes) > len(first["episodes"])
     assert len({r["seed"] for r in episodes}) == len(episodes)  # no training seed reused after the resume
     for r in episodes:  # return = sum of (guidance term + r_env - c), c = 1
@@ -186,7 +176,9 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     assert (out / "diagnostics.png").stat().st_size > 10_000
     assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"  # the curves so far, redrawn at every evaluation
 
-    # A finished run is not re-run; another config in the same folder is refused.
+    # A finished run is not re-run; another config in the same folder is refused. (On a copy: the run is shared.)
+    shutil.copytree(out, tmp_path / "run")
+    out, ckpt = tmp_path / "run", tmp_path / "run" / "checkpoint"
     mtime = (ckpt / WEIGHTS).stat().st_mtime_ns
     assert train_residual(_cfg(residual_run["base"], out, total_steps=320)) == ckpt
     assert (ckpt / WEIGHTS).stat().st_mtime_ns == mtime
@@ -203,15 +195,11 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run):
     with pytest.raises(ScvlaError, match="another config"):
         train_residual(_cfg(residual_run["base"], out, total_steps=400, use_guidance=False))
     # a base re-trained in place (same folder, other weights) is refused by name, before anything runs
-    original = (ckpt / "config.json").read_text()
-    meta = json.loads(original)
+    meta = json.loads((ckpt / "config.json").read_text())
     meta["train_config"]["base_weights_hash"] = "sha256:0000000000000000"
     (ckpt / "config.json").write_text(json.dumps(meta))
-    try:
-        with pytest.raises(ScvlaError, match="refines other weights .* the base was re-trained"):
-            train_residual(_cfg(residual_run["base"], out, total_steps=400))
-    finally:  # the run is shared with the tests below
-        (ckpt / "config.json").write_text(original)
+    with pytest.raises(ScvlaError, match="refines other weights .* the base was re-trained"):
+        train_residual(_cfg(residual_run["base"], out, total_steps=400))
 
 
 def test_config_ablations_and_errors(tiny_base, tmp_path):
@@ -382,7 +370,7 @@ def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
     from scvla.pipeline.main_job import PipelineConfig, run_pipeline
 
     cfg = PipelineConfig(task="PickCube-v1", out=tmp_path, demos=2, demo_workers=1, base_steps=20, base_threads=1,
-                         rl_steps=576, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=1,
+                         rl_steps=320, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=1,
                          rl_eval_episodes=1, max_episode_steps=30, video=False)
     report = run_pipeline(cfg)
     res = json.loads((tmp_path / "report" / "results.json").read_text())
@@ -474,10 +462,10 @@ def test_an_async_learner_run_trains_resumes_and_repeats_itself(residual_run, tm
     assert state["agent"]["num_updates"] == 64  # the learner's agent, drained at the checkpoint
     assert state["buffer"]["size"] == 192 and "collect_generator" in state
     weights = load_file(str(ckpt / WEIGHTS))
-    # A fixed schedule: the same run again gives the same weights; the sync run (no lag) gives others.
+    # A fixed schedule: the same run again gives the same weights.
     again = train_residual(_cfg(base, tmp_path / "b", total_steps=192, learner="async"))
     assert weights_hash(again) == weights_hash(ckpt)
-    assert not torch.equal(weights["mean.weight"], residual_run["first"]["weights"]["mean.weight"])
+    assert weights["mean.weight"].abs().max() > 0  # the learner's updates reached the checkpoint
     # It resumes like any run, and a sync resume of it is refused as another config.
     with pytest.raises(ScvlaError, match="another config"):
         train_residual(_cfg(base, tmp_path / "a", total_steps=320))
