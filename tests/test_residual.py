@@ -453,23 +453,24 @@ def test_a_chunk_level_residual_trains_records_its_decisions_and_evaluates_held(
         _cfg(tiny_base, tmp_path / "bad", residual_hold=True, n_step=3)
 
 
-def test_an_async_learner_run_trains_resumes_and_repeats_itself(residual_run, tmp_path):
-    """--learner async: the updates in a second process, collection one training period behind them."""
-    base = residual_run["base"]
-    ckpt = train_residual(_cfg(base, tmp_path / "a", total_steps=192, learner="async"))
+def test_an_async_learner_run_trains_resumes_and_repeats_itself(tiny_base, tmp_path):
+    """--learner async: the updates in a second process, collection one training period behind them. (One env, in
+    this process: the learner is the only child, which keeps the test's three runs cheap.)"""
+    base = tiny_base
+    ckpt = train_residual(_cfg(base, tmp_path / "a", total_steps=192, learner="async", num_envs=1))
     meta, state = json.loads((ckpt / "config.json").read_text()), load_train_state(ckpt)
     assert meta["step"] == 192 and meta["updates"] == 64  # the same rounds as the loop's own (8 of 8)
     assert state["agent"]["num_updates"] == 64  # the learner's agent, drained at the checkpoint
     assert state["buffer"]["size"] == 192 and "collect_generator" in state
     weights = load_file(str(ckpt / WEIGHTS))
     # A fixed schedule: the same run again gives the same weights.
-    again = train_residual(_cfg(base, tmp_path / "b", total_steps=192, learner="async"))
+    again = train_residual(_cfg(base, tmp_path / "b", total_steps=192, learner="async", num_envs=1))
     assert weights_hash(again) == weights_hash(ckpt)
     assert weights["mean.weight"].abs().max() > 0  # the learner's updates reached the checkpoint
     # It resumes like any run, and a sync resume of it is refused as another config.
     with pytest.raises(ScvlaError, match="another config"):
-        train_residual(_cfg(base, tmp_path / "a", total_steps=320))
-    train_residual(_cfg(base, tmp_path / "a", total_steps=320, learner="async"))
+        train_residual(_cfg(base, tmp_path / "a", total_steps=320, num_envs=1))
+    train_residual(_cfg(base, tmp_path / "a", total_steps=320, learner="async", num_envs=1))
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["step"] == 320 and meta["updates"] == 128 and meta["done"]
     assert [int(r["env_step"]) for r in _rows(tmp_path / "a" / "eval.csv")] == [0, 160, 192, 320]
