@@ -491,3 +491,15 @@ def test_table8_runs_stand_apart_paired_with_their_own_bases_per_base_and_pooled
     assert row["episodes"] == 2 and row["sources"] == ["base_cpu/PlaceSphere-v1__full__s42.json"]
     assert not any(r["scope"].startswith("per-task, paper") for r in summary["rows"])
     assert (root / "figures" / "table8_PlaceSphere-v1.png").exists()
+
+
+def test_training_curves_carry_the_length_of_successes_for_the_table8_figures(tmp_path):
+    """The embedded eval curve over successes skips an evaluation without one (its length of successes is empty)."""
+    from scvla.runfolder.runlog import training_curves
+
+    (tmp_path / "eval.csv").write_text("env_step,episodes,success_rate,mean_length,mean_length_success,lam\n"
+                                       "0,20,0.5,150.0,125.0,0.005\n50000,20,0.0,200.0,,0.005\n")
+    curves = training_curves(tmp_path)
+    assert curves["eval"]["rows"] == [[0.0, 0.5, 150.0], [50000.0, 0.0, 200.0]]
+    assert curves["eval_successes"] == dict(columns=["env_step", "success_rate", "mean_length_success"],
+                                            rows=[[0.0, 0.5, 125.0]])

@@ -51,9 +51,10 @@ def curve_from_rows(rows: list[list[float]], source: str = "train", window: int 
 
 
 def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, source: str = "train", window: int = 20,
-                         from_step: int = 0, title: str | None = None) -> Path:
+                         from_step: int = 0, title: str | None = None,
+                         ylabels: tuple[str, str] | None = None) -> Path:
     """Success rate and episode length vs env steps, one line per run, saved as a PNG at `out`.
-    A run is a run folder / CSV file, or a curve dict from `curve_from_rows`."""
+    A run is a run folder / CSV file, or a curve dict from `curve_from_rows` (then `ylabels` says what it holds)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,8 +69,9 @@ def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, so
         ax_s.plot(c["env_step"][keep], c["success_rate"][keep], label=label)
         ax_l.plot(c["env_step"][keep], c["length"][keep], label=label)
     what = "eval" if source == "eval" else f"train, last {window} episodes"
-    ax_s.set(xlabel="env steps", ylabel=f"success rate ({what})", ylim=(-0.02, 1.02))
-    ax_l.set(xlabel="env steps", ylabel=f"episode length ({what})")
+    y_s, y_l = ylabels or (f"success rate ({what})", f"episode length ({what})")
+    ax_s.set(xlabel="env steps", ylabel=y_s, ylim=(-0.02, 1.02))
+    ax_l.set(xlabel="env steps", ylabel=y_l)
     for ax in (ax_s, ax_l):
         ax.grid(alpha=0.3)
     ax_s.legend(loc="best", fontsize="small")

@@ -387,14 +387,19 @@ def write_table8_figures(results: list[dict], root: Path) -> list[Path]:
     """results/figures/table8_<task>.png: every Table 8 run's in-training evaluations (development seeds); `results`
     holds the Table 8 study's files only (`write_report` splits them off)."""
     out = []
-    by_task: dict[str, dict] = {}
+    by_task: dict[str, list[dict]] = {}
     for r in results:
         if r["policy"].get("kind") == "residual" and (r["policy"].get("curves") or {}).get("eval"):
-            by_task.setdefault(r["task"], {})[f"base s{r['policy'].get('train_seed')}"] = curve_from_rows(
-                r["policy"]["curves"]["eval"]["rows"], "eval")
-    for task, runs in sorted(by_task.items()):
+            by_task.setdefault(r["task"], []).append(r)
+    for task, rows in sorted(by_task.items()):
+        # the paper's completion length, over successes; a result made before it was recorded: over all episodes
+        key = "eval_successes" if all(r["policy"]["curves"].get("eval_successes") for r in rows) else "eval"
+        length = "length of successes" if key == "eval_successes" else "episode length"
+        runs = {f"base s{r['policy'].get('train_seed')}": curve_from_rows(r["policy"]["curves"][key]["rows"], "eval")
+                for r in rows}
         out.append(plot_learning_curves(runs, root / "figures" / f"table8_{task}.png",
-                                        title=f"{task}: OAR at Table 8's env steps (dev-seed evaluations)"))
+                                        title=f"{task}: OAR at Table 8's env steps (in-training evaluations)",
+                                        ylabels=("success rate (dev-seed episodes)", f"{length} (same episodes)")))
     return out
 
 

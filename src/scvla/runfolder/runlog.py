@@ -152,8 +152,11 @@ def training_curves(run_dir: Path) -> dict | None:
     """A run's learning curves (episodes.csv and eval.csv rows), embedded in the result JSON so that
     `scvla report` can redraw the Fig. 6 plots from results/ alone."""
     out = {}
+    # eval_successes: the evaluations' length over their successes only (an evaluation without a success has none),
+    # the paper's completion length (Table 8 figures plot it)
     for name, cols in (("train", ("env_step", "success", "length")),
-                       ("eval", ("env_step", "success_rate", "mean_length"))):
+                       ("eval", ("env_step", "success_rate", "mean_length")),
+                       ("eval_successes", ("env_step", "success_rate", "mean_length_success"))):
         path = run_dir / f"{'episodes' if name == 'train' else 'eval'}.csv"
         if not path.exists():
             continue
