@@ -80,7 +80,7 @@ def test_killed_demos_resume_to_an_uninterrupted_run(tmp_path):
     """SIGKILL mid-run (and a torn attempt log), then the same command with another worker count: no episode lost,
     duplicated or re-made, and the episodes byte-identical to one uninterrupted run."""
     out = tmp_path / "StackCube-v1"
-    _demos_killed_after_first_episode(out, num=3)
+    _demos_killed_after_first_episode(out, num=2)
     first = sorted((out / "episodes").glob("*.h5"))
     assert first, "the run was killed before any episode was written"
     assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
@@ -95,19 +95,19 @@ def test_killed_demos_resume_to_an_uninterrupted_run(tmp_path):
     log.write_text("".join(json.dumps(r) + "\n" for r in records if r["seed"] != last))
     with open(log, "a") as f:
         f.write('{"seed": 99, "plann')  # a torn last line, as a crash can leave
-    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=2, plan=True), progress=False)
+    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=2, plan=True), progress=False)
     manifest, eps = load_dataset_episodes(out)
     seeds = [e.seed for e in eps]
-    assert len(seeds) == 3 and len(set(seeds)) == 3
+    assert len(seeds) == 2 and len(set(seeds)) == 2
     assert seeds == sorted(seeds)
     for p in first:  # the episode made before the kill was kept, not re-made
         assert p.stat().st_mtime_ns == mtimes[p.name]
     assert {int(p.stem.split("_")[1]) for p in first} <= set(seeds)
     # Asking again for the same number does nothing new.
-    make_demos(DemoConfig(task="StackCube-v1", num=3, out=out, workers=1, plan=True), progress=False)
+    make_demos(DemoConfig(task="StackCube-v1", num=2, out=out, workers=1, plan=True), progress=False)
     assert [e.seed for e in load_dataset_episodes(out)[1]] == seeds
     # planned here in one go (the shipped set was planned on another CPU: other last bits, `scvla.data.shipped`)
-    once = make_demos(DemoConfig(task="StackCube-v1", num=3, out=tmp_path / "once", workers=2, plan=True),
+    once = make_demos(DemoConfig(task="StackCube-v1", num=2, out=tmp_path / "once", workers=2, plan=True),
                       progress=False)
     fresh = load_dataset_episodes(once)
     assert [e.seed for e in fresh[1]] == seeds

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import shutil
 
 import matplotlib.pyplot as plt
 import pytest
@@ -12,22 +11,22 @@ from scvla.pipeline.main_job import PipelineConfig, run_pipeline
 
 pytestmark = pytest.mark.e2e
 
-TASK = "PlaceSphere-v1"
+TASK = "PickCube-v1"  # a fifth task, outside the paper: its demos are planned here, its residual scales derived
 
 
-def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(place_sphere_demos, tmp_path):
-    out = tmp_path
-    shutil.copytree(place_sphere_demos, out / "demos" / TASK)  # the demos stage finds them done and resumes
+def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(tmp_path):
+    """The main job end to end, at a tiny size: demos -> SPI -> eval -> OAR -> eval -> video -> report, on a task
+    the paper does not have (so nothing in the path is specific to the paper's four)."""
     # 64 steps of SAC updates (after the cpu budget's batch of 256), one episode per in-training evaluation and a
-    # 128-pixel video: the stages are the main job's, at a tiny size
-    cfg = PipelineConfig(task=TASK, out=out, demos=2, base_steps=30, base_threads=1, rl_steps=320,
-                         rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2, rl_eval_episodes=1,
-                         max_episode_steps=40, video_size=128)
+    # 96-pixel video: the stages are the main job's, at a tiny size
+    cfg = PipelineConfig(task=TASK, out=tmp_path, demos=2, demo_workers=1, base_steps=20, base_threads=1,
+                         rl_steps=320, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=2,
+                         rl_eval_episodes=1, max_episode_steps=30, video_size=96)
     report = run_pipeline(cfg)
     rep = cfg.out / "report"
     text = report.read_text()
     assert report == rep / "report.md"
-    assert f"Made by `scvla pipeline --out {cfg.out} --demos 2 --base-steps 30" in text
+    assert f"Made by `scvla pipeline --task {TASK} --out {cfg.out} --demos 2 --demo-workers 1 --base-steps 20" in text
     assert "| SC-VLA (SPI), Stage I |" in text and "| SC-VLA (SPI, OAR), Stage I + II |" in text
     res = json.loads((rep / "results.json").read_text())
     assert res["base"]["summary"]["episodes"] == 2 and res["residual"]["summary"]["episodes"] == 2
@@ -40,13 +39,19 @@ def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(place_sp
     assert media and (rep / media[0]).stat().st_size > 1000
     state = json.loads((cfg.out / "stages.json").read_text())
     assert list(state) == ["demos", "train-base", "eval-base", "train-residual", "eval-residual", "video"]
-    assert "--eval-episodes 1 " in state["train-residual"]["command"] and "--video-size 128" in state["video"]["command"]
-    assert plt.imread(rep / "rollout_still.png").shape[:2] == (128, 128)  # the imagination overlay's still
+    assert "--eval-episodes 1 " in state["train-residual"]["command"] and "--video-size 96" in state["video"]["command"]
+    assert plt.imread(rep / "rollout_still.png").shape[:2] == (96, 96)  # the imagination overlay's still
+    assert res["residual"]["task"] == TASK
+    meta = json.loads((cfg.out / "residual" / "checkpoint" / "config.json").read_text())
+    check = meta["residual_scale_check"]  # no Table 8 entry for this task: scales from the base's own actions
+    assert check["rule"].startswith("derived") and meta["sac"]["residual_scale_train"] == pytest.approx(
+        0.15 * check["base_pos_action_std"], rel=1e-2)
 
     # Re-running is free; changing the evaluations' episode count re-runs both evaluations and nothing else, not
     # the trainings between and after them. (One test, not two: this part changes the folder the part above reads.)
     before = json.loads((cfg.out / "stages.json").read_text())
-    mtimes = {run: (cfg.out / run / "checkpoint" / "model.safetensors").stat().st_mtime_ns for run in ("base", "residual")}
+    weights = {run: cfg.out / run / "checkpoint" / "model.safetensors" for run in ("base", "residual")}
+    mtimes = {run: path.stat().st_mtime_ns for run, path in weights.items()}
     run_pipeline(cfg)
     assert json.loads((cfg.out / "stages.json").read_text()) == before  # nothing ran again
     run_pipeline(dataclasses.replace(cfg, eval_episodes=1))
@@ -56,8 +61,7 @@ def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(place_sp
     for name in ("eval-base", "eval-residual"):
         assert after[name]["key"] != before[name]["key"]
         assert json.loads((cfg.out / "eval" / f"{name.split('-')[1]}.json").read_text())["summary"]["episodes"] == 1
-    for run, mtime in mtimes.items():
-        assert (cfg.out / run / "checkpoint" / "model.safetensors").stat().st_mtime_ns == mtime
+    assert {run: path.stat().st_mtime_ns for run, path in weights.items()} == mtimes
 
 
 def test_pipeline_bad_input_is_one_line(tmp_path, capsys):

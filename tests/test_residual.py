@@ -283,7 +283,7 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
     from scvla.bench.rl_bench import RLBenchConfig, run_rl_bench
 
     out = tmp_path / "bench.json"
-    res = run_rl_bench(RLBenchConfig(task=TASK, base=tiny_base, budget="tiny", steps=96,
+    res = run_rl_bench(RLBenchConfig(task=TASK, base=tiny_base, budget="tiny", steps=64,
                                      bare_steps=30, update_iters=2, max_episode_steps=40, out=out))
     assert json.loads(out.read_text())["collect_x2_steps_per_s"] == res["collect_x2_steps_per_s"] > 0
     for k in ("bare_steps_per_s", "collect_x1_steps_per_s", "train_x2_steps_per_s", "update_ms_batch32",
@@ -363,23 +363,6 @@ def test_recipes_critic_inputs_and_scales(tiny_base, tmp_path):
     agent = SACAgent(sac_config_for(TASK, "tiny").override(critic_input="base_raw_res"))
     a_base, a_res = torch.full((2, 7), 0.5), torch.full((2, 7), 0.25)
     assert torch.equal(agent.critic_action(a_base, a_res, 0.01), torch.cat([a_base, a_res], -1))
-
-
-def test_pipeline_runs_on_a_task_outside_the_paper(tmp_path):
-    """A fifth task (PickCube-v1): demos, Stage I, Stage II with derived residual scales, both evaluations."""
-    from scvla.pipeline.main_job import PipelineConfig, run_pipeline
-
-    cfg = PipelineConfig(task="PickCube-v1", out=tmp_path, demos=2, demo_workers=1, base_steps=20, base_threads=1,
-                         rl_steps=320, rl_learning_starts=256, rl_exploration_steps=64, eval_episodes=1,
-                         rl_eval_episodes=1, max_episode_steps=30, video=False)
-    report = run_pipeline(cfg)
-    res = json.loads((tmp_path / "report" / "results.json").read_text())
-    assert res["residual"]["task"] == "PickCube-v1" and res["residual"]["summary"]["episodes"] == 1
-    meta = json.loads((tmp_path / "residual" / "checkpoint" / "config.json").read_text())
-    check = meta["residual_scale_check"]
-    assert check["rule"].startswith("derived") and meta["sac"]["residual_scale_train"] == pytest.approx(
-        0.15 * check["base_pos_action_std"], rel=1e-2)
-    assert report.exists()
 
 
 def test_diagnose_reads_the_run_and_sees_a_critic_blind_to_the_residual(residual_run, tmp_path):

@@ -5,6 +5,7 @@
     show_progress(flag)     progress bars only where someone watches: the flag, and stderr a terminal
     resolve_device(name)    `--device auto|cpu|cuda` as a torch.device, or one line saying why not
     check_resume_device     a run resumes on the kind of device it started on
+    worker_context()        how worker processes start: a fork of a server that imported torch and ManiSkill once
 
 The OpenMP wait policy is set in `scvla/__init__.py`, before anything imports torch.
 """
@@ -12,6 +13,7 @@ The OpenMP wait policy is set in `scvla/__init__.py`, before anything imports to
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import os
 import sys
 import warnings
@@ -100,3 +102,24 @@ def check_resume_device(run: Path, recorded: str | None, device: torch.device) -
     if was != device.type:
         raise ScvlaError(f"{run} was trained on {was}, not {device.type}: resume it with --device {was} "
                          "(or choose another --out)")
+
+
+# What every worker needs, imported once by the forkserver (an import that fails there is skipped and done in the
+# worker instead, so the list may name more than a given worker uses).
+WORKER_PRELOAD = ("torch", "scvla.envs.factory", "scvla.eval.rollout", "scvla.rl.learner")
+
+
+def worker_context() -> mp.context.BaseContext:
+    """The start method of scvla's env, evaluation and learner workers.
+
+    forkserver where the platform has it: a worker is a fork of a server process that has imported torch, ManiSkill
+    and scvla once and done nothing else (no simulator, no torch threads, no CUDA), so it starts as clean as under
+    spawn without paying the imports again (a 2-env VectorEnv is built in about half the time here). Elsewhere
+    spawn. Never plain fork of the caller, which may hold torch threads, a simulator or CUDA. Demonstrations keep
+    spawn (`scvla.data.demos`): their bit-exactness is pinned to it.
+    """
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+    return ctx

@@ -1,4 +1,4 @@
-"""N `ScvlaEnv`s stepped in parallel worker processes (spawn), over pipes.
+"""N `ScvlaEnv`s stepped in parallel worker processes (`scvla.runtime.worker_context`), over pipes.
 
     venv = VectorEnv(EnvConfig(task="PlaceSphere-v1"), num_envs=2)
     obs = venv.reset(seeds=[10, 11])                      # list of N obs dicts
@@ -13,13 +13,13 @@ Messages are pickled over local `multiprocessing` pipes between our own processe
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import traceback
 
 import numpy as np
 
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
+from scvla.runtime import worker_context
 
 
 def _worker(remote, cfg: EnvConfig) -> None:
@@ -66,7 +66,7 @@ class VectorEnv:
         if num_envs < 1:
             raise ScvlaError(f"num_envs={num_envs}: must be >= 1")
         self.cfg, self.num_envs = cfg, num_envs
-        ctx = mp.get_context("spawn")
+        ctx = worker_context()
         self.remotes, self.procs = [], []
         for _ in range(num_envs):
             parent, child = ctx.Pipe()
@@ -86,7 +86,7 @@ class VectorEnv:
                 self.procs[i].join(timeout=5)
                 code = self.procs[i].exitcode
                 self.close()
-                raise ScvlaError(f"env worker {i} died (exit code {code}); with the spawn start method the "
+                raise ScvlaError(f"env worker {i} died (exit code {code}); under the forkserver or spawn start method the "
                                  "launching script needs an `if __name__ == '__main__':` guard") from None
             if status == "error":
                 self.close()

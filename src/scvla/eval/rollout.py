@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import queue
 import sys
 import time
@@ -25,7 +24,7 @@ from typing import Iterator
 import numpy as np
 
 from scvla import checks
-from scvla.runtime import Device, resolve_device, show_progress
+from scvla.runtime import Device, resolve_device, show_progress, worker_context
 from scvla.checkpoint import weights_hash
 from scvla.data.format import MANIFEST_FILE
 from scvla.data.targets import delta_state
@@ -129,8 +128,8 @@ def _worker(args: tuple, todo, done) -> None:
 
 
 def _from_workers(args: tuple, seeds: list[int], workers: int) -> Iterator[dict]:
-    """Records as `workers` spawned processes finish them (any order)."""
-    ctx = mp.get_context("spawn")
+    """Records as `workers` worker processes finish them (any order)."""
+    ctx = worker_context()
     todo, done = ctx.Queue(), ctx.Queue()
     for s in [*seeds, *[None] * workers]:
         todo.put(s)

@@ -17,7 +17,6 @@ Tensors cross the process boundary as numpy arrays (pickled by value), never thr
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import traceback
 from dataclasses import dataclass, field
 
@@ -27,6 +26,7 @@ import torch
 from scvla.rl.config import SACAlgorithm, SACConfig
 from scvla.rl.replay import ReplayBuffer
 from scvla.rl.sac import SACAgent
+from scvla.runtime import worker_context
 
 LEARNERS = ("sync", "async")
 
@@ -107,8 +107,8 @@ class AsyncLearner:
 
     def __init__(self, sac: SACConfig, obs_stats, capacity: int, agent_state: dict, buffer_state: dict,
                  device: str = "cpu"):
-        # a fresh interpreter: no simulator state, no forked torch threads (and CUDA, unlike under fork, works there)
-        ctx = mp.get_context("spawn")
+        # a clean process: no simulator state, no forked torch threads (and CUDA, unlike under fork, works there)
+        ctx = worker_context()
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_serve, name="scvla-learner", daemon=True,
                                 args=(child, sac.to_record(), obs_stats, capacity, to_numpy(agent_state),
