@@ -35,6 +35,17 @@ def _have_lerobot() -> bool:
 needs_lerobot = pytest.mark.skipif(not _have_lerobot(), reason="no LeRobot venv: run `make test-baselines`")
 
 
+# `make test`'s two workers steal work from each other. Started first, the longest tests (whole commands, minutes or
+# tens of seconds each) run beside the rest and the many short ones fill in at the end; collected in file order, the
+# pipeline test started last and ran alone on one core for minutes. Lower runs earlier; the order is otherwise kept.
+LONG_FIRST = {"tests/test_pipeline.py": 0, "tests/test_demos.py": 1, "tests/test_bench_contention.py": 1,
+              "tests/test_crash_resume.py": 2}
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: LONG_FIRST.get(item.nodeid.split("::")[0], 3))
+
+
 @contextmanager
 def shared_root(tmp_path_factory, name: str, at: Path | None = None) -> Iterator[Path]:
     """A folder for a session fixture, held under a lock. Under `make test` both xdist workers get the same folder:
