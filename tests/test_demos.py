@@ -194,7 +194,8 @@ def test_cli_errors_are_one_line(capsys):
 
 def test_rgb_demo_records_two_views(tmp_path):
     out = tmp_path / "rgb"
-    make_demos(DemoConfig(task="PlaceSphere-v1", num=1, out=out, obs="rgb", camera_size=32, workers=1), progress=False)
+    # StackCube: its demos are the shortest of the four (~100 steps; every step renders two views)
+    make_demos(DemoConfig(task="StackCube-v1", num=1, out=out, obs="rgb", camera_size=32, workers=1), progress=False)
     manifest, eps = load_dataset_episodes(out)
     assert manifest["obs_mode"] == "rgb"
     rgb = eps[0].rgb

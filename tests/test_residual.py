@@ -284,7 +284,7 @@ def test_rl_benchmark_runs_the_real_loop_and_reports_ratios(tiny_base, tmp_path,
 
     out = tmp_path / "bench.json"
     res = run_rl_bench(RLBenchConfig(task=TASK, base=tiny_base, budget="tiny", steps=64,
-                                     bare_steps=30, update_iters=2, max_episode_steps=40, out=out))
+                                     bare_steps=30, update_iters=2, max_episode_steps=20, out=out))
     assert json.loads(out.read_text())["collect_x2_steps_per_s"] == res["collect_x2_steps_per_s"] > 0
     for k in ("bare_steps_per_s", "collect_x1_steps_per_s", "train_x2_steps_per_s", "update_ms_batch32",
               "update_ms_batch1024", "collect_scaling"):
