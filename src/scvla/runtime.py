@@ -115,8 +115,7 @@ def worker_context() -> mp.context.BaseContext:
     forkserver where the platform has it: a worker is a fork of a server process that has imported torch, ManiSkill
     and scvla once and done nothing else (no simulator, no torch threads, no CUDA), so it starts as clean as under
     spawn without paying the imports again. (Timed once here, by hand, on a loaded machine: a 2-env VectorEnv built
-    and reset in 6.4 s against 13 s under spawn; `make test` went from 8 min 55 s to 8 min 10 s with the test
-    changes of the same week beside it. Not yet a `scvla bench` row.) Elsewhere spawn. Never plain fork of the caller, which may hold torch threads, a simulator or CUDA. Demonstrations keep
+    and reset in 6.4 s against 13 s under spawn. Not yet a `scvla bench` row.) Elsewhere spawn. Never plain fork of the caller, which may hold torch threads, a simulator or CUDA. Demonstrations keep
     spawn (`scvla.data.demos`): their bit-exactness is pinned to it.
     """
     if "forkserver" not in mp.get_all_start_methods():
