@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import fcntl
 import json
 import os
@@ -128,7 +129,5 @@ def residual_run(tiny_base, tmp_path_factory) -> dict:
 
 
 def read_csv(path: Path) -> list[dict]:
-    import csv
-
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
