@@ -86,8 +86,8 @@ class VectorEnv:
                 self.procs[i].join(timeout=5)
                 code = self.procs[i].exitcode
                 self.close()
-                raise ScvlaError(f"env worker {i} died (exit code {code}); under the forkserver or spawn start method the "
-                                 "launching script needs an `if __name__ == '__main__':` guard") from None
+                raise ScvlaError(f"env worker {i} died (exit code {code}); under the forkserver or spawn start "
+                                 "method the launching script needs an `if __name__ == '__main__':` guard") from None
             if status == "error":
                 self.close()
                 raise ScvlaError(f"env worker {i} failed:\n{data}")
