@@ -14,7 +14,6 @@ buffer and every log row are equal, and the rows written before the kill are kep
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -29,6 +28,7 @@ from safetensors.torch import load_file
 
 from scvla.checkpoint import META, WEIGHTS, load_train_state
 from scvla.cli import main
+from tests.conftest import read_csv
 
 pytestmark = pytest.mark.e2e
 
@@ -119,11 +119,6 @@ def test_train_base_kill9_and_torn_write_resume_exactly(place_sphere_demos, tmp_
         assert _leftovers(run) == [], run  # no torn folder, no stale .checkpoint.old
 
 
-def _rows(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def test_train_residual_kill9_resumes_like_a_clean_stop(residual_run, tmp_path, capsys):
     """kill -9 right after the first checkpoint, then the same command: the run equals the shared `residual_run`,
     the same config stopped cleanly at that checkpoint (160) and resumed (`tests/conftest.py`)."""
@@ -134,7 +129,7 @@ def test_train_residual_kill9_resumes_like_a_clean_stop(residual_run, tmp_path, 
     killed = tmp_path / "killed"
     step = _run_and_kill(argv(killed), killed / "checkpoint")
     assert step == 160
-    before = {name: [r for r in _rows(killed / name) if int(r["env_step"]) <= step]
+    before = {name: [r for r in read_csv(killed / name) if int(r["env_step"]) <= step]
               for name in ("episodes.csv", "eval.csv")}
     out = _main(argv(killed), capsys)
     assert f"resuming {killed} from step 160 of 320" in out
@@ -146,8 +141,8 @@ def test_train_residual_kill9_resumes_like_a_clean_stop(residual_run, tmp_path, 
         va, vb = a["buffer"][k], b["buffer"][k]
         assert (va == vb).all() if hasattr(va, "shape") else va == vb, k
     for name in ("episodes.csv", "eval.csv"):
-        rows = _rows(killed / name)
-        assert rows == _rows(clean / name), name
+        rows = read_csv(killed / name)
+        assert rows == read_csv(clean / name), name
         assert rows[: len(before[name])] == before[name]  # what was logged before the kill is kept as it was
-    assert [int(r["env_step"]) for r in _rows(killed / "eval.csv")] == [0, 160, 320]
+    assert [int(r["env_step"]) for r in read_csv(killed / "eval.csv")] == [0, 160, 320]
     assert _leftovers(killed) == []

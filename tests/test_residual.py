@@ -6,7 +6,6 @@ A tiny base policy is trained on the real PlaceSphere demos first; the residual 
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import shutil
@@ -31,7 +30,7 @@ from scvla.runfolder.variants import DEFAULT_GUIDANCE
 from scvla.train.residual import TrainResidualConfig, train_residual
 from scvla.runfolder.runlog import training_curves
 
-from tests.conftest import residual_cfg
+from tests.conftest import read_csv, residual_cfg
 
 pytestmark = pytest.mark.sim
 
@@ -119,11 +118,6 @@ def _cfg(base: Path, out: Path, **kw) -> TrainResidualConfig:
     return residual_cfg(base, out, **kw)
 
 
-def _rows(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def test_short_run_logs_checkpoints_and_resumes(residual_run, tmp_path):
     out, ckpt, first = residual_run["out"], residual_run["ckpt"], residual_run["first"]
     # First part: 64 warm-up transitions, updates every 16 from step 80 to 160: 6 rounds of 8.
@@ -139,7 +133,7 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run, tmp_path):
     assert meta["step"] == 320 and meta["updates"] == 128 and meta["done"]
     assert state["buffer"]["size"] == 320
     assert not torch.equal(load_file(str(ckpt / WEIGHTS))["mean.weight"], first["weights"]["mean.weight"])
-    episodes, evals = _rows(out / "episodes.csv"), _rows(out / "eval.csv")
+    episodes, evals = read_csv(out / "episodes.csv"), read_csv(out / "eval.csv")
     assert [int(r["env_step"]) for r in evals] == [0, 160, 320]
     assert episodes[: len(first["episodes"])] == first["episodes"] and len(episodes) > len(first["episodes"])
     assert len({r["seed"] for r in episodes}) == len(episodes)  # no training seed reused after the resume
@@ -163,7 +157,7 @@ def test_short_run_logs_checkpoints_and_resumes(residual_run, tmp_path):
         assert tag in tags, (tag, sorted(tags))
 
     # diagnostics.csv: one row per 16 steps (training_freq), resumed without gaps or duplicates, and its plot.
-    diag = _rows(out / "diagnostics.csv")
+    diag = read_csv(out / "diagnostics.csv")
     assert [int(r["env_step"]) for r in diag] == list(range(16, 321, 16))
     upd = [r for r in diag if r["qf_loss"]]  # rows with gradient updates: from step 80 on
     assert int(upd[0]["env_step"]) == 80 and all(float(r["qf_loss"]) >= 0 for r in upd)
@@ -255,7 +249,7 @@ def test_eval_residual_scale_zero_is_the_base_and_is_recorded(residual_run, tmp_
 def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):
     out = residual_run["out"]
     train = read_curve(out, "train", window=2)
-    rows = _rows(out / "episodes.csv")
+    rows = read_csv(out / "episodes.csv")
     assert len(train["env_step"]) == len(rows) and np.all(np.diff(train["env_step"]) >= 0)
     lengths = [float(r["length"]) for r in rows]
     assert train["length"][1] == pytest.approx((lengths[0] + lengths[1]) / 2)  # trailing mean over 2 episodes
@@ -269,10 +263,10 @@ def test_learning_curves_png_from_the_csv_logs(residual_run, tmp_path):
 
 def test_result_json_embeds_the_runs_learning_curves(residual_run):
     curves = training_curves(residual_run["out"])
-    rows = _rows(residual_run["out"] / "episodes.csv")
+    rows = read_csv(residual_run["out"] / "episodes.csv")
     assert curves["train"]["columns"] == ["env_step", "success", "length"]
     assert [r[2] for r in curves["train"]["rows"]] == [float(r["length"]) for r in rows]
-    assert len(curves["eval"]["rows"]) == len(_rows(residual_run["out"] / "eval.csv")) >= 2
+    assert len(curves["eval"]["rows"]) == len(read_csv(residual_run["out"] / "eval.csv")) >= 2
     assert training_curves(residual_run["out"] / "no-such-run") is None
     assert residual_variant({"use_guidance": False, "r_env": "sparse"}) == "no_guidance+sparse"
     assert residual_variant({"eta": "constant"}) == "constant_eta" and residual_variant({}) == "full"
@@ -456,7 +450,7 @@ def test_an_async_learner_run_trains_resumes_and_repeats_itself(tiny_base, tmp_p
     train_residual(_cfg(base, tmp_path / "a", total_steps=320, learner="async", num_envs=1))
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["step"] == 320 and meta["updates"] == 128 and meta["done"]
-    assert [int(r["env_step"]) for r in _rows(tmp_path / "a" / "eval.csv")] == [0, 160, 192, 320]
-    diag = _rows(tmp_path / "a" / "diagnostics.csv")
+    assert [int(r["env_step"]) for r in read_csv(tmp_path / "a" / "eval.csv")] == [0, 160, 192, 320]
+    diag = read_csv(tmp_path / "a" / "diagnostics.csv")
     # the round due at step 80 comes back at the next period boundary, so its losses land in the row of step 96
     assert int([r for r in diag if r["qf_loss"]][0]["env_step"]) == 96

@@ -58,3 +58,11 @@ def test_no_progress_bar_into_a_log_file(monkeypatch):
     monkeypatch.setattr("sys.stderr", NotATerminal())
     assert runtime.show_progress(True) is False and runtime.show_progress(False) is False
 
+
+
+def test_every_forkserver_preload_still_imports():
+    # multiprocessing skips a preload that fails to import, so a renamed module would only make workers slower
+    import importlib.util
+
+    for name in runtime.WORKER_PRELOAD:
+        assert importlib.util.find_spec(name) is not None, f"runtime.WORKER_PRELOAD names {name}, which is gone"

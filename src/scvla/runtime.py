@@ -105,7 +105,8 @@ def check_resume_device(run: Path, recorded: str | None, device: torch.device) -
 
 
 # What every worker needs, imported once by the forkserver (an import that fails there is skipped and done in the
-# worker instead, so the list may name more than a given worker uses).
+# worker instead, so the list may name more than a given worker uses; tests/test_runtime.py checks that every name
+# still imports, since a stale one would only cost speed, silently).
 WORKER_PRELOAD = ("torch", "scvla.envs.factory", "scvla.eval.rollout", "scvla.rl.learner")
 
 
@@ -115,8 +116,9 @@ def worker_context() -> mp.context.BaseContext:
     forkserver where the platform has it: a worker is a fork of a server process that has imported torch, ManiSkill
     and scvla once and done nothing else (no simulator, no torch threads, no CUDA), so it starts as clean as under
     spawn without paying the imports again. (Timed once here, by hand, on a loaded machine: a 2-env VectorEnv built
-    and reset in 6.4 s against 13 s under spawn. Not yet a `scvla bench` row.) Elsewhere spawn. Never plain fork of the caller, which may hold torch threads, a simulator or CUDA. Demonstrations keep
-    spawn (`scvla.data.demos`): their bit-exactness is pinned to it.
+    and reset in 6.4 s against 13 s under spawn. Not yet a `scvla bench` row.) Elsewhere spawn. Never plain fork
+    of the caller, which may hold torch threads, a simulator or CUDA. Demonstrations keep spawn
+    (`scvla.data.demos`): their bit-exactness is pinned to it.
     """
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
