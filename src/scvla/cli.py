@@ -25,6 +25,7 @@ from scvla.bench.env_bench import EnvBenchConfig, run_env_bench
 from scvla.bench.model_bench import ModelBenchConfig, bench_latency, bench_train
 from scvla.bench.rl_bench import RLBenchConfig, run_rl_bench
 from scvla.bench.serve_bench import ServeBenchConfig, run_serve_bench
+from scvla.bench.worker_bench import WorkerBenchConfig, run_worker_bench
 from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_manifest
 from scvla.errors import EXIT_CODE as FAULT_EXIT_CODE
@@ -62,13 +63,15 @@ class Bench:
     latency: one action chunk (p50/p95, one thread) against its FLOP / matmul lower bound.
     train: base-policy training steps/s and samples/s.
     rl: Stage II collection / training steps/s against the bare simulator (1 -> 2 workers), SAC update cost.
-    serve: `scvla serve` round trip over loopback against in-process inference (p50/p95), throughput at 1/2/4 clients."""
+    serve: `scvla serve` round trip over loopback against in-process inference (p50/p95), throughput at 1/2/4 clients.
+    workers: env worker start (build + reset of a VectorEnv) under spawn against the forkserver, fresh processes."""
 
-    what: tyro.conf.Positional[Literal["env", "latency", "train", "rl", "serve"]] = "env"
+    what: tyro.conf.Positional[Literal["env", "latency", "train", "rl", "serve", "workers"]] = "env"
     env: EnvBenchConfig = EnvBenchConfig()
     model: ModelBenchConfig = ModelBenchConfig()
     rl: RLBenchConfig = RLBenchConfig()
     serve: ServeBenchConfig = ServeBenchConfig()
+    workers: WorkerBenchConfig = WorkerBenchConfig()
 
     def run(self) -> None:
         if self.what == "env":
@@ -79,6 +82,8 @@ class Bench:
             run_rl_bench(self.rl)
         elif self.what == "serve":
             run_serve_bench(self.serve)
+        elif self.what == "workers":
+            run_worker_bench(self.workers)
         else:
             bench_train(self.model)
 

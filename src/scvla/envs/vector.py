@@ -14,6 +14,7 @@ Messages are pickled over local `multiprocessing` pipes between our own processe
 from __future__ import annotations
 
 import traceback
+from multiprocessing.context import BaseContext
 
 import numpy as np
 
@@ -62,11 +63,12 @@ def _worker(remote, cfg: EnvConfig) -> None:
 class VectorEnv:
     """`num_envs` copies of the task, each in its own process; numpy in, lists of obs dicts out."""
 
-    def __init__(self, cfg: EnvConfig, num_envs: int):
+    def __init__(self, cfg: EnvConfig, num_envs: int, ctx: BaseContext | None = None):
+        """`ctx`: the workers' start method (default `worker_context()`; `scvla bench workers` times the others)."""
         if num_envs < 1:
             raise ScvlaError(f"num_envs={num_envs}: must be >= 1")
         self.cfg, self.num_envs = cfg, num_envs
-        ctx = worker_context()
+        ctx = ctx or worker_context()
         self.remotes, self.procs = [], []
         for _ in range(num_envs):
             parent, child = ctx.Pipe()
