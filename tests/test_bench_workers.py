@@ -28,3 +28,10 @@ def test_worker_bench_rejects_bad_sizes():
 
     with pytest.raises(ScvlaError, match="num-envs"):
         WorkerBenchConfig(num_envs=0)
+
+
+def test_worker_bench_names_a_failing_process():
+    from scvla.bench.worker_bench import WorkerBenchConfig, run_worker_bench
+
+    with pytest.raises(ScvlaError, match="spawn process failed .*NoSuchTask-v9"):
+        run_worker_bench(WorkerBenchConfig(task="NoSuchTask-v9", num_envs=1, rounds=1))

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from scvla import checks
+from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 
 METHODS = ("spawn", "forkserver")
@@ -66,9 +67,12 @@ def time_starts(task: str, num_envs: int, method: str) -> dict[str, float]:
 def _fresh_process(task: str, num_envs: int, method: str) -> dict[str, float]:
     code = ("import json, sys; from scvla.bench.worker_bench import time_starts; "
             "print('RESULT ' + json.dumps(time_starts(sys.argv[1], int(sys.argv[2]), sys.argv[3])))")
-    res = subprocess.run([sys.executable, "-c", code, task, str(num_envs), method], capture_output=True, text=True,
-                         check=True)
-    return json.loads(next(l for l in res.stdout.splitlines() if l.startswith("RESULT "))[7:])
+    res = subprocess.run([sys.executable, "-c", code, task, str(num_envs), method], capture_output=True, text=True)
+    lines = [l for l in res.stdout.splitlines() if l.startswith("RESULT ")]
+    if res.returncode != 0 or not lines:
+        tail = res.stderr.strip().splitlines()[-1:] or ["(no error output)"]
+        raise ScvlaError(f"scvla bench workers: the {method} process failed (exit code {res.returncode}): {tail[0]}")
+    return json.loads(lines[0][7:])
 
 
 def run_worker_bench(cfg: WorkerBenchConfig) -> dict:
