@@ -9,6 +9,7 @@ own dev section compares within one study):
 Prints, per option: success per base seed, option - base with its 95% interval, sign-flip p and verdict, and
 the completion-length difference on episodes both succeed in. --json FILE also writes it (atomically).
 --against NAME compares each option with the study's option NAME (e.g. the current default) instead of base.json.
+--only NAME compares that option alone (the one a pre-registered rule names).
 An option that refined other base weights than its study's base.json evaluated is left out.
 """
 
@@ -46,8 +47,16 @@ def main(args: list[str]) -> None:
     if "--against" in args:
         i = args.index("--against")
         ref, args = args[i + 1], args[:i] + args[i + 2:]
+    only = None
+    if "--only" in args:  # the one comparison a pre-registered rule names
+        i = args.index("--only")
+        only, args = args[i + 1], args[:i] + args[i + 2:]
     studies = {Path(a): evaluations(Path(a)) for a in args}
     options = sorted({name for files in studies.values() for name in files} - {"base", ref})
+    if only is not None:
+        if only not in options:
+            sys.exit(f"--only {only}: no study holds {only}.json (they hold: {', '.join(options) or 'nothing'})")
+        options = [only]
     report = []
     for name in options:
         pairs = []  # (option, base) of each study that has both and pairs them on the same base weights
