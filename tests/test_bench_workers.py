@@ -18,12 +18,14 @@ def test_time_starts_builds_and_resets_real_envs_twice():
     assert set(t) == {"first", "again"} and all(s > 0 for s in t.values())
 
 
-@pytest.mark.sim
-def test_worker_bench_names_a_failing_process():
-    from scvla.bench.worker_bench import WorkerBenchConfig, run_worker_bench
+@pytest.mark.unit
+def test_worker_bench_names_a_failing_process(monkeypatch):
+    from scvla.bench import worker_bench
 
-    with pytest.raises(ScvlaError, match="spawn process failed .*NoSuchTask-v9"):
-        run_worker_bench(WorkerBenchConfig(task="NoSuchTask-v9", num_envs=1, rounds=1))
+    script = "import sys; sys.exit('the env would not build')"  # a real process that fails the way a worker can
+    monkeypatch.setattr(worker_bench, "_MEASURE", script)
+    with pytest.raises(ScvlaError, match="spawn process failed \\(exit code 1\\): the env would not build"):
+        worker_bench.run_worker_bench(worker_bench.WorkerBenchConfig(task="StackCube-v1", num_envs=1, rounds=1))
 
 
 @pytest.mark.unit
@@ -56,3 +58,5 @@ def test_worker_bench_rejects_bad_sizes():
         WorkerBenchConfig(num_envs=0)
     with pytest.raises(ScvlaError, match="rounds"):
         WorkerBenchConfig(rounds=0)
+    with pytest.raises(ScvlaError, match="NoSuchTask-v9"):
+        WorkerBenchConfig(task="NoSuchTask-v9")

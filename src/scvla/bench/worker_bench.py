@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from scvla import checks
+from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 
@@ -43,6 +44,8 @@ class WorkerBenchConfig:
         checks.at_least("--workers.num-envs", self.num_envs, 1)
         checks.at_least("--workers.rounds", self.rounds, 1)
         checks.output_path("--workers.out", self.out, "file")
+        if len(resolve_tasks(self.task)) != 1:  # a wrong name fails here, before any process starts
+            raise ScvlaError(f"--workers.task {self.task!r}: name one task")
 
 
 def time_starts(task: str, num_envs: int, method: str) -> dict[str, float]:
@@ -64,10 +67,12 @@ def time_starts(task: str, num_envs: int, method: str) -> dict[str, float]:
     return out
 
 
-def _fresh_process(task: str, num_envs: int, method: str) -> dict[str, float]:
-    code = ("import json, sys; from scvla.bench.worker_bench import time_starts; "
+_MEASURE = ("import json, sys; from scvla.bench.worker_bench import time_starts; "
             "print('RESULT ' + json.dumps(time_starts(sys.argv[1], int(sys.argv[2]), sys.argv[3])))")
-    res = subprocess.run([sys.executable, "-c", code, task, str(num_envs), method], capture_output=True, text=True)
+
+
+def _fresh_process(task: str, num_envs: int, method: str) -> dict[str, float]:
+    res = subprocess.run([sys.executable, "-c", _MEASURE, task, str(num_envs), method], capture_output=True, text=True)
     lines = [l for l in res.stdout.splitlines() if l.startswith("RESULT ")]
     if res.returncode != 0 or not lines:
         tail = res.stderr.strip().splitlines()[-1:] or ["(no error output)"]
