@@ -32,6 +32,8 @@ def test_pipeline_writes_the_report_folder_and_reruns_only_what_changed(tmp_path
     assert res["base"]["summary"]["episodes"] == 2 and res["residual"]["summary"]["episodes"] == 2
     assert res["residual"]["policy"]["kind"] == "residual" and res["base"]["policy"]["kind"] == "spi"
     assert res["base"]["policy"]["train_seconds"] > 0  # each row states the compute that trained it
+    # ... and the number of demos per task, which keeps rows on other data apart (`scvla.eval.rows.demos_note`)
+    assert res["base"]["policy"]["demos"] == 2 and res["residual"]["policy"]["base_demos"] == 2
     assert res["residual"]["policy"]["curves"]["train"]["rows"]  # learning curves travel with the result
     for png in ("oar_train_curve.png", "oar_eval_curve.png"):
         assert (rep / png).read_bytes()[:4] == b"\x89PNG"

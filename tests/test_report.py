@@ -460,6 +460,31 @@ def test_relative_state_rows_stand_apart_paired_with_their_raw_twin_and_show_the
     assert gap["gap"] == pytest.approx(1 / 6) and "Generalisation: the demos' own initial states" in text
 
 
+def test_rows_on_more_demonstrations_stand_apart_and_are_compared_only_within_their_data(tmp_path):
+    """A base trained on 1,000 demos per task is its own row ('beyond the paper's data'), never pooled with (or
+    dropped for) the 100-demo row of the same method; SPI and the plain DiT on 1,000 are compared with each other."""
+    root = tmp_path / "results"
+    for seed in (42, 43):
+        for ablation, wins in (("full", [1, 1, 1, 0]), ("no_both", [1, 0, 0, 0])):
+            for demos, folder, h in ((None, "base_cpu_relative", "sha256:small"),
+                                     (1000, "base_cpu_relative_demos1000", "sha256:large")):
+                r = _result("StackCube-v1", ablation, wins if demos else [0, 0, 0, 0], [120] * 4)
+                r["policy"] |= dict(state_features="relative", train_seed=seed, demo_hash=h)
+                if demos:
+                    r["policy"]["demos"] = demos
+                _write(root, f"{folder}/StackCube-v1__{ablation}__s{seed}.json", r)
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    scopes = {(r["variant"], r["scope"]): r for r in summary["rows"]}
+    big = "per-task, cpu budget, relative state (beyond the paper), 1,000 demos (beyond the paper's data)"
+    assert set(scopes) == {(v, sc) for v in ("full", "no_both")
+                           for sc in ("per-task, cpu budget, relative state (beyond the paper)", big)}
+    assert scopes[("full", big)]["success_mean"] == 0.75 and scopes[("full", big)]["seeds"] == [42, 43]
+    assert not scopes[("full", big)]["left_out"]
+    (cmp,) = [c for c in summary["comparisons"] if c["a"] == "spi/full" and "1,000 demos" in c["setting"]]
+    assert cmp["b"] == "dit/no_both" and cmp["diff"] == 0.5 and cmp["pairs"] == 8
+
+
 def test_table8_runs_stand_apart_paired_with_their_own_bases_per_base_and_pooled(tmp_path):
     """results/oar_table8/: each OAR run against its base's 100-episode re-evaluation, never in Table 1's rows."""
     root = tmp_path / "results"

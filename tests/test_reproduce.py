@@ -215,3 +215,43 @@ def test_the_relative_state_group_is_beyond_the_paper_and_only_runs_when_named()
     assert ev.argv[ev.argv.index("--checkpoint") + 1] == "runs/base/StackCube-v1__no_both__s44__relative/checkpoint"
     assert ev.argv[ev.argv.index("--out") + 1] == "results/base_cpu_relative/StackCube-v1__no_both__s44.json"
     assert ev.expect["policy.state_features"] == "relative"
+
+
+def test_the_1000_demo_group_trains_on_its_own_set_in_its_own_folders_and_adopts_only_its_rows(tmp_path,
+                                                                                               monkeypatch):
+    """`--only demos1000` (beyond the paper's data): its demos, trainings and rows never share a path with the
+    paper's 100-demo ones, and an earlier row is adopted only if it trained on the 1,000-demo set here."""
+    from scvla.pipeline.reproduce import DEMOS1000_STEPS
+
+    monkeypatch.chdir(tmp_path)
+    stages = build_plan(ReproduceConfig(only=("demos1000",)))
+    by = {s.name: s for s in stages}
+    assert [n for n in by if n.startswith("demos/")] == ["demos/StackCube-v1/1000"]  # the task it was chosen on
+    assert by["demos/StackCube-v1/1000"].argv == ["demos", "--task", "StackCube-v1", "--num", "1000", "--out",
+                                                  "data/demos_1000/StackCube-v1"]
+    evals = [s for s in stages if s.argv[0] == "eval"]
+    assert [s.name.split("/")[2:4] for s in evals] == [[a, f"s{k}"] for a in ("full", "no_both") for k in (42, 43, 44)]
+    train = by["train-base/StackCube-v1/no_both/s43/relative/demos1000"]
+    steps = DEMOS1000_STEPS["cpu"]
+    for flag, value in (("--data-root", "data/demos_1000"), ("--steps", str(steps)),
+                        ("--data.state-features", "relative"), ("--policy.ablation", "no_both"),
+                        ("--out", "runs/base/StackCube-v1__no_both__s43__relative__demos1000")):
+        assert train.argv[train.argv.index(flag) + 1] == value
+    assert train.expect == {"steps": steps} and train.needs == ["demos/StackCube-v1/1000"]
+    ev = by["eval-base/StackCube-v1/no_both/s43/relative/demos1000"]
+    assert ev.outputs == [tmp_path.joinpath("results/base_cpu_relative_demos1000/StackCube-v1__no_both__s43.json")
+                          .relative_to(tmp_path)]
+    assert ev.expect["policy.demos"] == 1000 and ev.expect["policy.steps"] == steps
+    # adoption reads the set the evaluated training reads, not data/demos
+    out = ev.outputs[0]
+    out.parent.mkdir(parents=True)
+    policy = {"tasks": ["StackCube-v1"], "demo_hash": "sha256:big", "demos": 1000}
+    out.write_text(json.dumps({"command": shlex.join(["scvla", *ev.argv]), "policy": policy}))
+    for folder, h in (("data/demos", "sha256:big"), ("data/demos_1000", "sha256:other")):
+        (tmp_path / folder / "StackCube-v1").mkdir(parents=True)
+        (tmp_path / folder / "StackCube-v1/manifest.json").write_text(json.dumps({"demo_hash": h}))
+    assert not adopt_existing(ev, demos=100, plan=by)  # the 1,000-demo set here is another draw: re-run
+    (tmp_path / "data/demos_1000/StackCube-v1/manifest.json").write_text(json.dumps({"demo_hash": "sha256:big"}))
+    assert adopt_existing(ev, demos=100, plan=by)
+    # the paper's groups never plan it
+    assert not [s for s in build_plan(ReproduceConfig()) if "demos1000" in s.name]

@@ -56,16 +56,27 @@ def features_note(features: str) -> str:
 
 
 RELATIVE_NOTE = features_note("relative")
+PAPER_DEMOS = 100  # demonstrations per task in the paper's protocol (and the shipped sets)
+
+
+def demos_note(demos: int | None) -> str:
+    """', 1,000 demos (beyond the paper's data)' for a base trained on another number of demonstrations per task
+    than the paper's 100 (blank for 100, and for results made before the count was recorded: all on 100)."""
+    if demos is None or demos == PAPER_DEMOS:
+        return ""
+    return f", {demos:,} demos" + (" (beyond the paper's data)" if demos > PAPER_DEMOS else "")
 
 
 def _recipe_note(r: dict) -> str:
     """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
-    budget's today (blank for today's), and RELATIVE_NOTE for one that saw relative state features
-    (`--data.state-features relative`): such rows are their own, compared only with rows of the same recipe (and
+    budget's today (blank for today's), RELATIVE_NOTE for one that saw relative state features
+    (`--data.state-features relative`) and `demos_note` for one trained on more or fewer demonstrations than the
+    paper's 100: such rows are their own, compared only with rows of the same recipe (and
     each with its paper-recipe twin, `recipe_comparisons`)."""
     pol = r["policy"]
-    features = pol.get("base_state_features" if pol.get("kind") == "residual" else "state_features") or "raw"
-    note = features_note(features)
+    residual = pol.get("kind") == "residual"
+    features = pol.get("base_state_features" if residual else "state_features") or "raw"
+    note = features_note(features) + demos_note(pol.get("base_demos" if residual else "demos"))
     noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")

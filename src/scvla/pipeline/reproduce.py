@@ -14,6 +14,10 @@ Groups (`--only`):
                with a constant guidance weight, next to the full OAR run (Fig. 6)
     baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
                isolated LeRobot venv: `make lerobot-env`), evaluated by the same harness (Tables 1 and 2)
+    demos1000  (named only; beyond the paper's data) StackCube: SPI and the plain DiT on 1,000 demonstrations with
+               relative state features, 30k steps (the recipe development seeds chose, docs/development.md), three
+               seeds each, into results/base_<profile>_relative_demos1000/; the demos are planned here
+               (data/demos_1000, ~20 min of two workers)
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -49,10 +53,18 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "table8")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "table8")
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
-`--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named."""
+`--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
+do `demos1000` (beyond the paper's data) and `table8` (long)."""
+# Beyond the paper's data (issue 32): the Stage I recipe development seeds chose for StackCube (docs/development.md,
+# "Relative state features on 1,000 demos"): 1,000 demos per task, relative state features, and the steps that fit
+# them on this machine (30k x 32: 2.5x the cpu budget's samples for 10x the demos; the paper profile keeps its 50k).
+DEMOS1000 = 1000
+DEMOS1000_TASKS = ("StackCube-v1",)
+DEMOS1000_STEPS = {"cpu": 30_000}
+DEMOS1000_FEATURES = "relative"
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
@@ -67,8 +79,10 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "table8"], ...] = PAPER_GROUPS
-    """Groups of runs to include (default: the paper's; `relative` is beyond the paper, `table8` a long run)."""
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos1000", "table8"], ...] = (
+        PAPER_GROUPS)
+    """Groups of runs to include (default: the paper's; `relative` and `demos1000` are beyond the paper, `table8` a
+    long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -89,6 +103,11 @@ class ReproduceConfig:
         unknown = [g for g in self.only if g not in GROUPS]
         if unknown or not self.only:
             raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
+
+
+def demo_root(num: int) -> Path:
+    """Where `scvla reproduce` keeps demo sets of another size than the paper's: data/demos_<num>/<task>."""
+    return Path(f"data/demos_{num}")
 
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
@@ -119,34 +138,51 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
     def add(s: Stage) -> None:
         stages.setdefault(s.name, s)
 
-    def demos(t: str) -> str:
-        add(Stage(f"demos/{t}", ["demos", "--task", t, "--num", str(prof.demos)], [Path("data/demos") / t /
-                                                                                  "manifest.json"], owned=False))
-        return f"demos/{t}"
+    def demos(t: str, num: int | None = None) -> str:
+        """The paper's demo set (data/demos, `prof.demos` per task), or `num` per task in data/demos_<num>."""
+        if num is None:
+            add(Stage(f"demos/{t}", ["demos", "--task", t, "--num", str(prof.demos)],
+                      [Path("data/demos") / t / "manifest.json"], owned=False))
+            return f"demos/{t}"
+        folder = demo_root(num) / t
+        add(Stage(f"demos/{t}/{num}", ["demos", "--task", t, "--num", str(num), "--out", str(folder)],
+                  [folder / "manifest.json"], owned=False))
+        return f"demos/{t}/{num}"
 
-    def base(t: str, ablation: str, seed: int = 42, features: str = "raw") -> str:
-        needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
-        run = base_run_dir(t, ablation, seed, noise, features)
-        name = f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}")
+    def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None) -> str:
+        """A Stage I training; with `num`, on data/demos_<num> for DEMOS1000_STEPS, in its own run folder."""
+        needs = [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
+        run = base_run_dir(t, ablation, seed, noise, features, num)
+        name = f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}") + (
+            "" if num is None else f"/demos{num}")
         extra = [] if features == "raw" else ["--data.state-features", features]
+        if num is not None:
+            extra += ["--data-root", str(demo_root(num)), "--steps", str(steps_for(num)), "--out", str(run)]
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
                          "--seed", str(seed), *extra, "--no-progress"],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False,
-                  expect={"steps": base_steps}))
+                  expect={"steps": steps_for(num)}))
         return name
 
-    def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw") -> None:
-        trained = base(t, ablation, seed, features)
+    def steps_for(num: int | None) -> int:
+        return base_steps if num is None else DEMOS1000_STEPS.get(cfg.profile, base_steps)
+
+    def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw",
+                  num: int | None = None) -> None:
+        trained = base(t, ablation, seed, features, num)
         on = on or t
-        folder = res_base if features == "raw" else Path(f"{res_base}_{features}")
+        folder = Path(f"{res_base}" + ("" if features == "raw" else f"_{features}") + (
+            "" if num is None else f"_demos{num}"))
         out = folder / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
-        expect = {"policy.steps": base_steps, "policy.budget": budget, "config.execute": SPI_EXECUTE,
+        expect = {"policy.steps": steps_for(num), "policy.budget": budget, "config.execute": SPI_EXECUTE,
                   "policy.state_noise": noise}
         if features != "raw":
             expect["policy.state_features"] = features
+        if num is not None:
+            expect["policy.demos"] = num
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else "")
-                  + ("" if features == "raw" else f"/{features}"), trained,
-                  base_run_dir(t, ablation, seed, noise, features) / "checkpoint", on, out, prof,
+                  + ("" if features == "raw" else f"/{features}") + ("" if num is None else f"/demos{num}"), trained,
+                  base_run_dir(t, ablation, seed, noise, features, num) / "checkpoint", on, out, prof,
                   expect, assume={"policy.state_noise": 0.0}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
@@ -228,6 +264,10 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for seed in prof.seeds:
                     eval_base(t, "no_both", seed=seed, features="relative")
                     eval_base(t, "full", seed=seed, features="relative")
+            elif group == "demos1000" and t in DEMOS1000_TASKS:  # beyond the paper's data; SPI's seeds first
+                for ablation in ("full", "no_both"):
+                    for seed in prof.seeds:
+                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
@@ -253,14 +293,14 @@ def _strip(argv: list[str]) -> list[str]:
     return out
 
 
-def current_demo_hash(tasks: list[str], demos: int | None = None) -> str | None:
-    """The demo hash a checkpoint trained now on `tasks` would record (None: a demo set is not made yet).
+def current_demo_hash(tasks: list[str], demos: int | None = None, root: Path = Path("data/demos")) -> str | None:
+    """The demo hash a checkpoint trained now on `tasks` (from `root`) would record (None: a set is not made yet).
 
     With `demos` (the plan's `scvla demos --num`), a set not made yet counts as the shipped one where that command
     will install it: on a fresh clone the committed rows are adopted, not re-trained before the demos stage runs."""
     hashes = []
     for t in tasks:
-        manifest = Path("data/demos") / t / "manifest.json"
+        manifest = root / t / "manifest.json"
         if not manifest.exists() and demos is not None and shipped_folder(t, demos, "state", 0) is not None:
             hashes.append(shipped_hash([t]))
             continue
@@ -271,13 +311,24 @@ def current_demo_hash(tasks: list[str], demos: int | None = None) -> str | None:
     return "+".join(hashes) if hashes and all(hashes) else None
 
 
-def adopt_existing(s: Stage, demos: int | None = None) -> bool:
+def _flag(argv: list[str], name: str) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv[:-1] else None
+
+
+def adopt_existing(s: Stage, demos: int | None = None, plan: dict[str, Stage] | None = None) -> bool:
     """An evaluation JSON counts as done if the same command made it (up to workers / progress) from a policy
     trained on today's demo sets (its recorded demo hash equals theirs, or the shipped sets' where `scvla demos
-    --num demos` has yet to install them): rows on other draws are re-run.
+    --num demos` has yet to install them): rows on other draws are re-run. With `plan` (name -> stage), the demo
+    sets are those the evaluated training reads (its --data-root, its demos stage's --num).
     (The runner also checks the stage's `expect`: a row at another budget's step count is re-run too.)"""
     if s.argv[0] != "eval" or not s.outputs[0].exists():
         return False
+    root = Path("data/demos")
+    trained = (plan or {}).get(s.needs[0]) if s.needs else None
+    if trained is not None and _flag(trained.argv, "--data-root") is not None:
+        root = Path(_flag(trained.argv, "--data-root"))
+        made_by = [plan[n] for n in trained.needs if n in plan]
+        demos = int(_flag(made_by[0].argv, "--num")) if made_by and _flag(made_by[0].argv, "--num") else None
     try:
         result = json.loads(s.outputs[0].read_text())
         recorded = shlex.split(result.get("command", ""))
@@ -286,7 +337,7 @@ def adopt_existing(s: Stage, demos: int | None = None) -> bool:
     if _strip(recorded[1:]) != _strip(s.argv):
         return False
     policy = result.get("policy") or {}
-    expected = current_demo_hash(policy.get("tasks") or [result.get("task")], demos)
+    expected = current_demo_hash(policy.get("tasks") or [result.get("task")], demos, root)
     return expected is not None and policy.get("demo_hash") == expected
 
 
@@ -325,7 +376,8 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
     for line in demo_set_notes(resolve_tasks(cfg.tasks)):
         print(line)
     root = Path(f"runs/reproduce_{cfg.profile}")
-    adopt = functools.partial(adopt_existing, demos=PROFILES[cfg.profile].reproduce.demos)
+    adopt = functools.partial(adopt_existing, demos=PROFILES[cfg.profile].reproduce.demos,
+                              plan={s.name: s for s in stages})
     runner = StageRunner(root / "stages.json", jobs=cfg.jobs, log_dir=root / "logs", adopt=adopt,
                          progress=cfg.progress)
     if cfg.dry_run:

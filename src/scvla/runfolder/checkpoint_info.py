@@ -55,6 +55,8 @@ class Provenance:
     """Training steps done (Stage I, LeRobot: optimiser steps; residual: env transitions)."""
     seconds: float | None = None
     """Wall seconds the training took (Stage I: summed over resumes; LeRobot: its last, resuming session)."""
+    demos: int | None = None
+    """Demonstrations per task it trained on (Stage I; None: unrecorded, or tasks with different counts)."""
 
 
 @dataclass(frozen=True)
@@ -136,10 +138,12 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
         # Demos made before hashes were recorded give None; a multi-task policy joins its per-task hashes.
         hashes = [d.get("demo_hash") for d in meta.get("demos") or []]
         demo_hash = "+".join(hashes) if hashes and all(hashes) else None
+        counts = {d.get("episodes") for d in meta.get("demos") or []}
         return CheckpointInfo(**common, obs_mode=meta["obs_mode"], execute=None,
                               ds_horizon=(train_cfg.get("data") or {}).get("ds_horizon", LEGACY_DS_HORIZON),
                               trained=Provenance(train_cfg.get("seed"), demo_hash, meta.get("code"),
-                                                 train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds")),
+                                                 train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds"),
+                                                 counts.pop() if len(counts) == 1 else None),
                               spi=_spi_base(folder, meta))
     if kind == RESIDUAL:
         missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]

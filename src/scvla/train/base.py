@@ -126,9 +126,12 @@ def base_run_tag(state_noise: float, state_features: str = "raw") -> str:
         "" if state_noise == 0 else f"__noise{state_noise:g}")
 
 
-def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float, state_features: str = "raw") -> Path:
-    """runs/base/<task>__<ablation>__s<seed>[__relative][__noise<std>]: the default folder of a Stage I training."""
-    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise, state_features)}"
+def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float, state_features: str = "raw",
+                 demos: int | None = None) -> Path:
+    """runs/base/<task>__<ablation>__s<seed>[__relative][__noise<std>]: the default folder of a Stage I training
+    (`demos`: a set other than data/demos, e.g. `scvla reproduce --only demos1000`'s, adds __demos<N>)."""
+    tail = "" if demos is None else f"__demos{demos}"
+    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise, state_features)}{tail}"
 
 
 EMA_POWER, EMA_MAX = 0.75, 0.9999
