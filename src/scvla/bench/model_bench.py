@@ -112,27 +112,26 @@ def bench_contention(cfg: ModelBenchConfig) -> dict:
     import dataclasses
     import json
     import os
-    import subprocess
-    import sys
+
+    from scvla.bench.child import child_result
 
     child = {k: (None if v is None else str(v) if isinstance(v, Path) else v)
              for k, v in dataclasses.asdict(dataclasses.replace(cfg, contention=False)).items()}
-    code = ("import json, os; from pathlib import Path; from scvla.bench.model_bench import ModelBenchConfig, "
-            "bench_train; c = json.loads(os.environ['SCVLA_BENCH_CFG']); c['data'] = c['data'] and Path(c['data']); "
-            "print('RESULT ' + json.dumps(bench_train(ModelBenchConfig(**c))))")
+    code = ("import json, os; from pathlib import Path; from scvla.bench.child import print_result; "
+            "from scvla.bench.model_bench import ModelBenchConfig, bench_train; "
+            "c = json.loads(os.environ['SCVLA_BENCH_CFG']); c['data'] = c['data'] and Path(c['data']); "
+            "print_result(bench_train(ModelBenchConfig(**c)))")
     res: dict = {}
     for policy in ("ACTIVE", "PASSIVE"):
         for busy in (False, True):
             hog = _busy_core() if busy else None
             try:
                 env = {**os.environ, "OMP_WAIT_POLICY": policy, "SCVLA_BENCH_CFG": json.dumps(child)}
-                out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                     check=True).stdout
+                ms = child_result(code, env=env, what=f"scvla bench model --contention ({policy})")["ms_per_step"]
             finally:
                 if hog is not None:
                     hog.kill()
                     hog.wait()
-            ms = json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[7:])["ms_per_step"]
             res[f"{policy.lower()}_{'busy' if busy else 'alone'}_ms"] = ms
         slow = res[f"{policy.lower()}_busy_ms"] / res[f"{policy.lower()}_alone_ms"]
         res[f"{policy.lower()}_slowdown"] = slow

@@ -13,16 +13,14 @@ spawn / forkserver are what to compare across machines.
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from scvla import checks
+from scvla.bench.child import child_result
 from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
@@ -67,17 +65,12 @@ def time_starts(task: str, num_envs: int, method: str) -> dict[str, float]:
     return out
 
 
-_MEASURE = ("import json, sys; from scvla.bench.worker_bench import time_starts; "
-            "print('RESULT ' + json.dumps(time_starts(sys.argv[1], int(sys.argv[2]), sys.argv[3])))")
+_MEASURE = ("import sys; from scvla.bench.child import print_result; from scvla.bench.worker_bench import "
+            "time_starts; print_result(time_starts(sys.argv[1], int(sys.argv[2]), sys.argv[3]))")
 
 
 def _fresh_process(task: str, num_envs: int, method: str) -> dict[str, float]:
-    res = subprocess.run([sys.executable, "-c", _MEASURE, task, str(num_envs), method], capture_output=True, text=True)
-    lines = [l for l in res.stdout.splitlines() if l.startswith("RESULT ")]
-    if res.returncode != 0 or not lines:
-        tail = res.stderr.strip().splitlines()[-1:] or ["(no error output)"]
-        raise ScvlaError(f"scvla bench workers: the {method} process failed (exit code {res.returncode}): {tail[0]}")
-    return json.loads(lines[0][7:])
+    return child_result(_MEASURE, task, str(num_envs), method, what=f"scvla bench workers: the {method} process")
 
 
 def run_worker_bench(cfg: WorkerBenchConfig) -> dict:
