@@ -481,8 +481,13 @@ def test_rows_on_more_demonstrations_stand_apart_and_are_compared_only_within_th
                            for sc in ("per-task, cpu budget, relative state (beyond the paper)", big)}
     assert scopes[("full", big)]["success_mean"] == 0.75 and scopes[("full", big)]["seeds"] == [42, 43]
     assert not scopes[("full", big)]["left_out"]
-    (cmp,) = [c for c in summary["comparisons"] if c["a"] == "spi/full" and "1,000 demos" in c["setting"]]
+    (cmp,) = [c for c in summary["comparisons"] if c["a"] == "spi/full" and "1,000 demos" in c.get("setting", "")]
     assert cmp["b"] == "dit/no_both" and cmp["diff"] == 0.5 and cmp["pairs"] == 8
+    # ... and each against its 100-demo twin on the same test episodes: what the data buys (other demo sets by design)
+    data = {c["a"]: c for c in summary["comparisons"] if "beat the paper's 100" in c["claim"]}
+    assert set(data) == {"spi/full on 1,000 demos", "dit/no_both on 1,000 demos"}
+    assert data["spi/full on 1,000 demos"]["diff"] == 0.75 and data["spi/full on 1,000 demos"]["pairs"] == 8
+    assert data["spi/full on 1,000 demos"]["b"] == "spi/full on 100 demos"
 
 
 def test_table8_runs_stand_apart_paired_with_their_own_bases_per_base_and_pooled(tmp_path):

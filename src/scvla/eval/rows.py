@@ -324,30 +324,48 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
 
 
 def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
-    """Each relative-state row against its twin on ManiSkill's raw state (same method, variant, budget and
-    settings otherwise), paired by training seed and evaluation seed: what the observation design buys."""
+    """Each row of a recipe beyond the paper against its twin without it (same method, variant, budget and settings
+    otherwise), paired by training seed and evaluation seed:
+    - a relative-state row against its twin on ManiSkill's raw state, on the same demo set: what the observation
+      design buys;
+    - a row on another number of demos per task against its twin on the paper's 100: what the data buys. The demo
+      sets differ by design; the pairs are the same training seeds on the same test episodes."""
     out = []
     notes = [features_note(f) for f in STATE_FEATURES if f != "raw"]
     for (kind, variant, scope), by_task in sorted(rows.items()):
+        data = next((part for part in scope.split(", ") if part.endswith(" demos") or " demos (" in part), None)
+        if data is not None:
+            twin = rows.get((kind, variant, scope.replace(f", {data}", "")), {})
+            what = data.split(" (")[0]
+            _pair_twins(out, kind, variant, scope, by_task, twin, same_demos=False,
+                        a=f" on {what}", b=f" on {PAPER_DEMOS} demos",
+                        claim=f"{what} per task beat the paper's {PAPER_DEMOS} (beyond the paper's data)")
+            continue
         note = next((n for n in notes if n in scope), None)
         if note is None:
             continue
         twin = rows.get((kind, variant, scope.replace(note, "")), {})
-        for task in TASKS:
-            ra, rb = by_task.get(task), twin.get(task)
-            if ra is None or rb is None or ra.demo_hash is None or ra.demo_hash != rb.demo_hash:
-                continue
-            c = paired_comparison(ra.seeds, rb.seeds)
-            if c is None:
-                continue
-            lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
-                                                                 length_p_value=None, length_pairs=0)
-            what = note.split(", ", 1)[1].split(" state")[0]
-            out.append(dict(a=name_of(kind, variant) + f" {what} state", b=name_of(kind, variant) + " raw state",
-                            task=task, profile=scope.split(", ")[1].removesuffix(" budget"),
-                            claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)", **c,
-                            **lengths))
+        what = note.split(", ", 1)[1].split(" state")[0]
+        _pair_twins(out, kind, variant, scope, by_task, twin, same_demos=True, a=f" {what} state", b=" raw state",
+                    claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)")
     return out
+
+
+def _pair_twins(out: list[dict], kind: str, variant: str, scope: str, by_task: dict[str, Row],
+                twin: dict[str, Row], same_demos: bool, a: str, b: str, claim: str) -> None:
+    for task in TASKS:
+        ra, rb = by_task.get(task), twin.get(task)
+        if ra is None or rb is None or ra.demo_hash is None or rb.demo_hash is None:
+            continue
+        if same_demos and ra.demo_hash != rb.demo_hash:
+            continue
+        c = paired_comparison(ra.seeds, rb.seeds)
+        if c is None:
+            continue
+        lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
+                                                             length_p_value=None, length_pairs=0)
+        out.append(dict(a=name_of(kind, variant) + a, b=name_of(kind, variant) + b, task=task,
+                        profile=scope.split(", ")[1].removesuffix(" budget"), claim=claim, **c, **lengths))
 
 
 def summary(results: list[dict]) -> dict:
