@@ -40,12 +40,23 @@ class DatasetConfig:
     state_features: StateFeatures = "raw"
     """What of the state vector the policy sees: 'raw' (ManiSkill's, the paper's recipe) or 'relative' (object
     offsets from the TCP and from each other, no joint angles or velocities; `scvla.data.state_features`)."""
+    obs_history: int = 1
+    """Beyond the paper: state frames the policy sees, oldest first (1: the current one, the paper's; 2: also the
+    one `history_stride` steps back, as ManiSkill's and LeRobot's diffusion policies see two). Before an episode's
+    first frame the first frame repeats, at training and at inference alike."""
+    history_stride: int = 8
+    """Env steps between the frames of `obs_history`. An SPI policy sees the observations it is queried with, one
+    per chunk, so it re-plans every `history_stride` steps and must be evaluated with that `--execute` (8: the
+    default period, `scvla.policies.base.SPI_EXECUTE`)."""
 
     def __post_init__(self):
         if self.action_horizon < 1:
             raise ScvlaError(f"--data.action-horizon {self.action_horizon}: must be >= 1")
         if self.state_features not in STATE_FEATURES:
             raise ScvlaError(f"--data.state-features {self.state_features!r}: use one of {', '.join(STATE_FEATURES)}")
+        if self.obs_history < 1 or self.history_stride < 1:
+            raise ScvlaError(f"--data.obs-history {self.obs_history}, --data.history-stride {self.history_stride}: "
+                             "both must be >= 1 (1 frame: the paper's)")
         if self.ds_horizon < 1 or not (0 <= self.ds_jitter <= self.ds_horizon):
             raise ScvlaError(f"--data.ds-horizon {self.ds_horizon}, --data.ds-jitter {self.ds_jitter}: "
                              "need H >= 1 and 0 <= D <= H")
@@ -105,6 +116,8 @@ class DemoDataset(Dataset):
             proprio=Stats.pool([s["proprio"] for s in folder_stats]),
             delta_state=Stats.pool([s["delta_state"] for s in folder_stats]),
             state_features=cfg.state_features,
+            obs_history=cfg.obs_history,
+            history_stride=cfg.history_stride if cfg.obs_history > 1 else 1,
         )
         # Pre-normalise once: __getitem__ only slices.
         n = self.normalizer
@@ -122,6 +135,14 @@ class DemoDataset(Dataset):
         mask = (idx < len(acts)).astype(np.float32)
         return acts[np.minimum(idx, len(acts) - 1)], mask
 
+    def state_frames(self, ei: int, t: int) -> np.ndarray:
+        """The policy's state input at frame t: `obs_history` normalised frames, oldest first, concatenated."""
+        n = self.normalizer
+        if n.obs_history == 1:
+            return self._state[ei][t]
+        idx = np.maximum(t - n.history_stride * np.arange(n.obs_history - 1, -1, -1), 0)
+        return self._state[ei][idx].reshape(-1)
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         ei, t = (int(v) for v in self.index[i])
         ep = self.episodes[ei]
@@ -129,7 +150,7 @@ class DemoDataset(Dataset):
         tf = int(future_index(t, ep.length, self.cfg.ds_horizon, self.cfg.ds_jitter, self.rng))
         ds = delta_state(ep.tcp_pose[t], ep.gripper[t], ep.tcp_pose[tf], ep.gripper[tf])
         out = {
-            keys.STATE: torch.from_numpy(self._state[ei][t]),
+            keys.STATE: torch.from_numpy(self.state_frames(ei, t)),
             keys.PROPRIO: torch.from_numpy(self._proprio[ei][t]),
             keys.ACTION: torch.from_numpy(chunk),
             keys.ACTION_MASK: torch.from_numpy(mask),

@@ -66,6 +66,13 @@ class Normalizer:
     proprio: Stats
     delta_state: Stats
     state_features: str = "raw"  # `scvla.data.state_features`: what of the env's state vector the policy sees
+    obs_history: int = 1  # state frames in the policy's input (`DatasetConfig.obs_history`)
+    history_stride: int = 1  # env steps between them (1 when there is one frame)
+
+    @property
+    def input_dim(self) -> int:
+        """Width of the policy's state input: `obs_history` padded frames."""
+        return self.state_dim * self.obs_history
 
     def state_in(self, task: str, s: np.ndarray) -> np.ndarray:
         """The env's raw state vector -> the policy's normalised, padded state input."""
@@ -86,6 +93,8 @@ class Normalizer:
             proprio=self.proprio.to_dict(),
             delta_state=self.delta_state.to_dict(),
             state_features=self.state_features,
+            obs_history=self.obs_history,
+            history_stride=self.history_stride,
         )
 
     @classmethod
@@ -98,6 +107,8 @@ class Normalizer:
             proprio=Stats.from_dict(d["proprio"]),
             delta_state=Stats.from_dict(d["delta_state"]),
             state_features=d.get("state_features", "raw"),  # checkpoints from before the option saw raw states
+            obs_history=int(d.get("obs_history", 1)),  # ... and one frame
+            history_stride=int(d.get("history_stride", 1)),
         )
 
 

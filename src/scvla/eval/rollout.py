@@ -421,7 +421,8 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                 demo_hash=t.demo_hash, demos=t.demos, weights=info.spi.weights, weights_hash=weights_hash(info.folder),
                 steps=t.step,
                 train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
-                state_features=info.spi.normalizer.state_features, train_code=t.code, tasks=info.tasks)
+                state_features=info.spi.normalizer.state_features, obs_history=info.spi.normalizer.obs_history,
+                history_stride=info.spi.normalizer.history_stride, train_code=t.code, tasks=info.tasks)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path,

@@ -67,6 +67,13 @@ def demos_note(demos: int | None) -> str:
     return f", {demos:,} demos" + (" (beyond the paper's data)" if demos > PAPER_DEMOS else "")
 
 
+def history_note(pol: dict) -> str:
+    """', 2-frame state history every 8 steps (beyond the paper)' for a base that saw more than the current state
+    frame (`--data.obs-history`; blank for one frame, and for results made before the option: all of one)."""
+    h = pol.get("obs_history") or 1
+    return "" if h == 1 else f", {h}-frame state history every {pol.get('history_stride')} steps (beyond the paper)"
+
+
 def _recipe_note(r: dict) -> str:
     """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
     budget's today (blank for today's), RELATIVE_NOTE for one that saw relative state features
@@ -76,7 +83,7 @@ def _recipe_note(r: dict) -> str:
     pol = r["policy"]
     residual = pol.get("kind") == "residual"
     features = pol.get("base_state_features" if residual else "state_features") or "raw"
-    note = features_note(features) + demos_note(pol.get("base_demos" if residual else "demos"))
+    note = features_note(features) + history_note(pol) + demos_note(pol.get("base_demos" if residual else "demos"))
     noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")

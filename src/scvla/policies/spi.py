@@ -35,7 +35,7 @@ class SPIPolicyModel(nn.Module):
         tok = self.dit_cfg.obs_token_dim
         encs: dict[str, nn.Module] = {}
         if "state" in cfg.obs_encoders:
-            encs["state"] = StateEncoder(normalizer.state_dim, tok, num_tokens=cfg.state_tokens)
+            encs["state"] = StateEncoder(normalizer.input_dim, tok, num_tokens=cfg.state_tokens)
         if "rgb" in cfg.obs_encoders:
             encs["rgb"] = RGBEncoder(cfg.num_views, tok)
         if "language" in cfg.obs_encoders:
@@ -83,20 +83,44 @@ class SPIPolicy(BatchedPolicy):
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.seed = seed
         self.noise_scale = noise_scale  # the flow's starting-noise temperature (`scvla eval --flow-noise`)
-        self.info = PolicyInfo(chunk_length=model.dit_cfg.action_horizon)  # stateless between chunks: no reset
+        # With one state frame the policy is stateless between chunks. With a history it keeps, per env, the
+        # frames it was last queried with, so it re-plans on the period those frames were trained at.
+        n = model.normalizer
+        self.frames: dict[int, list[np.ndarray]] = {}  # env -> its last obs_history - 1 normalised frames
+        self.info = PolicyInfo(chunk_length=model.dit_cfg.action_horizon,
+                               execute=n.history_stride if n.obs_history > 1 else None)
+
+    def reset(self, envs: Sequence[int] | None = None) -> None:
+        """A new episode starts in `envs` (all if None): their state history goes."""
+        for env in list(self.frames) if envs is None else envs:
+            self.frames.pop(env, None)
 
     def reseed(self, seed: int) -> None:
         """Fix the flow noise stream (the harness does this per episode seed)."""
         self.generator.manual_seed(seed)
 
-    def batch_from_obs(self, obs_list: Sequence[dict]) -> dict[str, torch.Tensor]:
+    def _with_history(self, state: np.ndarray, envs: Sequence[int]) -> np.ndarray:
+        """(B, D) this query's normalised frames -> (B, obs_history * D), oldest first; an env's first query
+        repeats its first frame, as the training data does before an episode's first frame."""
+        h = self.model.normalizer.obs_history
+        if h == 1:
+            return state
+        rows = []
+        for x, env in zip(state, envs):
+            frames = self.frames.get(env, [x] * (h - 1)) + [x]
+            self.frames[env] = frames[1:]
+            rows.append(np.concatenate(frames))
+        return np.stack(rows)
+
+    def batch_from_obs(self, obs_list: Sequence[dict], envs: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
         n = self.model.normalizer
         width = n.raw_state_width(self.task)
         if any(o["state"].shape[-1] != width for o in obs_list):
             raise ScvlaError(f"the {self.task} env gives a state vector of {obs_list[0]['state'].shape[-1]} values but "
                              f"this checkpoint was trained on {width}: its demos were of another task or ManiSkill "
                              "version; re-train it on this task's demos")
-        state = np.stack([n.state_in(self.task, o["state"]) for o in obs_list])
+        state = self._with_history(np.stack([n.state_in(self.task, o["state"]) for o in obs_list]),
+                                   range(len(obs_list)) if envs is None else envs)
         proprio = np.stack([n.proprio.normalize(np.concatenate([o["tcp_pose"], o["gripper"]])) for o in obs_list])
         batch = {keys.STATE: torch.from_numpy(state), keys.PROPRIO: torch.from_numpy(proprio),
                  keys.TASK_INDEX: torch.full((len(obs_list),), self.task_index)}
@@ -107,7 +131,7 @@ class SPIPolicy(BatchedPolicy):
     def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
         """One chunk for each observation, one forward pass (and one draw of flow noise) for all."""
         n = self.model.normalizer
-        batch = {k: v.to(self.device) for k, v in self.batch_from_obs(obs).items()}  # on the CPU: the same tensors
+        batch = {k: v.to(self.device) for k, v in self.batch_from_obs(obs, envs).items()}  # on the CPU: the same tensors
         out = {k: None if v is None else v.cpu() for k, v in
                self.model.sample(batch, generator=self.generator, noise_scale=self.noise_scale).items()}
         return Chunks(actions=np.clip(n.action.unnormalize(out["actions"].numpy()), -1.0, 1.0),  # (B, H, 7)

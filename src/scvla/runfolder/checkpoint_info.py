@@ -112,7 +112,7 @@ class CheckpointInfo:
     obs_mode: str
     execute: int | None
     """Actions executed per plan, fixed by training (residual: its re-planning period; LeRobot: n_action_steps);
-    None for an SPI base, whose period is chosen at evaluation."""
+    None for an SPI base, whose period is chosen at evaluation (one with a state history: its history stride)."""
     ds_horizon: int
     """Steps ahead of the delta-state the (base) policy imagines."""
     trained: Provenance
@@ -139,12 +139,15 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
         hashes = [d.get("demo_hash") for d in meta.get("demos") or []]
         demo_hash = "+".join(hashes) if hashes and all(hashes) else None
         counts = {d.get("episodes") for d in meta.get("demos") or []}
-        return CheckpointInfo(**common, obs_mode=meta["obs_mode"], execute=None,
+        spi = _spi_base(folder, meta)
+        n = spi.normalizer  # a base that sees a state history re-plans on the period its frames were trained at
+        return CheckpointInfo(**common, obs_mode=meta["obs_mode"],
+                              execute=n.history_stride if n.obs_history > 1 else None,
                               ds_horizon=(train_cfg.get("data") or {}).get("ds_horizon", LEGACY_DS_HORIZON),
                               trained=Provenance(train_cfg.get("seed"), demo_hash, meta.get("code"),
                                                  train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds"),
                                                  counts.pop() if len(counts) == 1 else None),
-                              spi=_spi_base(folder, meta))
+                              spi=spi)
     if kind == RESIDUAL:
         missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]
         if missing:

@@ -115,6 +115,10 @@ def served_spi(model, task: str, obs_mode: str, execute: int, record: dict) -> S
     horizon = model.dit_cfg.action_horizon
     if not 1 <= execute <= horizon:
         raise ScvlaError(f"execute={execute}: must be in 1..{horizon} (the chunk length)")
+    n = model.normalizer
+    if n.obs_history > 1 and execute != n.history_stride:  # its frames are the observations it is sent
+        raise ScvlaError(f"this checkpoint sees {n.obs_history} state frames {n.history_stride} steps apart: serve it "
+                         f"with --execute {n.history_stride}")
     return ServedPolicy("spi", task, _fields(model, task, obs_mode), horizon, execute, dict(record, execute=execute),
                         lambda: SPIPolicy(model, task))
 

@@ -109,7 +109,8 @@ class TrainBaseConfig:
             return self.out
         name = "all" if self.task == "all" else self.task.replace(",", "+")
         return base_run_dir(name, self.policy.ablation, self.seed, self.resolved()["state_noise"],
-                            self.data.state_features)
+                            self.data.state_features, obs_history=self.data.obs_history,
+                            history_stride=self.data.history_stride)
 
     def resolved(self) -> dict:
         b = dataclasses.asdict(PROFILES[self.budget].base)
@@ -119,19 +120,22 @@ class TrainBaseConfig:
         return b
 
 
-def base_run_tag(state_noise: float, state_features: str = "raw") -> str:
+def base_run_tag(state_noise: float, state_features: str = "raw", obs_history: int = 1,
+                 history_stride: int = 8) -> str:
     """What a run folder adds for a recipe beyond the paper's, so a base trained otherwise keeps its own folder
-    (and is never resumed as this one): '', '__noise0.1', '__relative', '__relative__noise0.1'."""
+    (and is never resumed as this one): '', '__noise0.1', '__relative', '__relative__noise0.1', '__hist2x8'."""
     return ("" if state_features == "raw" else f"__{state_features}") + (
-        "" if state_noise == 0 else f"__noise{state_noise:g}")
+        "" if state_noise == 0 else f"__noise{state_noise:g}") + (
+        "" if obs_history == 1 else f"__hist{obs_history}x{history_stride}")
 
 
 def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float, state_features: str = "raw",
-                 demos: int | None = None) -> Path:
+                 demos: int | None = None, obs_history: int = 1, history_stride: int = 8) -> Path:
     """runs/base/<task>__<ablation>__s<seed>[__relative][__noise<std>]: the default folder of a Stage I training
     (`demos`: a set other than data/demos, e.g. `scvla reproduce --only demos1000`'s, adds __demos<N>)."""
     tail = "" if demos is None else f"__demos{demos}"
-    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{base_run_tag(state_noise, state_features)}{tail}"
+    tag = base_run_tag(state_noise, state_features, obs_history, history_stride)
+    return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{tag}{tail}"
 
 
 EMA_POWER, EMA_MAX = 0.75, 0.9999

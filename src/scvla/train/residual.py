@@ -616,6 +616,9 @@ def train_residual(cfg: TrainResidualConfig) -> Path:
     if cfg.task not in base_info.tasks:
         raise ScvlaError(f"--base {cfg.base} was trained on {base_info.tasks}, not {cfg.task!r}")
     base_norm = base_info.spi.normalizer
+    if base_norm.obs_history > 1:  # Stage II queries the base at ended episodes' last states, out of order
+        raise ScvlaError(f"--base {cfg.base} sees {base_norm.obs_history} state frames (--data.obs-history): "
+                         "Stage II drives bases of one frame only; train its base without --data.obs-history")
     sac = cfg.sac_config(action_std=base_norm.action.std)
     schedule, total = ResidualSchedule.from_config(sac.schedule), sac.schedule.total_steps
     eval_every, eval_episodes, ckpt_every = cfg.cadence()
