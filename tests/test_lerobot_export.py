@@ -34,6 +34,16 @@ def test_export_round_trips_through_lerobot(place_sphere_demos, tmp_path):
     assert not (tmp_path / ".ps.partial").exists()
 
 
+@needs_lerobot
+def test_lerobot_train_reads_the_same_samples_from_memory(place_sphere_demos, tmp_path):
+    # `scvla train-lerobot` runs lerobot-train with its dataset queries answered from memory: every tensor of DP's
+    # samples (2-frame history, 16-step chunk, padding flags) must equal LeRobot's own, on all episodes and on a
+    # subset (where LeRobot maps absolute to relative indices)
+    out = export_lerobot(ExportLeRobotConfig(data=(place_sphere_demos,), out=tmp_path / "ps"))
+    res = run_side("train.py", "check", out, "scvla/PlaceSphere-v1")
+    assert res["equal"] is True and res["samples"] == 128
+
+
 def test_export_bad_input_is_one_line(tmp_path, capsys, monkeypatch):
     assert main(["export-lerobot", "--data", str(tmp_path / "nope")]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -29,7 +29,7 @@ from typing import Literal
 
 from scvla import checks
 from scvla.baselines.export import ExportLeRobotConfig, export_lerobot
-from scvla.baselines.lerobot_env import lerobot_python
+from scvla.baselines.lerobot_env import SIDE, lerobot_python
 from scvla.baselines.lerobot_policy import PRETRAINED
 from scvla.checkpoint import CHECKPOINT_FORMAT, META, commit_folder, new_temp_folder
 from scvla.data.format import MANIFEST_FILE, check_manifest, load_manifest
@@ -206,8 +206,9 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     hashes = [load_manifest(cfg.data_root / t).get("demo_hash") for t in tasks]  # what the rows are compared on
     demo_hash = "+".join(hashes) if all(hashes) else None
     run.mkdir(parents=True, exist_ok=True)
-    py = lerobot_python()
-    train = str(py.parent / "lerobot-train")
+    # lerobot-train itself, with its dataset's per-sample queries answered from memory (lerobot_side/train.py: the
+    # same samples, ~8x faster to load here)
+    train = [str(lerobot_python()), str(SIDE / "train.py")]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(cfg.num_threads),
            "MKL_NUM_THREADS": str(cfg.num_threads)}
     last = lr_out / "checkpoints" / "last" / "pretrained_model"
@@ -218,11 +219,11 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
         if started["steps"] != steps or started["policy"]["type"] != cfg.policy:
             raise ScvlaError(f"{run} holds a {started['policy']['type']} run of {started['steps']} steps, not "
                              f"{cfg.policy} x {steps}: pass another --out, or delete {run} to start over")
-        cmd = [train, f"--config_path={last / 'train_config.json'}", "--resume=true"]
+        cmd = [*train, f"--config_path={last / 'train_config.json'}", "--resume=true"]
         print(f"[train-lerobot] resuming {run} from LeRobot's last checkpoint")
     else:
         shutil.rmtree(lr_out, ignore_errors=True)  # LeRobot refuses an existing folder without a checkpoint
-        cmd = [train, *_lerobot_args(cfg, dataset.resolve(), lr_out.resolve())]
+        cmd = [*train, *_lerobot_args(cfg, dataset.resolve(), lr_out.resolve())]
     t0, code = time.time(), code_version()  # the code that started the training, not what HEAD is when it ends
     rc = _run_logged(cmd, run / "lerobot_train.log", env, cfg.progress)
     if rc != 0:
