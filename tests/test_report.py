@@ -533,3 +533,21 @@ def test_training_curves_carry_the_length_of_successes_for_the_table8_figures(tm
     assert curves["eval"]["rows"] == [[0.0, 0.5, 150.0], [50000.0, 0.0, 200.0]]
     assert curves["eval_successes"] == dict(columns=["env_step", "success_rate", "mean_length_success"],
                                             rows=[[0.0, 0.5, 125.0]])
+
+
+def test_table3_keeps_each_recipe_in_its_own_rows(tmp_path):
+    """Table 3 (SPI ablations) shows the paper-protocol rows under the paper's names, and a recipe beyond the paper
+    (relative state, 1,000 demos) in rows of its own: never one row's value replaced by another recipe's."""
+    root = tmp_path / "results"
+    plain = _result("StackCube-v1", "full", [1, 0, 0, 0], [120] * 4)
+    rel = _result("StackCube-v1", "full", [1, 1, 1, 0], [120] * 4)
+    rel["policy"] |= dict(state_features="relative", demos=1000, demo_hash="sha256:large")
+    _write(root, "base_cpu/StackCube-v1__full.json", plain)
+    _write(root, "base_cpu_relative_demos1000/StackCube-v1__full.json", rel)
+    text = write_report(ReportConfig(results=root)).read_text()
+    table3 = text.split("## Table 3")[1].split("\n## ")[0].splitlines()
+    assert "| full | 0.82 | 0.25 | — | — | — | — |" in table3
+    assert "| w/o both | 0.72 | — | — | — | — | — |" in table3  # the paper's block lists every variant
+    beyond = [l for l in table3 if "1,000 demos" in l]
+    assert beyond == ["| full (cpu budget, relative state (beyond the paper), 1,000 demos (beyond the paper's data)) "
+                      "| 0.82 | 0.75 | — | — | — | — |"]

@@ -122,17 +122,29 @@ def build_tables(results: list[dict]) -> str:
         avg = f"{sum(lens) / len(lens):.0f}" if len(lens) == len(TASKS) else "—"
         lines.append(f"| ours: {_name(kind, variant)} ({scope}) | " + " | ".join(cells) + f" | {avg} |")
     lines += milestone_section(rows)
-    ablations = {v: by for (k, v, sc), by in rows.items() if k == "spi" and sc.startswith("per-task")}
+    # one block of ablation rows per per-task recipe (scope): rows of different recipes or data are never merged, and
+    # the paper's protocol (the shortest scope, nothing beyond the paper) comes first
+    ablations: dict[str, dict] = {}
+    for (k, v, sc), by in rows.items():
+        if k == "spi" and sc.startswith("per-task"):
+            ablations.setdefault(sc, {})[v] = by
     if ablations:
         lines += ["", "## Table 3: SPI ablations, success rate per task and average (paper: average only)", "",
                   "| variant | paper avg | " + " | ".join(SHORT[t] for t in TASKS) + " | ours avg |",
                   "|---" * (len(TASKS) + 3) + "|"]
-        for label, key in (("w/o ds", "no_ds"), ("w/o progress", "no_progress"), ("w/o both", "no_both"),
-                           ("full", "full")):
-            by = {t: row.stats()["success_mean"] for t, row in ablations.get(key, {}).items()}
-            cells = [f"{by[t]:.2f}" if t in by else "—" for t in TASKS]
-            avg = f"{sum(by[t] for t in TASKS) / 4:.2f}" if all(t in by for t in TASKS) else "—"
-            lines.append(f"| {label} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
+        scopes = sorted(ablations, key=lambda s: (len(s), s))
+        paper = [sc for sc in scopes if sc.count(",") == 1]  # "per-task, <budget> budget": nothing beyond the paper
+        for sc in scopes:
+            unnamed = paper == [sc]  # the one paper-protocol block lists every variant, under the paper's names
+            for label, key in (("w/o ds", "no_ds"), ("w/o progress", "no_progress"), ("w/o both", "no_both"),
+                               ("full", "full")):
+                if not unnamed and key not in ablations[sc]:  # other recipes list the variants they have
+                    continue
+                by = {t: row.stats()["success_mean"] for t, row in ablations[sc].get(key, {}).items()}
+                cells = [f"{by[t]:.2f}" if t in by else "—" for t in TASKS]
+                avg = f"{sum(by[t] for t in TASKS) / 4:.2f}" if all(t in by for t in TASKS) else "—"
+                name = label if unnamed else f"{label} ({sc.removeprefix('per-task, ')})"
+                lines.append(f"| {name} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
     comps, refused = comparisons(rows)
     comps = comps + recipe_comparisons(rows)
     lines += ["", "## Paired comparisons (the paper's claims)", "",
