@@ -5,7 +5,7 @@ import json
 import pytest
 
 from scvla.eval.report import ReportConfig, write_report
-from scvla.eval.rows import fig6_groups, load_results
+from scvla.eval.rows import fig6_groups, load_results, row_key
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
 
@@ -551,3 +551,19 @@ def test_table3_keeps_each_recipe_in_its_own_rows(tmp_path):
     beyond = [l for l in table3 if "1,000 demos" in l]
     assert beyond == ["| full (cpu budget, relative state (beyond the paper), 1,000 demos (beyond the paper's data)) "
                       "| 0.82 | 0.75 | — | — | — | — |"]
+
+
+def test_a_scope_names_each_setting_so_twins_are_found_without_parsing_its_text():
+    """`row_key`'s scope keeps one note per setting: a 1,000-demo relative-state row with a 2-frame history finds its
+    100-demo twin (same features and history) and its raw-state twin by setting name; tables print the same text."""
+    r = _result("StackCube-v1", "full", [1, 0], [120] * 2)
+    r["policy"] |= dict(state_features="relative", demos=1000, obs_history=2, history_stride=8)
+    *_, scope = row_key(r)
+    assert str(scope) == ("per-task, cpu budget, relative state (beyond the paper), 2-frame state history every 8 "
+                          "steps (beyond the paper), 1,000 demos (beyond the paper's data)")
+    assert [what for what, _ in scope.notes] == ["features", "history", "demos"]
+    twin = _result("StackCube-v1", "full", [1, 0], [120] * 2)
+    twin["policy"] |= dict(state_features="relative", obs_history=2, history_stride=8)
+    assert scope.without("demos") == row_key(twin)[2] and scope.note("history") is not None
+    assert scope.without("features", "history", "demos") == row_key(_result("StackCube-v1", "full", [1], [120]))[2]
+    assert not scope.without("features", "history", "demos").notes  # the paper's protocol: no notes

@@ -15,9 +15,9 @@ from pathlib import Path
 
 from scvla import checks
 from scvla.eval.plots import curve_from_rows, plot_learning_curves
-from scvla.eval.rows import (CONTROLS, in_tables, table8_comparisons, SHORT, TASKS, Row, collect_rows, comparisons, dev_comparisons, execute_of,
-                             fig6_groups, generalisation_gap, is_final, load_results, period_note,
-                             recipe_comparisons, row_key, sorted_rows, summary)
+from scvla.eval.rows import (CONTROLS, SHORT, TASKS, Row, Scope, collect_rows, comparisons, dev_comparisons,
+                             execute_of, fig6_groups, generalisation_gap, in_tables, is_final, load_results,
+                             period_note, recipe_comparisons, row_key, sorted_rows, summary, table8_comparisons)
 from scvla.io import atomic_path
 from scvla.runfolder.variants import LABELS as VARIANT_LABELS
 
@@ -124,16 +124,16 @@ def build_tables(results: list[dict]) -> str:
     lines += milestone_section(rows)
     # one block of ablation rows per per-task recipe (scope): rows of different recipes or data are never merged, and
     # the paper's protocol (the shortest scope, nothing beyond the paper) comes first
-    ablations: dict[str, dict] = {}
+    ablations: dict[Scope, dict] = {}
     for (k, v, sc), by in rows.items():
-        if k == "spi" and sc.startswith("per-task"):
+        if k == "spi" and sc.tasks == "per-task":
             ablations.setdefault(sc, {})[v] = by
     if ablations:
         lines += ["", "## Table 3: SPI ablations, success rate per task and average (paper: average only)", "",
                   "| variant | paper avg | " + " | ".join(SHORT[t] for t in TASKS) + " | ours avg |",
                   "|---" * (len(TASKS) + 3) + "|"]
-        scopes = sorted(ablations, key=lambda s: (len(s), s))
-        paper = [sc for sc in scopes if sc.count(",") == 1]  # "per-task, <budget> budget": nothing beyond the paper
+        scopes = sorted(ablations, key=lambda s: (len(s.notes), s))
+        paper = [sc for sc in scopes if not sc.notes]  # nothing beyond the paper's protocol
         for sc in scopes:
             unnamed = paper == [sc]  # the one paper-protocol block lists every variant, under the paper's names
             for label, key in (("w/o ds", "no_ds"), ("w/o progress", "no_progress"), ("w/o both", "no_both"),
@@ -143,7 +143,7 @@ def build_tables(results: list[dict]) -> str:
                 by = {t: row.stats()["success_mean"] for t, row in ablations[sc].get(key, {}).items()}
                 cells = [f"{by[t]:.2f}" if t in by else "—" for t in TASKS]
                 avg = f"{sum(by[t] for t in TASKS) / 4:.2f}" if all(t in by for t in TASKS) else "—"
-                name = label if unnamed else f"{label} ({sc.removeprefix('per-task, ')})"
+                name = label if unnamed else f"{label} ({sc.setting})"
                 lines.append(f"| {name} | {PAPER_ABLATION_AVG[label]:.2f} | " + " | ".join(cells) + f" | {avg} |")
     comps, refused = comparisons(rows)
     comps = comps + recipe_comparisons(rows)

@@ -19,7 +19,6 @@ from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row
 from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
 from scvla.profiles import PROFILES
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
-from scvla.data.state_features import STATE_FEATURES
 from scvla.seeds import TEST_SEED_START, seed_range
 
 TASKS = ["StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1", "PegInsertionSide-v1"]
@@ -55,7 +54,6 @@ def features_note(features: str) -> str:
     return "" if features == "raw" else f", {features.replace('_', ' ')} state (beyond the paper)"
 
 
-RELATIVE_NOTE = features_note("relative")
 PAPER_DEMOS = 100  # demonstrations per task in the paper's protocol (and the shipped sets)
 
 
@@ -74,51 +72,85 @@ def history_note(pol: dict) -> str:
     return "" if h == 1 else f", {h}-frame state history every {pol.get('history_stride')} steps (beyond the paper)"
 
 
-def _recipe_note(r: dict) -> str:
-    """', state noise S' (', no state noise') for a Stage I base (or a residual's base) trained with another state noise than its
-    budget's today (blank for today's), RELATIVE_NOTE for one that saw relative state features
-    (`--data.state-features relative`) and `demos_note` for one trained on more or fewer demonstrations than the
-    paper's 100: such rows are their own, compared only with rows of the same recipe (and
-    each with its paper-recipe twin, `recipe_comparisons`)."""
+def _recipe_notes(r: dict) -> list[tuple[str, str]]:
+    """The Stage I recipe of a base (or a residual's base) where it is not the paper's: its state features
+    (`--data.state-features`), its state history (`--data.obs-history`), its number of demonstrations per task, and
+    a state noise other than its budget's today. Rows of such a recipe are their own, compared only with rows of
+    the same recipe (and each with its paper-recipe twin, `recipe_comparisons`)."""
     pol = r["policy"]
     residual = pol.get("kind") == "residual"
     features = pol.get("base_state_features" if residual else "state_features") or "raw"
-    note = features_note(features) + history_note(pol) + demos_note(pol.get("base_demos" if residual else "demos"))
-    noise = pol.get("base_state_noise" if pol.get("kind") == "residual" else "state_noise")
+    notes = [("features", features_note(features)), ("history", history_note(pol)),
+             ("demos", demos_note(pol.get("base_demos" if residual else "demos")))]
+    noise = pol.get("base_state_noise" if residual else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")
     default = profile.base.state_noise if profile is not None else 0.0
-    if noise == default:
-        return note
-    return note + (", no state noise" if noise == 0 else f", state noise {noise:g}")
+    if noise != default:
+        notes.append(("state_noise", ", no state noise" if noise == 0 else f", state noise {noise:g}"))
+    return notes
 
 
-def row_key(r: dict) -> tuple[str, str, str]:
+@dataclass(frozen=True, order=True)
+class Scope:
+    """Where a row's method stands, beyond its kind and variant: the task scope ("per-task" or "multi-task"), the
+    budget, and one note per setting that makes it another method, as `(what, text)` pairs: `what` names the
+    setting (rl_steps, guidance, execute, features, history, demos, state_noise, gripper, flow_noise), `text` is
+    how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's protocol
+    at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
+
+    tasks: str
+    budget: str
+    notes: tuple[tuple[str, str], ...] = ()
+
+    def __str__(self) -> str:
+        return f"{self.tasks}, {self.setting}"
+
+    @property
+    def setting(self) -> str:
+        """The scope less its task scope: "cpu budget, execute 5"."""
+        return f"{self.budget} budget" + "".join(text for _, text in self.notes)
+
+    @property
+    def notes_text(self) -> str:
+        """The notes alone: "execute 5, relative state (beyond the paper)" ("" for the paper's protocol)."""
+        return "".join(text for _, text in self.notes).removeprefix(", ")
+
+    def note(self, what: str) -> str | None:
+        """The text of the note on setting `what` (None: the scope has none)."""
+        return next((text for w, text in self.notes if w == what), None)
+
+    def without(self, *what: str) -> Scope:
+        """The same scope less the notes on settings `what`: a row's twin without that setting."""
+        return Scope(self.tasks, self.budget, tuple(n for n in self.notes if n[0] not in what))
+
+
+def row_key(r: dict) -> tuple[str, str, Scope]:
     pol = r["policy"]
     kind = pol.get("kind", "spi")
     variant = (pol.get("ablation", "") if kind == "spi" else pol.get("policy_type", "") if kind == "lerobot"
                else pol.get("variant", kind))
-    scope = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
-    scope = f"{scope}, {pol.get('budget') or '?'} budget"
+    tasks = "multi-task" if len(pol.get("tasks") or [r["task"]]) > 1 else "per-task"
+    notes: list[tuple[str, str]] = []
     if kind == "residual":
         default = PROFILES["cpu"].residual.total_steps.get(r["task"]) if pol.get("budget") == "cpu" else None
         if pol.get("steps") != default:  # shortened runs (e.g. the Fig. 6 ablations) get their own rows
-            scope += f", {pol.get('steps') // 1000}k RL steps"
+            notes.append(("rl_steps", f", {pol.get('steps') // 1000}k RL steps"))
         guidance = pol.get("guidance", REFERENCE_GUIDANCE)  # unrecorded: made before the option, the reference's
         if guidance != DEFAULT_GUIDANCE:  # another guidance geometry than today's: its own row, not compared
-            scope += f", {guidance} guidance"
+            notes.append(("guidance", f", {guidance} guidance"))
     if kind in ("spi", "residual"):
-        scope += period_note(r)  # made under another execution period: its own row, compared only within it
-        scope += _recipe_note(r)  # trained with another Stage I state noise: the same
+        notes.append(("execute", period_note(r)))  # another execution period: its own row, compared only within it
+        notes += _recipe_notes(r)  # another Stage I recipe: the same
     gripper = r.get("config", {}).get("gripper", "continuous")  # an execution-time gripper mode: the same
     if gripper != "continuous":
-        scope += f", gripper {gripper}"
+        notes.append(("gripper", f", gripper {gripper}"))
     flow_noise = r.get("config", {}).get("flow_noise", 1.0)  # a sampling temperature: the same
     if flow_noise != 1.0:
-        scope += f", flow noise {flow_noise:g}"
+        notes.append(("flow_noise", f", flow noise {flow_noise:g}"))
     if kind == "residual" and direction_of(r) != "learned":  # a control: its own variant, compared with the learned
         variant += f"_{direction_of(r)}"
-    return kind, variant, scope
+    return kind, variant, Scope(tasks, pol.get("budget") or "?", tuple(n for n in notes if n[1]))
 
 
 CONTROLS = RESIDUAL_DIRECTIONS[1:]  # `scvla eval --residual-direction` other than "learned": control-row suffixes
@@ -165,7 +197,7 @@ class Row:
 
     kind: str
     variant: str
-    scope: str
+    scope: Scope
     task: str
     results: list[dict]
     left_out: list[dict] = field(default_factory=list)
@@ -219,11 +251,11 @@ def collect_rows(results: list[dict]) -> dict[tuple, dict[str, Row]]:
             if recorded(row):
                 row.results = [x for x in row.results if x["policy"].get("demo_hash")]
     # ... and so does the same method under another execution period: a legacy row never resurfaces as its own
-    any_period = {(k, v, sc.split(", execute ")[0], t) for (k, v, sc), per_task in rows.items()
+    any_period = {(k, v, sc.without("execute"), t) for (k, v, sc), per_task in rows.items()
                   for t, row in per_task.items() if recorded(row)}
     for (k, v, sc), per_task in list(rows.items()):
         for t in [t for t, row in per_task.items()
-                  if not recorded(row) and (k, v, sc.split(", execute ")[0], t) in any_period]:
+                  if not recorded(row) and (k, v, sc.without("execute"), t) in any_period]:
             del per_task[t]
         if not per_task:
             del rows[(k, v, sc)]
@@ -288,23 +320,22 @@ def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult],
 def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
     """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
     out, refused = [], []
-    by_kv = defaultdict(dict)  # (kind, variant, "cpu budget[, execute N]") -> task -> Row
+    by_kv = defaultdict(dict)  # (kind, variant, per-task scope) -> task -> Row; multi-task rows are not compared
     for (kind, variant, scope), by_task in rows.items():
-        if scope.startswith("per-task") and ", " in scope and "RL steps" not in scope and " guidance" not in scope:
-            by_kv[(kind, variant, scope.split(", ", 1)[1])].update(by_task)
+        if scope.tasks == "per-task" and scope.note("rl_steps") is None and scope.note("guidance") is None:
+            by_kv[(kind, variant, scope)].update(by_task)
     for (a, b, claim) in COMPARISONS:
-        for (kind, variant, setting), by_task in sorted(by_kv.items()):
+        for (kind, variant, scope), by_task in sorted(by_kv.items()):
             if (kind, variant) != a:
                 continue
-            profile = setting.split(", ")[0].removesuffix(" budget")
-            other = by_kv.get((*b, setting), {})
+            setting = scope.setting
+            other = by_kv.get((*b, scope), {})
             for task in TASKS:
                 ra, rb = by_task.get(task), other.get(task)
                 label = f"{name_of(*a)} vs {name_of(*b)} on {SHORT[task]} ({setting.replace(' budget', ' profile')})"
-                elsewhere = sorted(st.split(", ", 1)[1] if ", " in st else "today's"
+                elsewhere = sorted(st.notes_text or "today's"
                                    for (k, v, st), rows_b in by_kv.items()
-                                   if (k, v) == b and st != setting and task in rows_b
-                                   and st.split(", ")[0] == setting.split(", ")[0])
+                                   if (k, v) == b and st != scope and task in rows_b and st.budget == scope.budget)
                 if ra is not None and rb is None and elsewhere:
                     refused.append(f"{label}: {name_of(*b)} has rows only under other settings "
                                    f"({'; '.join(elsewhere)}; `scvla reproduce` re-makes the stale rows)")
@@ -325,7 +356,7 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
                     continue
                 lengths = paired_length(sa, rb.seeds) or dict(length_diff=None, length_ci95=None,
                                                                      length_p_value=None, length_pairs=0)
-                out.append(dict(a=name_of(*a), b=name_of(*b), task=task, profile=profile, claim=claim, **c,
+                out.append(dict(a=name_of(*a), b=name_of(*b), task=task, profile=scope.budget, claim=claim, **c,
                                 **lengths, setting=setting))
     return out, refused
 
@@ -338,27 +369,25 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
     - a row on another number of demos per task against its twin on the paper's 100: what the data buys. The demo
       sets differ by design; the pairs are the same training seeds on the same test episodes."""
     out = []
-    notes = [features_note(f) for f in STATE_FEATURES if f != "raw"]
     for (kind, variant, scope), by_task in sorted(rows.items()):
-        data = next((part for part in scope.split(", ") if part.endswith(" demos") or " demos (" in part), None)
+        data = scope.note("demos")
         if data is not None:
-            twin = rows.get((kind, variant, scope.replace(f", {data}", "")), {})
-            what = data.split(" (")[0]
-            _pair_twins(out, kind, variant, scope, by_task, twin, same_demos=False,
-                        a=f" on {what}", b=f" on {PAPER_DEMOS} demos",
+            what = data.removeprefix(", ").split(" (")[0]
+            _pair_twins(out, kind, variant, scope, by_task, rows.get((kind, variant, scope.without("demos")), {}),
+                        same_demos=False, a=f" on {what}", b=f" on {PAPER_DEMOS} demos",
                         claim=f"{what} per task beat the paper's {PAPER_DEMOS} (beyond the paper's data)")
             continue
-        note = next((n for n in notes if n in scope), None)
+        note = scope.note("features")
         if note is None:
             continue
-        twin = rows.get((kind, variant, scope.replace(note, "")), {})
-        what = note.split(", ", 1)[1].split(" state")[0]
-        _pair_twins(out, kind, variant, scope, by_task, twin, same_demos=True, a=f" {what} state", b=" raw state",
+        what = note.removeprefix(", ").split(" state")[0]
+        _pair_twins(out, kind, variant, scope, by_task, rows.get((kind, variant, scope.without("features")), {}),
+                    same_demos=True, a=f" {what} state", b=" raw state",
                     claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)")
     return out
 
 
-def _pair_twins(out: list[dict], kind: str, variant: str, scope: str, by_task: dict[str, Row],
+def _pair_twins(out: list[dict], kind: str, variant: str, scope: Scope, by_task: dict[str, Row],
                 twin: dict[str, Row], same_demos: bool, a: str, b: str, claim: str) -> None:
     for task in TASKS:
         ra, rb = by_task.get(task), twin.get(task)
@@ -372,7 +401,7 @@ def _pair_twins(out: list[dict], kind: str, variant: str, scope: str, by_task: d
         lengths = paired_length(ra.seeds, rb.seeds) or dict(length_diff=None, length_ci95=None,
                                                              length_p_value=None, length_pairs=0)
         out.append(dict(a=name_of(kind, variant) + a, b=name_of(kind, variant) + b, task=task,
-                        profile=scope.split(", ")[1].removesuffix(" budget"), claim=claim, **c, **lengths))
+                        profile=scope.budget, claim=claim, **c, **lengths))
 
 
 def summary(results: list[dict]) -> dict:
@@ -386,7 +415,7 @@ def summary(results: list[dict]) -> dict:
             row = by_task[task]
             st = row.stats()
             out_rows.append(dict(method=method_of(kind, variant), variant=variant or "full", task=task,
-                                 profile=row.results[0]["policy"].get("budget") or "?", scope=scope,
+                                 profile=row.results[0]["policy"].get("budget") or "?", scope=str(scope),
                                  seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
                                  success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
                                  length_mean=st["length_mean"], milestones_reached=row.milestones(),
@@ -467,7 +496,7 @@ def generalisation_gap(results: list[dict]) -> list[dict]:
             continue
         twin = new.get((r["task"], r["policy"].get("weights_hash")))
         s = r["summary"]
-        out.append(dict(task=r["task"], method=name_of(*row_key(r)[:2]), scope=row_key(r)[2],
+        out.append(dict(task=r["task"], method=name_of(*row_key(r)[:2]), scope=str(row_key(r)[2]),
                         train_seed=r["policy"].get("train_seed"), source=r["_path"],
                         demo_states=s["success_rate"], demo_episodes=s["episodes"],
                         new_states=None if twin is None else twin["summary"]["success_rate"],
