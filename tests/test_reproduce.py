@@ -2,6 +2,7 @@
 
 import json
 import shlex
+from pathlib import Path
 
 import pytest
 
@@ -255,3 +256,22 @@ def test_the_1000_demo_group_trains_on_its_own_set_in_its_own_folders_and_adopts
     assert adopt_existing(ev, demos=100, plan=by)
     # the paper's groups never plan it
     assert not [s for s in build_plan(ReproduceConfig()) if "demos1000" in s.name]
+
+
+def test_the_history_group_trains_two_frame_bases_on_the_1000_demo_set_in_folders_of_their_own(tmp_path, monkeypatch):
+    """`--only demos1000_hist2`: the demos1000 recipe with `--data.obs-history 2`, sharing the 1,000-demo set's
+    stage but never a run folder or a result file with the one-frame rows; its rows must record the history."""
+    monkeypatch.chdir(tmp_path)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("demos1000", "demos1000_hist2")))}
+    assert [n for n in by if n.startswith("demos/")] == ["demos/StackCube-v1/1000"]
+    train = by["train-base/StackCube-v1/full/s44/relative/hist2/demos1000"]
+    for flag, value in (("--data-root", "data/demos_1000"), ("--data.obs-history", "2"),
+                        ("--data.state-features", "relative"),
+                        ("--out", "runs/base/StackCube-v1__full__s44__relative__hist2x8__demos1000")):
+        assert train.argv[train.argv.index(flag) + 1] == value
+    ev = by["eval-base/StackCube-v1/full/s44/relative/hist2/demos1000"]
+    assert ev.outputs == [Path("results/base_cpu_relative_hist2_demos1000/StackCube-v1__full__s44.json")]
+    assert ev.expect["policy.obs_history"] == 2 and ev.expect["config.execute"] == 8  # the stride is its period
+    one_frame = by["eval-base/StackCube-v1/full/s44/relative/demos1000"]
+    assert "policy.obs_history" not in one_frame.expect and one_frame.outputs != ev.outputs
+    assert len({tuple(s.outputs) for s in by.values()}) == len(by)  # no two stages write the same files

@@ -18,6 +18,8 @@ Groups (`--only`):
                relative state features, 30k steps (the recipe development seeds chose, docs/development.md), three
                seeds each, into results/base_<profile>_relative_demos1000/; the demos are planned here
                (data/demos_1000, ~20 min of two workers)
+    demos1000_hist2  (named only; beyond the paper) the demos1000 rows with a two-frame state history
+               (`--data.obs-history 2`, frames 8 steps apart), into results/base_<profile>_relative_hist2_demos1000/
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -53,11 +55,11 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "table8")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "demos1000_hist2", "table8")
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
-do `demos1000` (beyond the paper's data) and `table8` (long)."""
+do `demos1000` and `demos1000_hist2` (beyond the paper's data) and `table8` (long)."""
 # Beyond the paper's data (issue 32): the Stage I recipe development seeds chose for StackCube (docs/development.md,
 # "Relative state features on 1,000 demos"): 1,000 demos per task, relative state features, and the steps that fit
 # them on this machine (30k x 32: 2.5x the cpu budget's samples for 10x the demos; the paper profile keeps its 50k).
@@ -65,6 +67,8 @@ DEMOS1000 = 1000
 DEMOS1000_TASKS = ("StackCube-v1",)
 DEMOS1000_STEPS = {"cpu": 30_000}
 DEMOS1000_FEATURES = "relative"
+# ... and the same with two state frames (development seeds, docs/development.md "A state history").
+DEMOS1000_HISTORY = 2
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
@@ -79,10 +83,10 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos1000", "table8"], ...] = (
-        PAPER_GROUPS)
-    """Groups of runs to include (default: the paper's; `relative` and `demos1000` are beyond the paper, `table8` a
-    long run)."""
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos1000",
+                        "demos1000_hist2", "table8"], ...] = PAPER_GROUPS
+    """Groups of runs to include (default: the paper's; `relative`, `demos1000` and `demos1000_hist2` are beyond the
+    paper, `table8` a long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -149,13 +153,17 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   [folder / "manifest.json"], owned=False))
         return f"demos/{t}/{num}"
 
-    def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None) -> str:
-        """A Stage I training; with `num`, on data/demos_<num> for DEMOS1000_STEPS, in its own run folder."""
+    def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None,
+             history: int = 1) -> str:
+        """A Stage I training; with `num`, on data/demos_<num> for DEMOS1000_STEPS, in its own run folder; with
+        `history` > 1, on that many state frames (`--data.obs-history`)."""
         needs = [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
-        run = base_run_dir(t, ablation, seed, noise, features, num)
-        name = f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}") + (
-            "" if num is None else f"/demos{num}")
+        run = base_run_dir(t, ablation, seed, noise, features, num, obs_history=history)
+        name = (f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}")
+                + ("" if history == 1 else f"/hist{history}") + ("" if num is None else f"/demos{num}"))
         extra = [] if features == "raw" else ["--data.state-features", features]
+        if history != 1:
+            extra += ["--data.obs-history", str(history)]
         if num is not None:
             extra += ["--data-root", str(demo_root(num)), "--steps", str(steps_for(num)), "--out", str(run)]
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
@@ -168,11 +176,11 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         return base_steps if num is None else DEMOS1000_STEPS.get(cfg.profile, base_steps)
 
     def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw",
-                  num: int | None = None) -> None:
-        trained = base(t, ablation, seed, features, num)
+                  num: int | None = None, history: int = 1) -> None:
+        trained = base(t, ablation, seed, features, num, history)
         on = on or t
-        folder = Path(f"{res_base}" + ("" if features == "raw" else f"_{features}") + (
-            "" if num is None else f"_demos{num}"))
+        tag = ("" if features == "raw" else f"_{features}") + ("" if history == 1 else f"_hist{history}")
+        folder = Path(f"{res_base}{tag}" + ("" if num is None else f"_demos{num}"))
         out = folder / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
         expect = {"policy.steps": steps_for(num), "policy.budget": budget, "config.execute": SPI_EXECUTE,
                   "policy.state_noise": noise}
@@ -180,10 +188,13 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             expect["policy.state_features"] = features
         if num is not None:
             expect["policy.demos"] = num
+        if history != 1:
+            expect["policy.obs_history"] = history
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else "")
-                  + ("" if features == "raw" else f"/{features}") + ("" if num is None else f"/demos{num}"), trained,
-                  base_run_dir(t, ablation, seed, noise, features, num) / "checkpoint", on, out, prof,
-                  expect, assume={"policy.state_noise": 0.0}))
+                  + ("" if features == "raw" else f"/{features}") + ("" if history == 1 else f"/hist{history}")
+                  + ("" if num is None else f"/demos{num}"), trained,
+                  base_run_dir(t, ablation, seed, noise, features, num, obs_history=history) / "checkpoint", on, out,
+                  prof, expect, assume={"policy.state_noise": 0.0}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
         trained = base(t, "full", seed)
@@ -268,6 +279,11 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for ablation in ("full", "no_both"):
                     for seed in prof.seeds:
                         eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000)
+            elif group == "demos1000_hist2" and t in DEMOS1000_TASKS:  # the same with two state frames
+                for ablation in ("full", "no_both"):
+                    for seed in prof.seeds:
+                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000,
+                                  history=DEMOS1000_HISTORY)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
