@@ -567,3 +567,22 @@ def test_a_scope_names_each_setting_so_twins_are_found_without_parsing_its_text(
     assert scope.without("demos") == row_key(twin)[2] and scope.note("history") is not None
     assert scope.without("features", "history", "demos") == row_key(_result("StackCube-v1", "full", [1], [120]))[2]
     assert not scope.without("features", "history", "demos").notes  # the paper's protocol: no notes
+
+
+def test_a_row_with_a_state_history_is_paired_with_its_one_frame_twin_on_the_same_demos(tmp_path):
+    """A 2-frame-history row on 1,000 demos is its own row, paired with the same recipe on one frame (same demo set,
+    same seeds and test episodes), and never with a row on other demos."""
+    root = tmp_path / "results"
+    for seed in (42, 43):
+        for hist, folder, wins in ((1, "base_cpu_relative_demos1000", [1, 0, 0, 0]),
+                                   (2, "base_cpu_relative_hist2_demos1000", [1, 1, 1, 0])):
+            r = _result("StackCube-v1", "full", wins, [120] * 4)
+            r["policy"] |= dict(state_features="relative", demos=1000, train_seed=seed, demo_hash="sha256:large")
+            if hist > 1:
+                r["policy"] |= dict(obs_history=hist, history_stride=8)
+            _write(root, f"{folder}/StackCube-v1__full__s{seed}.json", r)
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    (cmp,) = [c for c in summary["comparisons"] if "beats one state frame" in c["claim"]]
+    assert cmp["a"] == "spi/full with a 2-frame state history every 8 steps" and cmp["b"] == "spi/full on one state frame"
+    assert cmp["diff"] == 0.5 and cmp["pairs"] == 8

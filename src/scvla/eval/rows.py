@@ -362,28 +362,34 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
 
 
 def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
-    """Each row of a recipe beyond the paper against its twin without it (same method, variant, budget and settings
-    otherwise), paired by training seed and evaluation seed:
-    - a relative-state row against its twin on ManiSkill's raw state, on the same demo set: what the observation
-      design buys;
+    """Each row of a recipe beyond the paper against its twin without one of its notes (same method, variant,
+    budget and settings otherwise), paired by training seed and evaluation seed:
     - a row on another number of demos per task against its twin on the paper's 100: what the data buys. The demo
-      sets differ by design; the pairs are the same training seeds on the same test episodes."""
+      sets differ by design; the pairs are the same training seeds on the same test episodes;
+    - a row with a state history against its twin on one state frame, on the same demo set: what the history buys;
+    - a relative-state row against its twin on ManiSkill's raw state, on the same demo set: what the observation
+      design buys (not asked of a row on other demos, whose data twin says more)."""
     out = []
     for (kind, variant, scope), by_task in sorted(rows.items()):
+        def twin(what: str) -> dict[str, Row]:
+            return rows.get((kind, variant, scope.without(what)), {})
+
         data = scope.note("demos")
         if data is not None:
             what = data.removeprefix(", ").split(" (")[0]
-            _pair_twins(out, kind, variant, scope, by_task, rows.get((kind, variant, scope.without("demos")), {}),
-                        same_demos=False, a=f" on {what}", b=f" on {PAPER_DEMOS} demos",
+            _pair_twins(out, kind, variant, scope, by_task, twin("demos"), same_demos=False, a=f" on {what}",
+                        b=f" on {PAPER_DEMOS} demos",
                         claim=f"{what} per task beat the paper's {PAPER_DEMOS} (beyond the paper's data)")
-            continue
-        note = scope.note("features")
-        if note is None:
-            continue
-        what = note.removeprefix(", ").split(" state")[0]
-        _pair_twins(out, kind, variant, scope, by_task, rows.get((kind, variant, scope.without("features")), {}),
-                    same_demos=True, a=f" {what} state", b=" raw state",
-                    claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)")
+        history = scope.note("history")
+        if history is not None:
+            what = history.removeprefix(", ").split(" (")[0]
+            _pair_twins(out, kind, variant, scope, by_task, twin("history"), same_demos=True, a=f" with a {what}",
+                        b=" on one state frame", claim=f"a {what} beats one state frame (beyond the paper)")
+        features = scope.note("features")
+        if features is not None and data is None:
+            what = features.removeprefix(", ").split(" state")[0]
+            _pair_twins(out, kind, variant, scope, by_task, twin("features"), same_demos=True, a=f" {what} state",
+                        b=" raw state", claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)")
     return out
 
 
