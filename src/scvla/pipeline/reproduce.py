@@ -159,8 +159,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         `history` > 1, on that many state frames (`--data.obs-history`)."""
         needs = [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
         run = base_run_dir(t, ablation, seed, noise, features, num, obs_history=history)
-        name = (f"train-base/{t}/{ablation}/s{seed}" + ("" if features == "raw" else f"/{features}")
-                + ("" if history == 1 else f"/hist{history}") + ("" if num is None else f"/demos{num}"))
+        name = f"train-base/{t}/{ablation}/s{seed}" + recipe_suffix(features, num, history)
         extra = [] if features == "raw" else ["--data.state-features", features]
         if history != 1:
             extra += ["--data.obs-history", str(history)]
@@ -171,6 +170,11 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False,
                   expect={"steps": steps_for(num)}))
         return name
+
+    def recipe_suffix(features: str, num: int | None, history: int) -> str:
+        """What a stage name adds for a recipe beyond the paper's: "/relative/hist2/demos1000"."""
+        return (("" if features == "raw" else f"/{features}") + ("" if history == 1 else f"/hist{history}")
+                + ("" if num is None else f"/demos{num}"))
 
     def steps_for(num: int | None) -> int:
         return base_steps if num is None else DEMOS1000_STEPS.get(cfg.profile, base_steps)
@@ -191,8 +195,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         if history != 1:
             expect["policy.obs_history"] = history
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else "")
-                  + ("" if features == "raw" else f"/{features}") + ("" if history == 1 else f"/hist{history}")
-                  + ("" if num is None else f"/demos{num}"), trained,
+                  + recipe_suffix(features, num, history), trained,
                   base_run_dir(t, ablation, seed, noise, features, num, obs_history=history) / "checkpoint", on, out,
                   prof, expect, assume={"policy.state_noise": 0.0}))
 
@@ -275,15 +278,11 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for seed in prof.seeds:
                     eval_base(t, "no_both", seed=seed, features="relative")
                     eval_base(t, "full", seed=seed, features="relative")
-            elif group == "demos1000" and t in DEMOS1000_TASKS:  # beyond the paper's data; SPI's seeds first
-                for ablation in ("full", "no_both"):
+            elif group in ("demos1000", "demos1000_hist2") and t in DEMOS1000_TASKS:  # beyond the paper's data
+                history = DEMOS1000_HISTORY if group == "demos1000_hist2" else 1
+                for ablation in ("full", "no_both"):  # SPI's seeds first
                     for seed in prof.seeds:
-                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000)
-            elif group == "demos1000_hist2" and t in DEMOS1000_TASKS:  # the same with two state frames
-                for ablation in ("full", "no_both"):
-                    for seed in prof.seeds:
-                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000,
-                                  history=DEMOS1000_HISTORY)
+                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000, history=history)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
