@@ -42,3 +42,19 @@ def test_the_summary_gives_the_fraction_of_episodes_reaching_each_milestone_in_o
     assert list(reached) == ["grasped", "on_cube_b"]
     assert reached == {"grasped": 0.75, "on_cube_b": 0.25}
     assert "milestones_reached" not in summarize([dict(seed=0, success=False, length=5)])  # older records
+
+
+def test_the_summary_says_how_the_failures_ended_and_ignores_the_successes_and_older_records():
+    recs = [dict(seed=0, success=True, length=90, milestones={"grasped": True, "on_cube_b": True},
+                 milestones_at_end={"grasped": False, "on_cube_b": True}),
+            # placed and still held at the step limit: it did not let go
+            dict(seed=1, success=False, length=800, milestones={"grasped": True, "on_cube_b": True},
+                 milestones_at_end={"grasped": True, "on_cube_b": True}),
+            # placed, then knocked off
+            dict(seed=2, success=False, length=800, milestones={"grasped": True, "on_cube_b": True},
+                 milestones_at_end={"grasped": False, "on_cube_b": False}),
+            dict(seed=3, success=False, length=800, milestones={"grasped": True, "on_cube_b": False})]  # older
+    ended = summarize(recs)["failures_at_end"]
+    assert list(ended) == ["grasped", "on_cube_b"]
+    assert ended == {"grasped": 0.5, "on_cube_b": 0.5}
+    assert "failures_at_end" not in summarize(recs[:1])  # no failure, nothing to say

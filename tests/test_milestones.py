@@ -1,5 +1,5 @@
 """Task milestones (`scvla.envs.milestones`) in ManiSkill: a shipped demo reaches every one of its task's
-milestones, in order, and an idle arm reaches none (their summary: test_eval_units)."""
+milestones, in order, and ends with the last one holding; an idle arm reaches none (their summary: test_eval_units)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,8 @@ def test_a_shipped_demo_reaches_each_milestone_and_an_idle_arm_none(task, first_
             _, _, _, _, info = env.step(np.zeros(7, dtype=np.float32))
             idle.update(info)
         assert idle.reached == {m.name: False for m in PAPER_MILESTONES[task]}
+        idle.update(info, last=True)
+        assert idle.at_end == {m.name: False for m in PAPER_MILESTONES[task]}
 
         _, info = env.reset(seed=ep.seed)
         env.set_state_dict(ep.env_state_init)
@@ -48,5 +50,7 @@ def test_a_shipped_demo_reaches_each_milestone_and_an_idle_arm_none(task, first_
         assert info["success"]
         # every milestone, in the task's order (grasp first)
         assert order == [m.name for m in PAPER_MILESTONES[task]]
+        # at the success step the placement holds (the gripper may have let go: grasped is the task's own)
+        assert demo.at_end[PAPER_MILESTONES[task][-1].name]
     finally:
         env.close()

@@ -3,7 +3,9 @@
 A success rate says how often a policy finishes; the milestones say where the other episodes stopped (a StackCube
 policy that grasps the red cube in 90% of its episodes but stacks it in 30% is limited by placing, not by reaching).
 Each milestone is a probe of the simulator's state, read after every step; an episode's record keeps, per
-milestone, whether it was ever reached. The paper's four tasks have two ordered milestones each, read from
+milestone, whether it was ever reached, and whether it still holds at the episode's last step (a StackCube failure
+that placed the cube and still holds it at the step limit did not let go; one that no longer has it on the green
+cube knocked it off). The paper's four tasks have two ordered milestones each, read from
 ManiSkill's own evaluation where it exposes them; another task gets the boolean `is_*` flags its `evaluate()`
 returns, less the `*static*` ones (a robot at rest is no progress), or none.
 """
@@ -95,20 +97,26 @@ def milestones_for(task: str, info: dict) -> tuple[Milestone, ...]:
 
 
 class MilestoneTracker:
-    """Whether each milestone was reached at any step of the current episode."""
+    """Whether each milestone was reached at any step of the current episode (`reached`), and which hold at the
+    last step it was told of as the episode's last (`at_end`)."""
 
     def __init__(self, env: Any, task: str, info: dict, every: int = PROBE_EVERY):
         """`info`: the episode's reset info (ManiSkill evaluates the initial state, too)."""
         self._env, self._every, self._steps = env.unwrapped, every, 0
         self.milestones = milestones_for(task, info)
         self.reached = {m.name: False for m in self.milestones}
+        self.at_end = {m.name: False for m in self.milestones}
         self.update(info, last=True)
 
     def update(self, info: dict, last: bool = False) -> None:
-        """After a step; probes every `every`-th step, and always when `last` (the episode's final step)."""
+        """After a step; probes every `every`-th step, and always when `last` (the episode's final step: then
+        every milestone, reached before or not, so `at_end` is the final state's)."""
         self._steps += 1
         if not (last or self._steps % self._every == 0):
             return
         for m in self.milestones:
-            if not self.reached[m.name] and m.probe(self._env, info):
+            if last:
+                self.at_end[m.name] = bool(m.probe(self._env, info))
+                self.reached[m.name] = self.reached[m.name] or self.at_end[m.name]
+            elif not self.reached[m.name] and m.probe(self._env, info):
                 self.reached[m.name] = True

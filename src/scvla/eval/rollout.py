@@ -4,8 +4,8 @@ Each worker process builds its own env and policy from a picklable `PolicySpec`,
 runs whole episodes for the seeds it is handed; the policy's noise is re-seeded from the
 episode seed, so results do not depend on which worker ran what. An episode ends at the
 first success (ManiSkill terminates on success) or at the task's step limit. Recorded per
-episode: seed, success, length, the task's milestones reached (`scvla.envs.milestones`: where a failure
-stopped); for SPI policies also the imagination quality: predicted
+episode: seed, success, length, the task's milestones reached and those still holding at its last step
+(`scvla.envs.milestones`: where a failure stopped, and in what state it ended); for SPI policies also the imagination quality: predicted
 progress against the realised t / T (successful episodes), and predicted delta-state
 against the TCP motion that actually followed.
 """
@@ -78,7 +78,8 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
             break
         if truncated:
             break
-    rec = dict(seed=seed, success=success, length=length, milestones=milestones.reached)
+    rec = dict(seed=seed, success=success, length=length, milestones=milestones.reached,
+               milestones_at_end=milestones.at_end)
     if frames is not None and preds:  # the video shows what SPI imagined at each plan (`scvla.eval.overlay`)
         from scvla.eval.overlay import camera_matrices, draw_frame, plan_marks
 
@@ -164,6 +165,10 @@ def summarize(records: list[dict]) -> dict:
     if names:  # the fraction of episodes that reached each milestone, in the task's order
         out["milestones_reached"] = {name: float(np.mean([bool(r.get("milestones", {}).get(name)) for r in records]))
                                      for name in dict.fromkeys(names)}
+    failed = [r for r in records if not r["success"] and "milestones_at_end" in r]
+    if failed:  # how the failures ended: the fraction of them in which each milestone holds at the last step
+        out["failures_at_end"] = {name: float(np.mean([bool(r["milestones_at_end"].get(name)) for r in failed]))
+                                  for name in dict.fromkeys(n for r in failed for n in r["milestones_at_end"])}
     for key in ("progress_mae", "ds_pos_err_m", "ds_rot_mae_rad"):
         vals = [r[key] for r in records if key in r]
         if vals:
@@ -387,9 +392,11 @@ def run_eval(cfg: EvalConfig) -> dict:
     s = summary
     ml = f"{s['mean_length_success']:.1f}" if s["mean_length_success"] is not None else "-"
     reached = "".join(f", {k} {v:.2f}" for k, v in s.get("milestones_reached", {}).items())
+    ended = "".join(f", {k} {v:.2f}" for k, v in s.get("failures_at_end", {}).items())
     print(f"{cfg.task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
           f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]  mean length (successes) {ml}"
-          f"{'  reached: ' + reached[2:] if reached else ''}  -> {out}")
+          f"{'  reached: ' + reached[2:] if reached else ''}"
+          f"{'  failures end with: ' + ended[2:] if ended else ''}  -> {out}")
     return result
 
 
