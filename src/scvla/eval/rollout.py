@@ -5,9 +5,9 @@ runs whole episodes for the seeds it is handed; the policy's noise is re-seeded 
 episode seed, so results do not depend on which worker ran what. An episode ends at the
 first success (ManiSkill terminates on success) or at the task's step limit. Recorded per
 episode: seed, success, length, the task's milestones reached and those still holding at its last step
-(`scvla.envs.milestones`: where a failure stopped, and in what state it ended); for SPI policies also the imagination quality: predicted
-progress against the realised t / T (successful episodes), and predicted delta-state
-against the TCP motion that actually followed.
+(`scvla.envs.milestones`: where a failure stopped, and in what state it ended); for SPI policies also the
+imagination quality: predicted progress against the realised t / T (successful episodes), and predicted
+delta-state against the TCP motion that actually followed.
 """
 
 from __future__ import annotations
