@@ -399,10 +399,14 @@ def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_the
     dev["config"]["seed"] = 3_000_000
     dev["summary"]["milestones_reached"] = {"grasped": 0.6, "on_cube_b": 0.4}
     _write(root, "dev/milestones_e8/StackCube-v1__full__s42.json", dev)
+    dev["summary"]["failures_at_end"] = {"grasped": 0.5, "on_cube_b": 0.25}  # recorded since `milestones_at_end`
+    _write(root, "dev/milestones_e8/StackCube-v1__full__s43.json", dev)
     text = write_report(ReportConfig(results=root)).read_text()
     dev_part = text.split("## Development seeds: where episodes stop", 1)[1]
     assert ("`dev/milestones_e8/StackCube-v1__full__s42.json` | StackCube | 3000000..3000009 | grasped 0.60, "
-            "on_cube_b 0.40 | 0.30 |") in dev_part
+            "on_cube_b 0.40 | - | 0.30 |") in dev_part
+    assert ("`dev/milestones_e8/StackCube-v1__full__s43.json` | StackCube | 3000000..3000009 | grasped 0.60, "
+            "on_cube_b 0.40 | 7: grasped 0.50, on_cube_b 0.25 | 0.30 |") in dev_part
     section = text.split("## Where episodes stop", 1)[1].split("\n## ", 1)[0]
     (line,) = [x for x in section.splitlines() if x.startswith("| ours")]
     assert "StackCube | 2 | grasped 0.80, on_cube_b 0.40 | 0.40 |" in line and "SPI" in line
@@ -410,6 +414,7 @@ def test_milestones_become_a_section_only_for_rows_whose_every_seed_recorded_the
     by = {r["method"]: r["milestones_reached"] for r in rows}
     assert by["spi"] == pytest.approx({"grasped": 0.8, "on_cube_b": 0.4}) and by["dit"] is None
     (root / "dev/milestones_e8/StackCube-v1__full__s42.json").unlink()
+    (root / "dev/milestones_e8/StackCube-v1__full__s43.json").unlink()
     (root / "base_cpu/StackCube-v1__full__s43.json").unlink()
     (root / "base_cpu/StackCube-v1__no_both__s43.json").unlink()
     for p in (root / "base_cpu").glob("*.json"):

@@ -294,12 +294,20 @@ def dev_milestone_section(results: list[dict]) -> list[str]:
             continue
         marks = ", ".join(f"{k} {v:.2f}" for k, v in reached.items())
         lo = r.get("config", {}).get("seed", 0)
-        lines.append(f"| `{r['_path']}` | {SHORT.get(r['task'], r['task'])} | {lo}..{lo + r['summary']['episodes'] - 1} "
-                     f"| {marks} | {r['summary']['success_rate']:.2f} |")
+        n = r["summary"]["episodes"]
+        failed = round(n * (1 - r["summary"]["success_rate"]))
+        at_end = r["summary"].get("failures_at_end")  # evaluations since `milestones_at_end`; older ones: "-"
+        end = "-" if at_end is None else f"{failed}: " + ", ".join(f"{k} {v:.2f}" for k, v in at_end.items())
+        lines.append(f"| `{r['_path']}` | {SHORT.get(r['task'], r['task'])} | {lo}..{lo + n - 1} "
+                     f"| {marks} | {end} | {r['summary']['success_rate']:.2f} |")
     if not lines:
         return []
     return ["", "## Development seeds: where episodes stop (task milestones reached, fraction of episodes)", "",
-            "| file | task | eval seeds | milestones reached | success |", "|---|---|---|---|---|"] + lines + [""]
+            "*Failures at their last step*: how many episodes failed, and the fraction of them in which each milestone "
+            "still holds at the step limit (StackCube: `grasped`, still holding the red cube; `on_cube_b`, it rests "
+            "on the green cube, yet the episode failed: not let go, or not at rest).", "",
+            "| file | task | eval seeds | milestones reached | failures at their last step | success |",
+            "|---|---|---|---|---|---|"] + lines + [""]
 
 
 def dev_comparison_section(rows: list[dict]) -> list[str]:
