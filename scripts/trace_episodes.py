@@ -14,20 +14,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from scvla.envs.factory import EnvConfig, ScvlaEnv
+from scvla.envs.factory import EnvConfig, ScvlaEnv, _np  # _np: ManiSkill values as numpy
 from scvla.envs.milestones import milestones_for
 from scvla.eval.factory import PolicySpec, build_policy
 from scvla.io import write_json_atomic
+from scvla.provenance import code_version, portable_path
 from scvla.policies.base import ChunkExecutor
 
 IDLE_WINDOW = 100  # steps: "idle at the end" = the TCP moved under IDLE_CM over the episode's last IDLE_WINDOW steps
 IDLE_CM = 1.0
 GRIP_TURN = 0.5
+# Where a release lands: the horizontal distance between the held object and its target at each "gripper open"
+# (StackCube: the red cube's centre from the green one's; a 4 cm cube tips off beyond ~2 cm).
+RELEASE_PAIR = {"StackCube-v1": ("cubeA", "cubeB")}
+
+
+def objects(unwrapped) -> dict[str, list[float]]:
+    """Where the scene's movable objects are (ManiSkill's dynamic actors: StackCube's two cubes, the peg), in m."""
+    return {name: np.round(_np(a.pose.p).reshape(-1)[:3], 4).tolist() for name, a in unwrapped.scene.actors.items()
+            if getattr(a, "px_body_type", None) == "dynamic"}
 
 
 def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
@@ -45,8 +56,13 @@ def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
         cmd = float(step.actions[0][-1])  # a turn counts once the command passes +-GRIP_TURN (near 0 it flickers)
         sign = grip_sign if abs(cmd) < GRIP_TURN else ("open" if cmd > 0 else "close")
         if sign != grip_sign and grip_sign is not None:
-            events.append(dict(step=t, event=f"gripper {sign}", at_replan=bool(step.planned[0]),
-                               tcp=np.round(obs["tcp_pose"][:3], 3).tolist()))
+            ev = dict(step=t, event=f"gripper {sign}", at_replan=bool(step.planned[0]),
+                      tcp=np.round(obs["tcp_pose"][:3], 3).tolist(), objects=objects(unwrapped))
+            pair = RELEASE_PAIR.get(env.cfg.task)
+            if pair and sign == "open":
+                a, b = (np.asarray(ev["objects"][k]) for k in pair)
+                ev["xy_off_cm"] = round(float(np.linalg.norm((a - b)[:2]) * 100), 2)
+            events.append(ev)
         grip_sign = sign
         obs, _, _, truncated, info = env.step(step.actions[0])
         tcp.append(obs["tcp_pose"][:3].copy())
@@ -54,7 +70,7 @@ def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
             now = bool(m.probe(unwrapped, info))
             if now != holds[m.name]:
                 events.append(dict(step=t + 1, event=f"{m.name} {'on' if now else 'off'}",
-                                   tcp=np.round(obs["tcp_pose"][:3], 3).tolist()))
+                                   tcp=np.round(obs["tcp_pose"][:3], 3).tolist(), objects=objects(unwrapped)))
                 holds[m.name] = now
         if info["success"]:
             success, length = True, t + 1
@@ -64,7 +80,7 @@ def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
     tail = np.asarray(tcp[-IDLE_WINDOW - 1:], dtype=np.float64)
     moved_cm = float(np.linalg.norm(np.diff(tail, axis=0), axis=1).sum() * 100)
     return dict(seed=seed, success=success, length=length, events=events, at_end=holds,
-                tcp_moved_last_cm=round(moved_cm, 2), idle_at_end=moved_cm < IDLE_CM)
+                objects_at_end=objects(unwrapped), tcp_moved_last_cm=round(moved_cm, 2), idle_at_end=moved_cm < IDLE_CM)
 
 
 def main() -> None:
@@ -94,12 +110,26 @@ def main() -> None:
             raise SystemExit(f"seed {seed}: the replay ({tr['success']}, {tr['length']} steps) is not the "
                              f"evaluated episode ({rec['success']}, {rec['length']}): re-run with the same code")
         traces.append(tr)
-        story = "; ".join(f"{e['event']} {e['step']}" for e in tr["events"])
+        story = "; ".join(f"{e['event']} {e['step']}" + (f" ({e['xy_off_cm']:.1f} cm off)" if "xy_off_cm" in e else "")
+                          for e in tr["events"])
         print(f"seed {seed}: {'success' if tr['success'] else 'failure'} at {tr['length']}: {story}; "
               f"last {IDLE_WINDOW} steps the TCP moved {tr['tcp_moved_last_cm']:.1f} cm", flush=True)
+    first = {True: [], False: []}  # the first release of each episode: how far off its target it landed
+    for tr in traces:
+        offs = [e["xy_off_cm"] for e in tr["events"] if "xy_off_cm" in e]
+        if offs:
+            first[tr["success"]].append(offs[0])
+    summary = {("successes" if ok else "failures"): dict(episodes=len(v), first_release_xy_off_cm=sorted(v))
+               for ok, v in first.items() if v}
+    for name, v in summary.items():
+        offs = v["first_release_xy_off_cm"]
+        print(f"{name}: first release {np.median(offs):.1f} cm off the target (median; {min(offs):.1f}-"
+              f"{max(offs):.1f}, {len(offs)} episodes)")
     if args.out:
-        write_json_atomic(args.out, dict(kind="trace", eval=str(args.eval), task=result["task"],
-                                         checkpoint=cfg["checkpoint"], execute=cfg["execute"], traces=traces))
+        write_json_atomic(args.out, dict(kind="trace", eval=portable_path(args.eval), task=result["task"],
+                                         checkpoint=cfg["checkpoint"], execute=cfg["execute"],
+                                         command=" ".join(["python", "scripts/trace_episodes.py"] + sys.argv[1:]),
+                                         code=code_version(), summary=summary, traces=traces))
 
 
 if __name__ == "__main__":
