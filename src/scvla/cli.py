@@ -39,6 +39,7 @@ from scvla.pipeline.reproduce import ReproduceConfig, run_reproduce
 from scvla.serve.server import ServeConfig, run_server
 from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.diagnose import DiagnoseConfig, run_diagnose
+from scvla.train.recovery import make_recovery_demos
 from scvla.train.residual import TrainResidualConfig, train_residual
 
 
@@ -47,13 +48,17 @@ class Demos(DemoConfig):
     """Make N successful pd_ee_delta_pose demonstrations with ManiSkill's motion planners."""
 
     def run(self) -> None:
-        folder = make_demos(self, progress=self.progress)
+        make = make_recovery_demos if self.recover_from is not None else make_demos
+        folder = make(self, progress=self.progress)
         m = load_manifest(folder)
         s = m["stats"]
         rates = ("" if s["planner_success_rate"] is None else  # None: the first N of a shipped set (`shipped.py`)
                  f"planner success {s['planner_success_rate']:.2f}  replay success {s['replay_success_rate']:.2f}  ")
         print(f"{m['task']}: {m['num_episodes']} demos in {folder}  mean length {m['mean_length']:.1f}  {rates}"
               f"({s['attempts']} seeds tried)")
+        if rec := m.get("recovery"):
+            print(f"  {rec['base_episodes']} from {rec['base']} + {rec['recovery_episodes']} recovery demos from the "
+                  f"failures of {rec['checkpoint']} ({rec['checkpoint_weights']})")
 
 
 @dataclass(frozen=True)

@@ -37,15 +37,18 @@ from scvla.data.format import (
     TRAJ_FILE,
     DemoHasher,
     Episode,
+    load_dataset_episodes,
     load_episode_file,
     save_episode_file,
     write_episode,
 )
+from scvla.checkpoint import weights_hash
 from scvla.data.shipped import install_shipped, planned_note, shipped_folder
 from scvla.envs.factory import EnvConfig, ScvlaEnv, make_maniskill_env
 from scvla.envs.tasks import get_task, motion_planning_solutions
 from scvla.errors import EnvironmentFault, ScvlaError, environment_fault, is_environment_fault
 from scvla.io import append_jsonl, atomic_path, read_jsonl, write_json_atomic
+from scvla.provenance import portable_path
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,18 @@ class DemoConfig:
     the next recorded action is the one that steers back to the planned path. 0: off (the paper's demos). The
     noise is drawn from the episode seed: the set stays a pure function of its settings. Default folder:
     data/demos_dart<std>/<task>."""
+    recover_from: Path | None = None
+    """Beyond the paper: recovery demos, DAgger with the motion planner as the expert (`scvla.train.recovery`).
+    An SPI checkpoint: from each seed's initial state (seeds from --seed-start) its policy runs until it has lost
+    a milestone it had reached, or stopped moving, or --recover-max-steps; the planner's continuation from that
+    simulator state is the demo (a seed the policy succeeds from gives none). The set is --recover-base's demos
+    followed by --num recovery demos: one folder, one hash. Default folder: data/demos_recover/<task>."""
+    recover_base: Path | None = None
+    """With --recover-from: the demo folder the set starts with (the one the checkpoint was trained on); --seed-start
+    must lie past its last seed."""
+    recover_max_steps: int | None = None
+    """With --recover-from: hand over to the planner after at most this many policy steps (default: the task's
+    step limit)."""
     progress: bool = True
     """Show a progress bar (only on a terminal); not part of the dataset's record."""
     plan: bool = False
@@ -91,13 +106,21 @@ class DemoConfig:
             raise ScvlaError(f"--max-attempts {self.max_attempts}: must be at least --num ({self.num})")
         if not (np.isfinite(self.action_noise) and 0.0 <= self.action_noise <= 1.0):
             raise ScvlaError(f"--action-noise {self.action_noise}: must be a std in [0, 1] (0: off)")
+        if (self.recover_from is None) != (self.recover_base is None):
+            raise ScvlaError("--recover-from and --recover-base go together: the checkpoint whose failures are "
+                             "recovered and the demo folder it was trained on")
+        if self.recover_from is not None and (self.action_noise or self.obs != "state"):
+            raise ScvlaError("--recover-from makes state demos without --action-noise: drop --obs rgb / --action-noise")
+        if self.recover_max_steps is not None and self.recover_max_steps < 1:
+            raise ScvlaError(f"--recover-max-steps {self.recover_max_steps}: must be >= 1")
         if self.out is not None and self.out.exists() and not self.out.is_dir():
             raise ScvlaError(f"--out {self.out} is a file, not a folder: choose a folder path")
 
     def folder(self) -> Path:
         if self.out is not None:
             return self.out
-        root = f"data/demos_dart{self.action_noise:g}" if self.action_noise else "data/demos"
+        root = (f"data/demos_dart{self.action_noise:g}" if self.action_noise else
+                "data/demos_recover" if self.recover_from else "data/demos")
         return Path(root) / self.task  # `train-base --data-root` takes the root
 
     def env_config(self) -> EnvConfig:
@@ -141,9 +164,12 @@ class _PlanRecorder:
         self.unwrapped = env.unwrapped
         self.actions: list[np.ndarray] = []
         self.init_state = None
+        self.start: dict | None = None  # a simulator state to plan from instead of the seed's initial one
 
     def reset(self, **kw):
-        out = self.env.reset(**kw)
+        out = self.env.reset(**kw)  # the planner resets by seed, then reads the scene: the start state goes in here
+        if self.start is not None:
+            self.env.unwrapped.set_state_dict(self.start)
         self.actions = []
         self.init_state = self.env.unwrapped.get_state_dict()
         return out
@@ -190,12 +216,14 @@ class DemoWorker:
                 return True
         return success
 
-    def run(self, seed: int) -> dict:
-        """Attempt one seed. Returns the attempt record; writes the episode file on success."""
+    def run(self, seed: int, start: dict | None = None) -> dict:
+        """Attempt one seed (from `start`, a simulator state, if given). Returns the attempt record; writes the
+        episode file on success."""
         from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
 
         t0 = time.time()
         rec = dict(seed=seed, planned=False, replayed=False, length=0)
+        self.plan_env.start = start
         rec["planned"] = self._plan(seed)
         if rec["planned"]:
             init = self.plan_env.init_state
@@ -240,12 +268,12 @@ FAULT = "environment_fault"  # a per-seed child's report of a full disk (or the 
 _WORKER: DemoWorker | None = None
 
 
-def _init_worker(cfg: DemoConfig) -> None:
+def _init_worker(cfg: DemoConfig, worker_cls: type[DemoWorker]) -> None:
     global _WORKER
     import torch
 
     torch.set_num_threads(1)
-    _WORKER = DemoWorker(cfg)
+    _WORKER = worker_cls(cfg)
 
 
 def _run_seed(seed: int) -> dict:
@@ -326,6 +354,9 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
                     format_version=FORMAT_VERSION)
     if cfg.action_noise:  # recorded only when set: the folders made before the option keep their settings
         settings["action_noise"] = cfg.action_noise
+    if cfg.recover_from is not None:
+        settings.update(recover_from=portable_path(cfg.recover_from), recover_weights=weights_hash(cfg.recover_from),
+                        recover_base=portable_path(cfg.recover_base), recover_max_steps=cfg.recover_max_steps)
     spath = folder / "settings.json"
     if spath.exists():
         try:
@@ -340,8 +371,12 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
     write_json_atomic(spath, settings)
 
 
-def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
-    """Make (or finish) the dataset; returns its folder."""
+def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWorker] = DemoWorker) -> Path:
+    """Make (or finish) the dataset; returns its folder. `worker_cls`: what attempts a seed (recovery demos bring
+    their own, `scvla.train.recovery`, which sits above this layer)."""
+    if cfg.recover_from is not None and worker_cls is DemoWorker:
+        raise ScvlaError("recovery demos are made by scvla.train.recovery.make_recovery_demos (`scvla demos "
+                         "--recover-from`), which rolls the policy out")
     folder = cfg.folder()
     try:
         (folder / "episodes").mkdir(parents=True, exist_ok=True)
@@ -349,7 +384,8 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         raise ScvlaError(f"cannot create {folder / 'episodes'}: {e.strerror}; choose another --out") from None
     _check_settings(folder, cfg)
     log_path = folder / "attempts.jsonl"
-    shipped = None if cfg.plan or cfg.action_noise else shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start)
+    shipped = (None if cfg.plan or cfg.action_noise or cfg.recover_from else
+               shipped_folder(cfg.task, cfg.num, cfg.obs, cfg.seed_start))
     if shipped is not None:
         if not (log_path.exists() or any((folder / "episodes").glob("*.h5"))):  # nothing planned here yet
             return install_shipped(shipped, folder, cfg.num)
@@ -383,7 +419,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True) -> Path:
         todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
         ctx = mp.get_context("spawn")
         per_seed_process = None if _fork_per_seed(cfg) else 1  # see _run_seed
-        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,), maxtasksperchild=per_seed_process) as pool:
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, worker_cls), maxtasksperchild=per_seed_process) as pool:
             pending: list = []
 
             def submit() -> bool:
@@ -434,14 +470,20 @@ def _seed_of_episode_file(path: Path) -> int | None:
 def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: dict, seconds: float) -> None:
     """Consolidate the chosen episodes into trajectories.h5 + manifest.json, atomically."""
     records, hasher = [], DemoHasher()
+    base_manifest, base = ({}, []) if cfg.recover_base is None else load_dataset_episodes(cfg.recover_base)
     with atomic_path(folder / TRAJ_FILE) as tmp:
         with h5py.File(tmp, "w") as f:
-            for i, seed in enumerate(seeds):
+            for ep in base:  # recovery sets: the base set's demos first, as they are
+                write_episode(f.create_group(f"traj_{len(records)}"), ep)
+                records.append(dict(episode_id=len(records), seed=ep.seed, length=ep.length, source="base"))
+                hasher.update(ep)
+            for seed in seeds:
                 ep = load_episode_file(episode_path(folder, seed))
                 if ep is None:
                     raise ScvlaError(f"{episode_path(folder, seed)} is unreadable: delete it and re-run the same command")
-                write_episode(f.create_group(f"traj_{i}"), ep)
-                records.append(dict(episode_id=i, seed=seed, length=ep.length))
+                write_episode(f.create_group(f"traj_{len(records)}"), ep)
+                records.append(dict(episode_id=len(records), seed=seed, length=ep.length)
+                               | ({"source": "recovery"} if base else {}))
                 hasher.update(ep)
     tried = [r for r in attempts.values() if r["seed"] <= max(seeds)]
     lengths = [r["length"] for r in records]
@@ -465,9 +507,14 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
             worker_seconds=round(sum(r.get("seconds", 0.0) for r in tried), 1),
             wall_seconds_last_run=round(seconds, 1),
         ),
-        config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "progress"},
+        config={k: (portable_path(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "progress"},
         command=" ".join(["scvla"] + sys.argv[1:]) if sys.argv and sys.argv[0].endswith("scvla") else None,
         versions=_versions(),
         episodes=records,
     )
+    if base:  # what the set is made of: whose failures, recovered on top of which demos
+        manifest["recovery"] = dict(checkpoint=portable_path(cfg.recover_from),
+                                    checkpoint_weights=weights_hash(cfg.recover_from),
+                                    base=portable_path(cfg.recover_base), base_demo_hash=base_manifest["demo_hash"],
+                                    base_episodes=len(base), recovery_episodes=len(seeds))
     write_json_atomic(folder / MANIFEST_FILE, manifest)
