@@ -58,3 +58,4 @@ def test_recovery_inputs_that_cannot_work_are_one_clear_error(tiny_base, place_s
         make_recovery_demos(_cfg(tmp_path / "nothing", place_sphere_demos, tmp_path / "c"))
     with pytest.raises(ScvlaError, match="make_recovery_demos"):  # the plain driver cannot roll a policy out
         make_demos(_cfg(tiny_base, place_sphere_demos, tmp_path / "d"))
+

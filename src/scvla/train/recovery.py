@@ -41,6 +41,26 @@ IDLE_STEPS = 50  # the failed bases stop dead (0.0-0.4 cm over their last 100 st
 IDLE_MM = 0.5
 
 
+class Handover:
+    """When a rollout is handed to the planner: fed each step's milestones (in the task's order, whether each holds)
+    and TCP position, it names the reason the first time one applies ("lost" or "idle"), else None."""
+
+    def __init__(self, milestones: int, tcp: np.ndarray):
+        self.reached = [False] * milestones
+        self.lost = self.idle = 0
+        self.tcp = np.asarray(tcp, dtype=np.float64)
+
+    def update(self, holds: list[bool], tcp: np.ndarray) -> str | None:
+        self.reached = [r or h for r, h in zip(self.reached, holds)]
+        top_reached = max((i for i, r in enumerate(self.reached) if r), default=-1)
+        top_holding = max((i for i, h in enumerate(holds) if h), default=-1)
+        self.lost = self.lost + 1 if top_holding < top_reached else 0
+        tcp = np.asarray(tcp, dtype=np.float64)
+        self.idle = self.idle + 1 if np.linalg.norm(tcp - self.tcp) * 1000 < IDLE_MM else 0
+        self.tcp = tcp
+        return "lost" if self.lost >= LOST_STEPS else "idle" if self.idle >= IDLE_STEPS else None
+
+
 class RecoveryWorker(DemoWorker):
     """A demo worker that first rolls the checkpoint's policy out and plans from where it failed."""
 
@@ -60,25 +80,15 @@ class RecoveryWorker(DemoWorker):
         obs, info = env.reset(seed=seed)
         unwrapped = env.env.unwrapped
         milestones = milestones_for(self.cfg.task, info)
-        reached = [False] * len(milestones)
-        lost = idle = 0
+        handover = Handover(len(milestones), obs["tcp_pose"][:3])
         limit = min(self.cfg.recover_max_steps or env.cfg.episode_limit, env.cfg.episode_limit)
-        tcp = obs["tcp_pose"][:3].astype(np.float64)
         for t in range(limit):
             obs, _, _, truncated, info = env.step(ex.act([obs]).actions[0])
             if info["success"]:
                 return None, dict(policy_steps=t + 1, handover="policy succeeded")
-            holds = [bool(m.probe(unwrapped, info)) for m in milestones]
-            reached = [r or h for r, h in zip(reached, holds)]
-            top_reached = max((i for i, r in enumerate(reached) if r), default=-1)
-            top_holding = max((i for i, h in enumerate(holds) if h), default=-1)
-            lost = lost + 1 if top_holding < top_reached else 0
-            now = obs["tcp_pose"][:3].astype(np.float64)
-            idle = idle + 1 if np.linalg.norm(now - tcp) * 1000 < IDLE_MM else 0
-            tcp = now
-            why = "lost" if lost >= LOST_STEPS else "idle" if idle >= IDLE_STEPS else "truncated" if truncated else None
-            if why:
-                return env.get_state_dict(), dict(policy_steps=t + 1, handover=why)
+            why = handover.update([bool(m.probe(unwrapped, info)) for m in milestones], obs["tcp_pose"][:3])
+            if why or truncated:
+                return env.get_state_dict(), dict(policy_steps=t + 1, handover=why or "truncated")
         return env.get_state_dict(), dict(policy_steps=limit, handover="step limit")
 
     def run(self, seed: int, start: dict | None = None) -> dict:
