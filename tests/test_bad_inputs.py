@@ -69,6 +69,11 @@ CASES: dict[str, Case] = {
     "demos-max-attempts-0": Case(f"demos --task {TASK} --num 1 --max-attempts 0 --out {{out}}/d", "--max-attempts 0"),
     "demos-seed-start-negative": Case(f"demos --task {TASK} --num 1 --seed-start -1 --out {{out}}/d", "--seed-start -1"),
     "demos-out-is-file": Case(f"demos --task {TASK} --num 1 --out {{in}}/afile", "is a file, not a folder"),
+    "demos-recover-without-base": Case(f"demos --task {TASK} --num 1 --recover-from {{in}}/nothing --out {{out}}/d",
+                                       "go together"),
+    "demos-recover-no-checkpoint": Case(f"demos --task {TASK} --num 1 --recover-from {{in}}/nothing "
+                                        f"--recover-base {{in}}/nothing --seed-start 5 --out {{out}}/d",
+                                        "no such checkpoint folder"),
     "demos-out-under-file": Case(f"demos --task {TASK} --num 1 --out {{in}}/afile/d", "Not a directory"),
     # train-base: options
     "train-base-steps-0": Case(f"{TB} --steps 0", "--steps 0: must be >= 1"),
