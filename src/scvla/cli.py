@@ -57,8 +57,9 @@ class Demos(DemoConfig):
         print(f"{m['task']}: {m['num_episodes']} demos in {folder}  mean length {m['mean_length']:.1f}  {rates}"
               f"({s['attempts']} seeds tried)")
         if rec := m.get("recovery"):
+            ways = ", ".join(f"{why} {n}" for why, n in rec.get("handovers", {}).items())
             print(f"  {rec['base_episodes']} from {rec['base']} + {rec['recovery_episodes']} recovery demos from the "
-                  f"failures of {rec['checkpoint']} ({rec['checkpoint_weights']})")
+                  f"failures of {rec['checkpoint']} ({rec['checkpoint_weights']}); rollouts: {ways}")
 
 
 @dataclass(frozen=True)

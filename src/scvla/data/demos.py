@@ -371,12 +371,13 @@ def _check_settings(folder: Path, cfg: DemoConfig) -> None:
     write_json_atomic(spath, settings)
 
 
-def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWorker] = DemoWorker) -> Path:
-    """Make (or finish) the dataset; returns its folder. `worker_cls`: what attempts a seed (recovery demos bring
-    their own, `scvla.train.recovery`, which sits above this layer)."""
-    if cfg.recover_from is not None and worker_cls is DemoWorker:
+def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWorker] | None = None) -> Path:
+    """Make (or finish) the dataset; returns its folder. `worker_cls`: what attempts a seed (default `DemoWorker`,
+    looked up at the call; recovery demos bring their own, `scvla.train.recovery`, which sits above this layer)."""
+    if cfg.recover_from is not None and worker_cls is None:
         raise ScvlaError("recovery demos are made by scvla.train.recovery.make_recovery_demos (`scvla demos "
                          "--recover-from`), which rolls the policy out")
+    worker_cls = worker_cls or DemoWorker
     folder = cfg.folder()
     try:
         (folder / "episodes").mkdir(parents=True, exist_ok=True)
@@ -516,5 +517,7 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
         manifest["recovery"] = dict(checkpoint=portable_path(cfg.recover_from),
                                     checkpoint_weights=weights_hash(cfg.recover_from),
                                     base=portable_path(cfg.recover_base), base_demo_hash=base_manifest["demo_hash"],
-                                    base_episodes=len(base), recovery_episodes=len(seeds))
+                                    base_episodes=len(base), recovery_episodes=len(seeds),
+                                    handovers={why: sum(r.get("handover") == why for r in tried)
+                                               for why in dict.fromkeys(r.get("handover") for r in tried)})
     write_json_atomic(folder / MANIFEST_FILE, manifest)
