@@ -33,6 +33,7 @@ def test_a_recovery_set_is_the_base_set_then_plans_from_where_the_policy_handed_
     assert rec["base_demo_hash"] == base_manifest["demo_hash"] and rec["recovery_episodes"] == 1
     assert rec["checkpoint_weights"].startswith("sha256:")
     assert rec["handovers"] == {"step limit": manifest["stats"]["attempts"]}  # every rollout ran its 5 steps
+    assert manifest["stats"]["planner_success_rate"] == 1 / manifest["stats"]["attempts"]  # one plan kept, num=1
     attempts = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
     kept = [a for a in attempts if a["replayed"]]
     assert len(kept) == 1 and kept[0]["seed"] == episodes[-1].seed >= 2

@@ -487,6 +487,7 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
                                | ({"source": "recovery"} if base else {}))
                 hasher.update(ep)
     tried = [r for r in attempts.values() if r["seed"] <= max(seeds)]
+    handed = [r for r in tried if r.get("handover") != "policy succeeded"]
     lengths = [r["length"] for r in records]
     manifest = dict(
         format_version=FORMAT_VERSION,
@@ -503,7 +504,8 @@ def _write_dataset(folder: Path, cfg: DemoConfig, seeds: list[int], attempts: di
             attempts=len(tried),
             planner_successes=sum(r["planned"] for r in tried),
             replay_successes=sum(r["replayed"] for r in tried),
-            planner_success_rate=sum(r["planned"] for r in tried) / max(len(tried), 1),
+            # of the seeds handed to the planner (a recovery rollout the policy finished itself never reaches it)
+            planner_success_rate=sum(r["planned"] for r in tried) / max(len(handed), 1),
             replay_success_rate=sum(r["replayed"] for r in tried) / max(sum(r["planned"] for r in tried), 1),
             worker_seconds=round(sum(r.get("seconds", 0.0) for r in tried), 1),
             wall_seconds_last_run=round(seconds, 1),
