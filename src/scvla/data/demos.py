@@ -420,7 +420,8 @@ def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWork
         todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
         ctx = mp.get_context("spawn")
         per_seed_process = None if _fork_per_seed(cfg) else 1  # see _run_seed
-        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, worker_cls), maxtasksperchild=per_seed_process) as pool:
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, worker_cls),
+                      maxtasksperchild=per_seed_process) as pool:
             pending: list = []
 
             def submit() -> bool:
