@@ -10,6 +10,9 @@ from scvla.data.demos import DemoConfig, make_demos
 from scvla.data.format import load_dataset_episodes
 from scvla.envs.factory import EnvConfig, ScvlaEnv
 from scvla.errors import ScvlaError
+from scvla.models.policy_config import PolicyConfig
+from scvla.runfolder.checkpoint_info import describe
+from scvla.train.base import TrainBaseConfig, train_base
 from scvla.train.recovery import make_recovery_demos
 
 pytestmark = pytest.mark.sim
@@ -47,6 +50,12 @@ def test_a_recovery_set_is_the_base_set_then_plans_from_where_the_policy_handed_
     lines = (out / "attempts.jsonl").read_text()
     again = load_dataset_episodes(make_recovery_demos(_cfg(tiny_base, place_sphere_demos, out)))[0]
     assert again["demo_hash"] == manifest["demo_hash"] and (out / "attempts.jsonl").read_text() == lines
+    # A base trained on the set records how many of its demos are recovery demos (the report labels its rows so).
+    trained = describe(train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=out.parent, out=tmp_path / "b",
+                                                  budget="tiny", steps=2, progress=False,
+                                                  policy=PolicyConfig(dit_preset="tiny", state_tokens=2)))).trained
+    assert (trained.demos, trained.recovery_demos, trained.demo_hash) == (len(base) + 1, 1, manifest["demo_hash"])
+    assert describe(tiny_base).trained.recovery_demos is None
 
 
 def test_recovery_inputs_that_cannot_work_are_one_clear_error(tiny_base, place_sphere_demos, demo_root, tmp_path):

@@ -574,6 +574,30 @@ def test_a_scope_names_each_setting_so_twins_are_found_without_parsing_its_text(
     assert not scope.without("features", "history", "demos").notes  # the paper's protocol: no notes
 
 
+def test_a_row_on_a_recovery_set_is_its_own_row_paired_with_the_same_recipe_without_recovery_demos(tmp_path):
+    """A base trained on 1,000 demos + 200 recovery demos (`scvla demos --recover-from`) is labelled so, not as
+    "1,200 demos", and is paired with the same recipe on the 1,000 demos alone (the demo sets differ by design; the
+    pairs are the same training seeds on the same test episodes), never with the 100-demo row."""
+    root = tmp_path / "results"
+    for seed in (42, 43):
+        for folder, wins, extra in (("base_cpu_relative_hist2_demos1000", [1, 0, 0, 0], dict(demos=1000)),
+                                    ("base_cpu_relative_hist2_demos1000_rec200", [1, 1, 1, 0],
+                                     dict(demos=1200, recovery_demos=200, demo_hash="sha256:rec"))):
+            r = _result("StackCube-v1", "full", wins, [120] * 4)
+            r["policy"] |= dict(state_features="relative", obs_history=2, history_stride=8, train_seed=seed,
+                                demo_hash="sha256:large") | extra
+            _write(root, f"{folder}/StackCube-v1__full__s{seed}.json", r)
+    *_, scope = row_key(json.loads((root / "base_cpu_relative_hist2_demos1000_rec200/StackCube-v1__full__s42.json")
+                                   .read_text()))
+    assert scope.note("demos") == ", 1,000 demos (beyond the paper's data)"
+    assert scope.note("recovery") == ", + 200 recovery demos (DAgger with the planner, beyond the paper's data)"
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    (cmp,) = [c for c in summary["comparisons"] if "recovery demos help" in c["claim"]]
+    assert cmp["a"] == "spi/full + 200 recovery demos" and cmp["b"] == "spi/full without them"
+    assert cmp["diff"] == 0.5 and cmp["pairs"] == 8
+
+
 def test_a_row_with_a_state_history_is_paired_with_its_one_frame_twin_on_the_same_demos(tmp_path):
     """A 2-frame-history row on 1,000 demos is its own row, paired with the same recipe on one frame (same demo set,
     same seeds and test episodes), and never with a row on other demos."""

@@ -275,3 +275,28 @@ def test_the_history_group_trains_two_frame_bases_on_the_1000_demo_set_in_folder
     one_frame = by["eval-base/StackCube-v1/full/s44/relative/demos1000"]
     assert "policy.obs_history" not in one_frame.expect and one_frame.outputs != ev.outputs
     assert len({tuple(s.outputs) for s in by.values()}) == len(by)  # no two stages write the same files
+
+
+def test_the_recovery_group_makes_its_set_from_the_history_base_of_seed_43_and_trains_on_it(tmp_path, monkeypatch):
+    """`--only demos1000_rec`: the recovery set needs the 1,000-demo set and the SPI history base of seed 43 whose
+    failures it recovers; its rows train on that set in run folders and result files of their own, and must record
+    its 200 recovery demos (a row on another set is re-run, not adopted)."""
+    monkeypatch.chdir(tmp_path)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("demos1000_hist2", "demos1000_rec")))}
+    rec = by["demos/StackCube-v1/1000rec200"]
+    assert rec.needs == ["demos/StackCube-v1/1000", "train-base/StackCube-v1/full/s43/relative/hist2/demos1000"]
+    for flag, value in (("--num", "200"), ("--recover-base", "data/demos_1000/StackCube-v1"), ("--seed-start", "1024"),
+                        ("--recover-from", "runs/base/StackCube-v1__full__s43__relative__hist2x8__demos1000/checkpoint"),
+                        ("--out", "data/demos_1000_rec200/StackCube-v1")):
+        assert rec.argv[rec.argv.index(flag) + 1] == value
+    train = by["train-base/StackCube-v1/no_both/s44/relative/hist2/demos1000rec200"]
+    assert train.needs == [rec.name]
+    for flag, value in (("--data-root", "data/demos_1000_rec200"), ("--data.obs-history", "2"), ("--steps", "30000"),
+                        ("--out", "runs/base/StackCube-v1__no_both__s44__relative__hist2x8__demos1000rec200")):
+        assert train.argv[train.argv.index(flag) + 1] == value
+    ev = by["eval-base/StackCube-v1/no_both/s44/relative/hist2/demos1000rec200"]
+    assert ev.outputs == [Path("results/base_cpu_relative_hist2_demos1000_rec200/StackCube-v1__no_both__s44.json")]
+    assert (ev.expect["policy.demos"], ev.expect["policy.recovery_demos"]) == (1200, 200)
+    assert "policy.recovery_demos" not in by["eval-base/StackCube-v1/no_both/s44/relative/hist2/demos1000"].expect
+    assert len({tuple(s.outputs) for s in by.values()}) == len(by)
+    assert not [s for s in build_plan(ReproduceConfig(only=("demos1000_hist2",))) if "rec" in s.name]

@@ -411,21 +411,23 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
     if info.kind == RESIDUAL:
         res = info.residual
         base_seed, base_hash, base_noise, base_features, base_demos = None, None, None, None, None  # base may be gone
+        base_recovery = None
         if res.base_checkpoint.exists():
             base = describe(res.base_checkpoint, (SPI_BASE,))
             base_seed, base_hash, base_noise = base.trained.seed, base.trained.demo_hash, base.spi.state_noise
             base_features, base_demos = base.spi.normalizer.state_features, base.trained.demos
+            base_recovery = base.trained.recovery_demos
         return dict(kind="residual", variant=res.variant, checkpoint=ckpt, steps=t.step, budget=t.budget,
                     base_checkpoint=portable_path(res.base_checkpoint), train_seed=base_seed, rl_seed=t.seed,
                     demo_hash=base_hash, base_state_noise=base_noise, base_state_features=base_features,
-                    base_demos=base_demos,
+                    base_demos=base_demos, base_recovery_demos=base_recovery,
                     base_weights_hash=res.base_weights_hash,
                     guidance=res.guidance,
                     residual_scale_eval=res.scale(), train_code=t.code, tasks=info.tasks,
                     batch_size=res.sac.get("batch_size"), learner=res.train_cfg.get("learner", "sync"),
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
-                demo_hash=t.demo_hash, demos=t.demos, weights=info.spi.weights, weights_hash=weights_hash(info.folder),
+                demo_hash=t.demo_hash, demos=t.demos, recovery_demos=t.recovery_demos, weights=info.spi.weights, weights_hash=weights_hash(info.folder),
                 steps=t.step,
                 train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
                 state_features=info.spi.normalizer.state_features, obs_history=info.spi.normalizer.obs_history,

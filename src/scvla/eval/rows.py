@@ -65,6 +65,15 @@ def demos_note(demos: int | None) -> str:
     return f", {demos:,} demos" + (" (beyond the paper's data)" if demos > PAPER_DEMOS else "")
 
 
+def recovery_note(recovery: int | None) -> str:
+    """', + 200 recovery demos (DAgger with the planner, beyond the paper's data)' for a base trained on a recovery
+    set (`scvla demos --recover-from`: its base set's demos followed by the planner's recoveries from where a policy
+    failed; blank for any other set)."""
+    if not recovery:
+        return ""
+    return f", + {recovery:,} recovery demos (DAgger with the planner, beyond the paper's data)"
+
+
 def history_note(pol: dict) -> str:
     """', 2-frame state history every 8 steps (beyond the paper)' for a base that saw more than the current state
     frame (`--data.obs-history`; blank for one frame, and for results made before the option: all of one)."""
@@ -80,8 +89,11 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
     pol = r["policy"]
     residual = pol.get("kind") == "residual"
     features = pol.get("base_state_features" if residual else "state_features") or "raw"
+    demos = pol.get("base_demos" if residual else "demos")
+    recovery = pol.get("base_recovery_demos" if residual else "recovery_demos") or 0
     notes = [("features", features_note(features)), ("history", history_note(pol)),
-             ("demos", demos_note(pol.get("base_demos" if residual else "demos")))]
+             ("demos", demos_note(None if demos is None else demos - recovery)),  # the set it started from
+             ("recovery", recovery_note(recovery))]
     noise = pol.get("base_state_noise" if residual else "state_noise")
     noise = 0.0 if noise is None else noise  # unrecorded: made before the option, without noise
     profile = PROFILES.get(pol.get("budget") or "")
@@ -95,7 +107,7 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
 class Scope:
     """Where a row's method stands, beyond its kind and variant: the task scope ("per-task" or "multi-task"), the
     budget, and one note per setting that makes it another method, as `(what, text)` pairs: `what` names the
-    setting (rl_steps, guidance, execute, features, history, demos, state_noise, gripper, flow_noise), `text` is
+    setting (rl_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise), `text` is
     how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's protocol
     at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
 
@@ -374,6 +386,12 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
         def twin(what: str) -> dict[str, Row]:
             return rows.get((kind, variant, scope.without(what)), {})
 
+        recovery = scope.note("recovery")
+        if recovery is not None:  # against the same recipe on the set the recovery demos were added to
+            what = recovery.removeprefix(", + ").split(" (")[0]
+            _pair_twins(out, kind, variant, scope, by_task, twin("recovery"), same_demos=False, a=f" + {what}",
+                        b=" without them", claim=f"{what} help (beyond the paper's data)")
+            continue  # its demos twin is the row without recovery demos, whose own comparisons say that
         data = scope.note("demos")
         if data is not None:
             what = data.removeprefix(", ").split(" (")[0]

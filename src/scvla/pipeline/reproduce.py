@@ -20,6 +20,9 @@ Groups (`--only`):
                (data/demos_1000, ~20 min of two workers)
     demos1000_hist2  (named only; beyond the paper) the demos1000 rows with a two-frame state history
                (`--data.obs-history 2`, frames 8 steps apart), into results/base_<profile>_relative_hist2_demos1000/
+    demos1000_rec  (named only; beyond the paper) the demos1000_hist2 rows on the 1,000 demos followed by 200
+               recovery demos (`scvla demos --recover-from`: DAgger with the planner as the expert, from the
+               failures of demos1000_hist2's SPI seed 43), into results/base_<profile>_relative_hist2_demos1000_rec200/
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -55,11 +58,12 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "demos1000_hist2", "table8")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "demos1000_hist2",
+          "demos1000_rec", "table8")
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
-do `demos1000` and `demos1000_hist2` (beyond the paper's data) and `table8` (long)."""
+do `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data) and `table8` (long)."""
 # Beyond the paper's data (issue 32): the Stage I recipe development seeds chose for StackCube (docs/development.md,
 # "Relative state features on 1,000 demos"): 1,000 demos per task, relative state features, and the steps that fit
 # them on this machine (30k x 32: 2.5x the cpu budget's samples for 10x the demos; the paper profile keeps its 50k).
@@ -69,6 +73,10 @@ DEMOS1000_STEPS = {"cpu": 30_000}
 DEMOS1000_FEATURES = "relative"
 # ... and the same with two state frames (development seeds, docs/development.md "A state history").
 DEMOS1000_HISTORY = 2
+# ... and the same on the 1,000 demos followed by recovery demos from one of those bases' failures (development seeds,
+# docs/development.md "Recovery demos"): the policy of SPI seed 43, rolled out from seeds past the 1,000-demo set's
+# (which used seeds 0..1023), hands over to the planner where it loses the cube or stops.
+RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
@@ -84,9 +92,9 @@ class ReproduceConfig:
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
     only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos1000",
-                        "demos1000_hist2", "table8"], ...] = PAPER_GROUPS
-    """Groups of runs to include (default: the paper's; `relative`, `demos1000` and `demos1000_hist2` are beyond the
-    paper, `table8` a long run)."""
+                        "demos1000_hist2", "demos1000_rec", "table8"], ...] = PAPER_GROUPS
+    """Groups of runs to include (default: the paper's; `relative`, `demos1000`, `demos1000_hist2` and `demos1000_rec`
+    are beyond the paper, `table8` a long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -109,9 +117,10 @@ class ReproduceConfig:
             raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
 
 
-def demo_root(num: int) -> Path:
-    """Where `scvla reproduce` keeps demo sets of another size than the paper's: data/demos_<num>/<task>."""
-    return Path(f"data/demos_{num}")
+def demo_root(num: int, recovery: int | None = None) -> Path:
+    """Where `scvla reproduce` keeps demo sets of another size than the paper's: data/demos_<num>/<task>; with
+    `recovery`, that set followed by that many recovery demos: data/demos_<num>_rec<recovery>/<task>."""
+    return Path(f"data/demos_{num}" + (f"_rec{recovery}" if recovery else ""))
 
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
@@ -153,50 +162,68 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   [folder / "manifest.json"], owned=False))
         return f"demos/{t}/{num}"
 
+    def recovery_demos(t: str, num: int, recovery: int, features: str, history: int) -> str:
+        """`recovery` recovery demos after the `num`-demo set, from the failures of the SPI base of seed
+        RECOVERY_FROM_SEED trained on that set with the same recipe."""
+        policy = base(t, "full", RECOVERY_FROM_SEED, features, num, history)
+        ckpt = base_run_dir(t, "full", RECOVERY_FROM_SEED, noise, features, num, obs_history=history) / "checkpoint"
+        folder = demo_root(num, recovery) / t
+        name = f"demos/{t}/{num}rec{recovery}"
+        add(Stage(name, ["demos", "--task", t, "--num", str(recovery), "--recover-from", str(ckpt), "--recover-base",
+                         str(demo_root(num) / t), "--seed-start", str(RECOVERY_SEED_START), "--out", str(folder)],
+                  [folder / "manifest.json"], needs=[demos(t, num), policy], owned=False))
+        return name
+
     def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None,
-             history: int = 1) -> str:
+             history: int = 1, recovery: int | None = None) -> str:
         """A Stage I training; with `num`, on data/demos_<num> for DEMOS1000_STEPS, in its own run folder; with
-        `history` > 1, on that many state frames (`--data.obs-history`)."""
-        needs = [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
-        run = base_run_dir(t, ablation, seed, noise, features, num, obs_history=history)
-        name = f"train-base/{t}/{ablation}/s{seed}" + recipe_suffix(features, num, history)
+        `history` > 1, on that many state frames (`--data.obs-history`); with `recovery`, on that set followed by
+        that many recovery demos (`recovery_demos`)."""
+        needs = ([recovery_demos(t, num, recovery, features, history)] if recovery else
+                 [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])])
+        run = base_run_dir(t, ablation, seed, noise, features, num, obs_history=history, recovery=recovery)
+        name = f"train-base/{t}/{ablation}/s{seed}" + recipe_suffix(features, num, history, recovery)
         extra = [] if features == "raw" else ["--data.state-features", features]
         if history != 1:
             extra += ["--data.obs-history", str(history)]
         if num is not None:
-            extra += ["--data-root", str(demo_root(num)), "--steps", str(steps_for(num)), "--out", str(run)]
+            extra += ["--data-root", str(demo_root(num, recovery)), "--steps", str(steps_for(num)), "--out", str(run)]
         add(Stage(name, ["train-base", "--task", t, "--policy.ablation", ablation, "--budget", budget,
                          "--seed", str(seed), *extra, "--no-progress"],
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=needs, owned=False,
                   expect={"steps": steps_for(num)}))
         return name
 
-    def recipe_suffix(features: str, num: int | None, history: int) -> str:
-        """What a stage name adds for a recipe beyond the paper's: "/relative/hist2/demos1000"."""
+    def recipe_suffix(features: str, num: int | None, history: int, recovery: int | None = None) -> str:
+        """What a stage name adds for a recipe beyond the paper's: "/relative/hist2/demos1000[rec200]"."""
         return (("" if features == "raw" else f"/{features}") + ("" if history == 1 else f"/hist{history}")
-                + ("" if num is None else f"/demos{num}"))
+                + ("" if num is None else f"/demos{num}") + ("" if not recovery else f"rec{recovery}"))
 
     def steps_for(num: int | None) -> int:
         return base_steps if num is None else DEMOS1000_STEPS.get(cfg.profile, base_steps)
 
     def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw",
-                  num: int | None = None, history: int = 1) -> None:
-        trained = base(t, ablation, seed, features, num, history)
+                  num: int | None = None, history: int = 1, recovery: int | None = None) -> None:
+        trained = base(t, ablation, seed, features, num, history, recovery)
         on = on or t
         tag = ("" if features == "raw" else f"_{features}") + ("" if history == 1 else f"_hist{history}")
-        folder = Path(f"{res_base}{tag}" + ("" if num is None else f"_demos{num}"))
+        folder = Path(f"{res_base}{tag}" + ("" if num is None else f"_demos{num}")
+                      + ("" if not recovery else f"_rec{recovery}"))
         out = folder / (f"{t}__{ablation}__s{seed}.json" if t != "all" else f"all__{ablation}__{on}__s{seed}.json")
         expect = {"policy.steps": steps_for(num), "policy.budget": budget, "config.execute": SPI_EXECUTE,
                   "policy.state_noise": noise}
         if features != "raw":
             expect["policy.state_features"] = features
         if num is not None:
-            expect["policy.demos"] = num
+            expect["policy.demos"] = num + (recovery or 0)
+        if recovery:
+            expect["policy.recovery_demos"] = recovery
         if history != 1:
             expect["policy.obs_history"] = history
         add(_eval(f"eval-base/{t}/{ablation}/s{seed}" + (f"/{on}" if t == "all" else "")
-                  + recipe_suffix(features, num, history), trained,
-                  base_run_dir(t, ablation, seed, noise, features, num, obs_history=history) / "checkpoint", on, out,
+                  + recipe_suffix(features, num, history, recovery), trained,
+                  base_run_dir(t, ablation, seed, noise, features, num, obs_history=history, recovery=recovery)
+                  / "checkpoint", on, out,
                   prof, expect, assume={"policy.state_noise": 0.0}))
 
     def oar(t: str, variant: str, flags: list[str], steps: int | None, seed: int = 42) -> None:
@@ -283,6 +310,11 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for ablation in ("full", "no_both"):  # SPI's seeds first
                     for seed in prof.seeds:
                         eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000, history=history)
+            elif group == "demos1000_rec" and t in DEMOS1000_TASKS:  # beyond the paper's data
+                for ablation in ("full", "no_both"):
+                    for seed in prof.seeds:
+                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000,
+                                  history=DEMOS1000_HISTORY, recovery=RECOVERY_DEMOS)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:

@@ -57,6 +57,8 @@ class Provenance:
     """Wall seconds the training took (Stage I: summed over resumes; LeRobot: its last, resuming session)."""
     demos: int | None = None
     """Demonstrations per task it trained on (Stage I; None: unrecorded, or tasks with different counts)."""
+    recovery_demos: int | None = None
+    """Of `demos`, how many are recovery demos (`scvla demos --recover-from`; None: none, or unrecorded)."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,7 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
         hashes = [d.get("demo_hash") for d in meta.get("demos") or []]
         demo_hash = "+".join(hashes) if hashes and all(hashes) else None
         counts = {d.get("episodes") for d in meta.get("demos") or []}
+        recovered = {d.get("recovery_episodes") for d in meta.get("demos") or []}
         spi = _spi_base(folder, meta)
         n = spi.normalizer  # a base that sees a state history re-plans on the period its frames were trained at
         return CheckpointInfo(**common, obs_mode=meta["obs_mode"],
@@ -146,7 +149,8 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                               ds_horizon=(train_cfg.get("data") or {}).get("ds_horizon", LEGACY_DS_HORIZON),
                               trained=Provenance(train_cfg.get("seed"), demo_hash, meta.get("code"),
                                                  train_cfg.get("budget"), meta.get("step"), meta.get("train_seconds"),
-                                                 counts.pop() if len(counts) == 1 else None),
+                                                 counts.pop() if len(counts) == 1 else None,
+                                                 recovered.pop() if len(recovered) == 1 else None),
                               spi=spi)
     if kind == RESIDUAL:
         missing = [k for k in ACTOR_KEYS if k not in meta["sac"]]

@@ -130,12 +130,23 @@ def base_run_tag(state_noise: float, state_features: str = "raw", obs_history: i
 
 
 def base_run_dir(task_name: str, ablation: str, seed: int, state_noise: float, state_features: str = "raw",
-                 demos: int | None = None, obs_history: int = 1, history_stride: int = 8) -> Path:
+                 demos: int | None = None, obs_history: int = 1, history_stride: int = 8,
+                 recovery: int | None = None) -> Path:
     """runs/base/<task>__<ablation>__s<seed>[__relative][__noise<std>]: the default folder of a Stage I training
-    (`demos`: a set other than data/demos, e.g. `scvla reproduce --only demos1000`'s, adds __demos<N>)."""
-    tail = "" if demos is None else f"__demos{demos}"
+    (`demos`: a set other than data/demos, e.g. `scvla reproduce --only demos1000`'s, adds __demos<N>; `recovery`:
+    that set followed by N recovery demos, `--only demos1000_rec`'s, adds rec<N>)."""
+    tail = ("" if demos is None else f"__demos{demos}") + ("" if not recovery else f"rec{recovery}")
     tag = base_run_tag(state_noise, state_features, obs_history, history_stride)
     return Path("runs/base") / f"{task_name}__{ablation}__s{seed}{tag}{tail}"
+
+
+def demo_record(manifest: dict) -> dict:
+    """What a checkpoint records of one demo set it trained on: task, episodes, hash, and for a recovery set
+    (`scvla demos --recover-from`) how many of its episodes are recovery demos."""
+    out = dict(task=manifest["task"], episodes=manifest["num_episodes"], demo_hash=manifest.get("demo_hash"))
+    if (rec := manifest.get("recovery")) is not None:
+        out["recovery_episodes"] = rec.get("recovery_episodes")
+    return out
 
 
 EMA_POWER, EMA_MAX = 0.75, 0.9999
@@ -352,8 +363,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
                      num_parameters=sum(p.numel() for p in model.parameters()), code=code_version(),
                      device=device.type,
                      weights="ema" if ema is not None else "raw",
-                     demos=[dict(task=m["task"], episodes=m["num_episodes"], demo_hash=m.get("demo_hash"))
-                            for m in ds.manifests])
+                     demos=[demo_record(m) for m in ds.manifests])
 
     def gather_generators() -> list[dict]:
         mine = dict(sampler=gen.get_state(), dataset=ds.rng.bit_generator.state, torch=torch.get_rng_state())
