@@ -50,6 +50,10 @@ def test_a_recovery_set_is_the_base_set_then_plans_from_where_the_policy_handed_
     lines = (out / "attempts.jsonl").read_text()
     again = load_dataset_episodes(make_recovery_demos(_cfg(tiny_base, place_sphere_demos, out)))[0]
     assert again["demo_hash"] == manifest["demo_hash"] and (out / "attempts.jsonl").read_text() == lines
+    # Made again from nothing, in another folder, it is the same set: a pure function of its settings.
+    remade = load_dataset_episodes(make_recovery_demos(_cfg(tiny_base, place_sphere_demos, tmp_path / "again" /
+                                                            "PlaceSphere-v1")))[0]
+    assert remade["demo_hash"] == manifest["demo_hash"]
     # A base trained on the set records how many of its demos are recovery demos (the report labels its rows so).
     trained = describe(train_base(TrainBaseConfig(task="PlaceSphere-v1", data_root=out.parent, out=tmp_path / "b",
                                                   budget="tiny", steps=2, progress=False,
