@@ -46,7 +46,7 @@ def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
     ex = ChunkExecutor(policy, execute=execute)
     ex.reset()
     ex.reseed(seed)
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset_fresh(seed)  # as `scvla eval` resets: a pure function of the seed
     unwrapped = env.env.unwrapped
     milestones = milestones_for(env.cfg.task, info)
     holds = {m.name: bool(m.probe(unwrapped, info)) for m in milestones}

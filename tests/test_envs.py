@@ -1,5 +1,7 @@
 """The env factory on real ManiSkill: limits, observations, what the method reads."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -78,3 +80,28 @@ def test_the_render_cameras_matrices_project_like_the_renderer():
     h, w = frame.shape[:2]
     assert 0 < tcp_uv[0] < w and 0 < tcp_uv[1] < h and tcp_z > 0
     env.close()
+
+
+def _probe(env, seed: int, fresh: bool) -> np.ndarray:
+    obs, _ = env.reset_fresh(seed) if fresh else env.reset(seed=seed)
+    out = [obs["state"]]
+    for _ in range(30):  # the gripper held open, the arm still: only the simulator's own state moves it
+        out.append(env.step(np.array([0, 0, 0, 0, 0, 0, 1], np.float32))[0]["state"])
+    return np.stack(out)
+
+
+def test_a_fresh_reset_makes_an_episode_a_pure_function_of_its_seed_whatever_the_env_ran_before():
+    """`ScvlaEnv.reset_fresh`, what every evaluated episode starts from: after an episode in the same env, a seed
+    runs bit for bit as in a newly built env. The episode before is a trained policy's (its 101 actions, StackCube
+    seed 3,000,015: grasp, stack, release; scripted reaches and grasps leave nothing behind): after it a plain reset
+    restores every pose and velocity, yet the next episode drifts, because PhysX keeps its solver and contact state.
+    If the second assertion ever fails, a ManiSkill release clears that state and the rebuild could go."""
+    actions = np.load(Path(__file__).parent / "golden" / "stackcube_policy_actions_3000015.npy")
+    reference = _probe(make_env(task="StackCube-v1"), 3_000_016, fresh=True)
+    used = make_env(task="StackCube-v1")
+    for fresh in (True, False):
+        used.reset(seed=3_000_015)
+        for a in actions:
+            used.step(a)
+        assert np.array_equal(_probe(used, 3_000_016, fresh), reference) == fresh
+    used.close()

@@ -148,6 +148,13 @@ class ScvlaEnv(gym.Wrapper):
             _info(info),
         )
 
+    def reset_fresh(self, seed: int):
+        """Reset to `seed`'s initial state as a newly built env would be. A plain reset sets every pose and velocity,
+        but the PhysX scene keeps solver and contact caches from the episodes run before it, so an episode would
+        drift (by 1e-7 within 8 steps, and by steps of its length) with what this env ran before: an
+        evaluation's result would hang on which worker drew which seed. Rebuilding the scene costs ~0.3 s here."""
+        return self.reset(seed=seed, options={"reconfigure": True})
+
     def get_obs(self) -> dict[str, np.ndarray]:
         return self._convert_obs(self.env.unwrapped.get_obs())
 

@@ -58,7 +58,7 @@ def run_episode(env: ScvlaEnv, policy: Policy, seed: int, execute: int, ds_horiz
     chunked = ChunkExecutor(policy, execute=execute)
     chunked.reset()
     chunked.reseed(seed)
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset_fresh(seed)  # a pure function of its seed, whatever this env ran before
     milestones = MilestoneTracker(env, env.cfg.task, info)
     tcp, grip, preds = [obs["tcp_pose"]], [obs["gripper"][0]], []
     success, length = False, env.cfg.episode_limit
