@@ -427,8 +427,8 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     batch_size=res.sac.get("batch_size"), learner=res.train_cfg.get("learner", "sync"),
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
-                demo_hash=t.demo_hash, demos=t.demos, recovery_demos=t.recovery_demos, weights=info.spi.weights, weights_hash=weights_hash(info.folder),
-                steps=t.step,
+                demo_hash=t.demo_hash, demos=t.demos, recovery_demos=t.recovery_demos, weights=info.spi.weights,
+                weights_hash=weights_hash(info.folder), steps=t.step,
                 train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
                 state_features=info.spi.normalizer.state_features, obs_history=info.spi.normalizer.obs_history,
                 history_stride=info.spi.normalizer.history_stride, train_code=t.code, tasks=info.tasks)

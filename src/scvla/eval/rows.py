@@ -107,9 +107,9 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
 class Scope:
     """Where a row's method stands, beyond its kind and variant: the task scope ("per-task" or "multi-task"), the
     budget, and one note per setting that makes it another method, as `(what, text)` pairs: `what` names the
-    setting (rl_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise), `text` is
-    how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's protocol
-    at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
+    setting (rl_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise),
+    `text` is how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's
+    protocol at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
 
     tasks: str
     budget: str
