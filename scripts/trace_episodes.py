@@ -79,7 +79,8 @@ def trace(env: ScvlaEnv, policy, seed: int, execute: int) -> dict:
             break
     tail = np.asarray(tcp[-IDLE_WINDOW - 1:], dtype=np.float64)
     moved_cm = float(np.linalg.norm(np.diff(tail, axis=0), axis=1).sum() * 100)
-    return dict(seed=seed, success=success, length=length, events=events, at_end=holds,
+    grasps = sum(e["event"] == "grasped on" for e in events)  # 2+: the object was let go of (or lost) and taken again
+    return dict(seed=seed, success=success, length=length, events=events, at_end=holds, grasps=grasps,
                 objects_at_end=objects(unwrapped), tcp_moved_last_cm=round(moved_cm, 2), idle_at_end=moved_cm < IDLE_CM)
 
 
@@ -114,17 +115,23 @@ def main() -> None:
                           for e in tr["events"])
         print(f"seed {seed}: {'success' if tr['success'] else 'failure'} at {tr['length']}: {story}; "
               f"last {IDLE_WINDOW} steps the TCP moved {tr['tcp_moved_last_cm']:.1f} cm", flush=True)
-    first = {True: [], False: []}  # the first release of each episode: how far off its target it landed
-    for tr in traces:
-        offs = [e["xy_off_cm"] for e in tr["events"] if "xy_off_cm" in e]
+    summary = {}
+    for ok in (True, False):
+        mine = [tr for tr in traces if tr["success"] == ok]
+        if not mine:
+            continue
+        # the first release of each episode: how far off its target it landed; and how many took the object up again
+        # after letting it go or losing it
+        firsts = (next((e["xy_off_cm"] for e in tr["events"] if "xy_off_cm" in e), None) for tr in mine)
+        offs = sorted(x for x in firsts if x is not None)
+        group = summary["successes" if ok else "failures"] = dict(episodes=len(mine),
+                                                                  grasped_again=sum(tr["grasps"] >= 2 for tr in mine))
+        line = f"{len(mine)} {'successes' if ok else 'failures'}: {group['grasped_again']} grasped the object again"
         if offs:
-            first[tr["success"]].append(offs[0])
-    summary = {("successes" if ok else "failures"): dict(episodes=len(v), first_release_xy_off_cm=sorted(v))
-               for ok, v in first.items() if v}
-    for name, v in summary.items():
-        offs = v["first_release_xy_off_cm"]
-        print(f"{name}: first release {np.median(offs):.1f} cm off the target (median; {min(offs):.1f}-"
-              f"{max(offs):.1f}, {len(offs)} episodes)")
+            group["first_release_xy_off_cm"] = offs
+            line += (f"; first release {np.median(offs):.1f} cm off the target (median; {min(offs):.1f}-"
+                     f"{max(offs):.1f}, {len(offs)} episodes)")
+        print(line)
     if args.out:
         write_json_atomic(args.out, dict(kind="trace", eval=portable_path(args.eval), task=result["task"],
                                          checkpoint=cfg["checkpoint"], execute=cfg["execute"],

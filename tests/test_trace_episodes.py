@@ -30,9 +30,18 @@ def test_a_trace_replays_the_evaluated_episodes_and_refuses_one_it_does_not_matc
     records = json.loads(ev.read_text())["episodes"]
     out = tmp_path / "trace.json"
     _run(monkeypatch, "--eval", str(ev), "--seeds", "3000000", "3000001", "--out", str(out))
-    traces = json.loads(out.read_text())["traces"]
+    written = json.loads(out.read_text())
+    traces = written["traces"]
     assert [(t["seed"], t["success"], t["length"]) for t in traces] == \
         [(r["seed"], r["success"], r["length"]) for r in records]
+    for t in traces:
+        assert t["grasps"] == sum(e["event"] == "grasped on" for e in t["events"])
+    for ok, group in (("successes", True), ("failures", False)):
+        mine = [t for t in traces if t["success"] == group]
+        assert (ok in written["summary"]) == bool(mine)
+        if mine:
+            assert written["summary"][ok]["episodes"] == len(mine)
+            assert written["summary"][ok]["grasped_again"] == sum(t["grasps"] >= 2 for t in mine)
     for t, r in zip(traces, records):
         assert t["at_end"] == r["milestones_at_end"]  # the final state, probed the way the evaluation probes it
         assert all(0 <= e["step"] <= t["length"] for e in t["events"])
