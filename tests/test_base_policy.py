@@ -21,7 +21,7 @@ from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.policies.loading import load_model, load_policy
 from scvla.models.policy_config import PolicyConfig
 from scvla.policies.spi import SPIPolicyModel
-from scvla.train.base import TrainBaseConfig, _collate, train_base
+from scvla.train.base import TrainBaseConfig, train_base
 
 pytestmark = pytest.mark.sim
 
@@ -31,7 +31,7 @@ def test_tiny_model_overfits_real_frames(place_sphere_demos):
     ds = DemoDataset([place_sphere_demos])
     idx = np.linspace(0, len(ds) - 1, 6).astype(int)
     ds.cfg = dataclasses.replace(ds.cfg, ds_jitter=0)
-    batch = _collate(ds, idx)
+    batch = ds.batch(idx)
     model = SPIPolicyModel(PolicyConfig(dit_preset="tiny", state_tokens=2), ds.normalizer, ds.instructions)
     noise = torch.randn(len(idx), 16, 7, generator=torch.Generator().manual_seed(1))
 
@@ -60,7 +60,7 @@ def test_ablation_changes_query_sequence(place_sphere_demos, ablation, extra):
     ds = DemoDataset([place_sphere_demos])
     m = SPIPolicyModel(PolicyConfig(dit_preset="tiny", ablation=ablation), ds.normalizer, ds.instructions)
     assert m.dit.seq_len == 1 + extra + 16  # [s_t, (q_p), (q_ds), q_a x 16]
-    out = m.sample(_collate(ds, [0, 1]))
+    out = m.sample(ds.batch([0, 1]))
     assert (out["progress"] is None) == (ablation in ("no_progress", "no_both"))
     assert (out["delta_state"] is None) == (ablation in ("no_ds", "no_both"))
 
@@ -183,7 +183,7 @@ def test_multitask_language_policy(demo_root, tmp_path):
     assert info.tasks == ["PlaceSphere-v1", "StackCube-v1"]
     assert "language" in info.spi.policy.obs_encoders
     ds = DemoDataset([demo_root / "PlaceSphere-v1", demo_root / "StackCube-v1"])
-    batch = _collate(ds, [0, len(ds) - 1])  # one frame of each task
+    batch = ds.batch([0, len(ds) - 1])  # one frame of each task
     tokens = model.obs_tokens(batch)
     assert not torch.allclose(tokens[0, -1], tokens[1, -1]), "the instruction token differs between tasks"
     for task in info.tasks:

@@ -90,3 +90,27 @@ def test_multitask_dataset(demo_root):
     all_actions = np.concatenate([e.actions for e in ds.episodes])
     np.testing.assert_allclose(ds.normalizer.action.mean, all_actions.mean(0), atol=1e-5)
     np.testing.assert_allclose(ds.normalizer.action.std, all_actions.std(0), atol=1e-5)
+
+
+@pytest.mark.parametrize("cfg", [DatasetConfig(), DatasetConfig(state_features="relative", obs_history=3, history_stride=4,
+                                                                 ds_jitter=2)], ids=["paper", "relative_hist3"])
+def test_batch_equals_stacked_samples(demo_root, cfg):
+    """Training gathers batches with `DemoDataset.batch`; it must give what `ds[i]` gives frame by frame (zero-padded
+    multi-task states, history frames before the first, padded chunks at the end, the same jitter draws)."""
+    folders = [demo_root / t for t in PAPER_TASK_SPECS]
+    per_item, batched = DemoDataset(folders, cfg, seed=5), DemoDataset(folders, cfg, seed=5)
+    ends = np.flatnonzero(np.diff(per_item.index[:, 0]) != 0)  # the last frame of each episode but the last one
+    idx = np.concatenate([[0, len(per_item) - 1], ends, ends + 1,
+                          np.random.default_rng(0).integers(len(per_item), size=200)])
+    for chunk in np.array_split(idx, 4):
+        items = [per_item[int(i)] for i in chunk]
+        got = batched.batch(chunk)
+        assert got.keys() == items[0].keys()
+        for k, v in got.items():
+            want = np.stack([it[k].numpy() for it in items])
+            assert v.dtype == items[0][k].dtype and v.shape == want.shape, k
+            if k == keys.DELTA_STATE:  # batched float32 rotation maths rounds differently
+                np.testing.assert_allclose(v.numpy(), want, atol=1e-5, rtol=0)
+            else:
+                np.testing.assert_array_equal(v.numpy(), want, err_msg=k)
+    assert per_item.rng.integers(1 << 30) == batched.rng.integers(1 << 30)  # the same number of draws

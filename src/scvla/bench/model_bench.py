@@ -20,6 +20,7 @@ from scvla.data.dataset import DatasetConfig
 from scvla.data.normalize import Normalizer
 from scvla.data.normalize import Stats
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
+from scvla.train.base import make_optimizer
 
 
 @dataclass(frozen=True)
@@ -141,19 +142,38 @@ def bench_contention(cfg: ModelBenchConfig) -> dict:
     return res
 
 
+def bench_batch_gather(ds, batch_size: int, reps: int) -> dict:
+    """Training's batch gathering (`DemoDataset.batch`) against stacking `ds[i]` item by item, the same indices,
+    interleaved in one run."""
+    rng = np.random.default_rng(0)
+    t_batch = t_items = 0.0
+    for _ in range(reps):
+        idx = rng.integers(len(ds), size=batch_size)
+        t0 = time.perf_counter()
+        ds.batch(idx)
+        t1 = time.perf_counter()
+        items = [ds[int(i)] for i in idx]
+        {k: torch.stack([it[k] for it in items]) for k in items[0]}
+        t_items += time.perf_counter() - t1
+        t_batch += t1 - t0
+    res = dict(gather_ms=t_batch / reps * 1e3, item_by_item_ms=t_items / reps * 1e3)
+    print(f"data: {res['gather_ms']:.2f} ms per batch of {batch_size} gathered, {res['item_by_item_ms']:.2f} ms item "
+          f"by item (x{t_items / t_batch:.1f})")
+    return res
+
+
 def bench_train(cfg: ModelBenchConfig) -> dict:
     if cfg.contention:
         return bench_contention(cfg)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
-    from scvla.train.base import _collate
-
     if cfg.data is not None:
         from scvla.data.dataset import DemoDataset
 
         ds = DemoDataset([cfg.data], DatasetConfig())
         norm, instr = ds.normalizer, ds.instructions
-        get = lambda: _collate(ds, np.random.randint(0, len(ds), cfg.batch_size))  # noqa: E731
+        get = lambda: ds.batch(np.random.randint(0, len(ds), cfg.batch_size))  # noqa: E731
+        data_res = bench_batch_gather(ds, cfg.batch_size, max(20, cfg.iters // 10))
     else:
         norm, instr = _synthetic_normalizer(cfg.state_dim), ["bench"]
         fixed = {"observation.state": torch.randn(cfg.batch_size, cfg.state_dim),
@@ -162,7 +182,7 @@ def bench_train(cfg: ModelBenchConfig) -> dict:
                  "progress": torch.rand(cfg.batch_size, 1), "delta_state": torch.randn(cfg.batch_size, 7)}
         get = lambda: fixed  # noqa: E731
     model = SPIPolicyModel(PolicyConfig(dit_preset=cfg.dit_preset), norm, instr)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = make_optimizer(model, lr=1e-4, weight_decay=0.0)
     n = max(5, cfg.iters // 10)
 
     def step():
@@ -178,7 +198,7 @@ def bench_train(cfg: ModelBenchConfig) -> dict:
         step()
     dt = (time.perf_counter() - t0) / n
     res = dict(preset=cfg.dit_preset, batch_size=cfg.batch_size, threads=cfg.threads, ms_per_step=dt * 1e3,
-               samples_per_s=cfg.batch_size / dt, with_data=cfg.data is not None)
+               samples_per_s=cfg.batch_size / dt, with_data=cfg.data is not None, **(data_res if cfg.data else {}))
     print(f"train {cfg.dit_preset}: batch {cfg.batch_size}, {cfg.threads} thread(s): {dt * 1e3:.1f} ms/step, "
           f"{cfg.batch_size / dt:.0f} samples/s" + (" (data loading included)" if cfg.data else " (synthetic batch)"))
     return res

@@ -125,6 +125,18 @@ class DemoDataset(Dataset):
         self._proprio = [n.proprio.normalize(np.concatenate([e.tcp_pose, e.gripper[:, None]], 1)) for e in self.episodes]
         self._actions = [n.action.normalize(e.actions) for e in self.episodes]
         self.index = np.array([(ei, t) for ei, e in enumerate(self.episodes) for t in range(e.length)], dtype=np.int64)
+        # The same arrays end to end, for `batch`: frame f of episode e is row frame_start[e] + f (T+1 frames each),
+        # action a is row action_start[e] + a (T each).
+        lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
+        self._lengths = lengths
+        self._action_start = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self._frame_start = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
+        self._all_state = np.concatenate(self._state)
+        self._all_proprio = np.concatenate(self._proprio)
+        self._all_actions = np.concatenate(self._actions)
+        self._all_tcp = np.concatenate([e.tcp_pose for e in self.episodes])
+        self._all_grip = np.concatenate([e.gripper for e in self.episodes])
+        self._all_task = np.array(self.episode_task, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -162,4 +174,38 @@ class DemoDataset(Dataset):
         }
         if self.cfg.use_rgb:
             out[keys.RGB] = torch.from_numpy(ep.rgb[t])
+        return out
+
+    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+        """`__getitem__` of each index, stacked, as array gathers instead of a Python loop (which took a tenth of a
+        CPU training step). The same values and the same draws from `self.rng`, except that the batched float32
+        rotation maths of the delta-state target rounds differently (~1e-6; `tests/test_dataset.py`)."""
+        ei, t = self.index[np.asarray(indices, dtype=np.int64)].T
+        n, h = self.normalizer, self.cfg.action_horizon
+        length = self._lengths[ei]
+        frames = self._frame_start[ei]
+        if n.obs_history == 1:
+            state = self._all_state[frames + t]
+        else:
+            back = n.history_stride * np.arange(n.obs_history - 1, -1, -1)
+            state = self._all_state[frames[:, None] + np.maximum(t[:, None] - back, 0)].reshape(len(t), -1)
+        a_idx = t[:, None] + np.arange(h)
+        mask = (a_idx < length[:, None]).astype(np.float32)
+        chunk = self._all_actions[self._action_start[ei][:, None] + np.minimum(a_idx, length[:, None] - 1)]
+        tf = future_index(t, length, self.cfg.ds_horizon, self.cfg.ds_jitter, self.rng)
+        now, fut = frames + t, frames + tf
+        ds = delta_state(self._all_tcp[now], self._all_grip[now], self._all_tcp[fut], self._all_grip[fut])
+        out = {
+            keys.STATE: torch.from_numpy(state),
+            keys.PROPRIO: torch.from_numpy(self._all_proprio[now]),
+            keys.ACTION: torch.from_numpy(chunk),
+            keys.ACTION_MASK: torch.from_numpy(mask),
+            keys.PROGRESS: torch.from_numpy((t.astype(np.float32) / length.astype(np.float32))[:, None]),
+            keys.DELTA_STATE: torch.from_numpy(self.normalizer.delta_state.normalize(ds)),
+            keys.TASK_INDEX: torch.from_numpy(self._all_task[ei]),
+            keys.EPISODE_INDEX: torch.from_numpy(ei.copy()),
+            keys.FRAME_INDEX: torch.from_numpy(t.copy()),
+        }
+        if self.cfg.use_rgb:
+            out[keys.RGB] = torch.from_numpy(np.stack([self.episodes[e].rgb[f] for e, f in zip(ei, t)]))
         return out
