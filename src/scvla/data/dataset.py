@@ -126,14 +126,16 @@ class DemoDataset(Dataset):
         self._actions = [n.action.normalize(e.actions) for e in self.episodes]
         self.index = np.array([(ei, t) for ei, e in enumerate(self.episodes) for t in range(e.length)], dtype=np.int64)
         # The same arrays end to end, for `batch`: frame f of episode e is row frame_start[e] + f (T+1 frames each),
-        # action a is row action_start[e] + a (T each).
-        lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
-        self._lengths = lengths
-        self._action_start = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        self._frame_start = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
+        # action a is row action_start[e] + a (T each); the per-episode arrays above become views into them.
+        self._lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
+        self._action_start = np.concatenate([[0], np.cumsum(self._lengths)[:-1]])
+        self._frame_start = np.concatenate([[0], np.cumsum(self._lengths + 1)[:-1]])
         self._all_state = np.concatenate(self._state)
         self._all_proprio = np.concatenate(self._proprio)
         self._all_actions = np.concatenate(self._actions)
+        self._state = np.split(self._all_state, self._frame_start[1:])
+        self._proprio = np.split(self._all_proprio, self._frame_start[1:])
+        self._actions = np.split(self._all_actions, self._action_start[1:])
         self._all_tcp = np.concatenate([e.tcp_pose for e in self.episodes])
         self._all_grip = np.concatenate([e.gripper for e in self.episodes])
         self._all_task = np.array(self.episode_task, dtype=np.int64)
