@@ -146,3 +146,41 @@ def test_train_residual_kill9_resumes_like_a_clean_stop(residual_run, tmp_path, 
         assert rows[: len(before[name])] == before[name]  # what was logged before the kill is kept as it was
     assert [int(r["env_step"]) for r in read_csv(killed / "eval.csv")] == [0, 160, 320]
     assert _leftovers(killed) == []
+
+
+def test_eval_kill9_resumes_with_the_episodes_it_finished(tiny_base, tmp_path):
+    """`scvla eval` SIGKILLed after its first finished episode: the same command, re-run, keeps that episode
+    (from `<out>.partial`), runs only the rest, and writes the result an uninterrupted evaluation writes."""
+    argv = lambda out: ["eval", "--checkpoint", str(tiny_base), "--task", TASK, "--episodes", "3", "--workers", "1",
+                        "--max-episode-steps", "40", "--seed", "3000000", "--out", str(out), "--no-progress"]
+    out = tmp_path / "resumed.json"
+    partial = out.with_name(out.name + ".partial")
+    proc = subprocess.Popen([sys.executable, "-m", "scvla.cli", *argv(out)], cwd=ROOT, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        t0 = time.time()
+        while not (partial.exists() and len(partial.read_text().splitlines()) >= 2):  # the header + one episode
+            if proc.poll() is not None:
+                pytest.fail(f"the evaluation ended before its first episode: {proc.stderr.read().decode()[-2000:]}")
+            if time.time() - t0 > 300:
+                pytest.fail("no episode was journalled")
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+    assert not out.exists()
+    kept = [json.loads(line)["record"]["seed"] for line in partial.read_text().splitlines()[1:]]
+    assert 1 <= len(kept) < 3
+    rerun = subprocess.run([sys.executable, "-m", "scvla.cli", *argv(out)], cwd=ROOT, env=_env(), check=True,
+                           stdout=subprocess.PIPE, text=True).stdout
+    assert f"resuming: {len(kept)} of 3 episodes kept" in rerun  # not run again
+    assert not partial.exists()  # removed once the result is written
+    clean = tmp_path / "clean.json"
+    assert main(argv(clean)) == 0
+    resumed, uninterrupted = json.loads(out.read_text()), json.loads(clean.read_text())
+    assert resumed["episodes"] == uninterrupted["episodes"] and resumed["summary"] == uninterrupted["summary"]
+    assert [e["seed"] for e in resumed["episodes"]] == [3000000, 3000001, 3000002]

@@ -58,3 +58,25 @@ def test_the_summary_says_how_the_failures_ended_and_ignores_the_successes_and_o
     assert list(ended) == ["grasped", "on_cube_b"]
     assert ended == {"grasped": 0.5, "on_cube_b": 0.5}
     assert "failures_at_end" not in summarize(recs[:1])  # no failure, nothing to say
+
+
+def test_episode_journal_keeps_records_of_the_same_evaluation_only(tmp_path):
+    from scvla.eval.journal import EpisodeJournal
+
+    out = tmp_path / "eval.json"
+    j = EpisodeJournal(out, dict(policy="a", execute=8))
+    assert j.load([1, 2, 3]) == {}
+    j.append(dict(seed=1, success=True, length=10))
+    j.append(dict(seed=2, success=False, length=50))
+    with open(j.path, "a") as f:
+        f.write('{"record": {"seed": 3, "succ')  # a kill inside a write
+    again = EpisodeJournal(out, dict(policy="a", execute=8))
+    assert again.load([1, 2, 3]) == {1: dict(seed=1, success=True, length=10),
+                                     2: dict(seed=2, success=False, length=50)}
+    assert again.prior_seconds >= 0 and again.seconds() >= again.prior_seconds
+    assert EpisodeJournal(out, dict(policy="a", execute=8)).load([2, 7]) == {2: dict(seed=2, success=False, length=50)}
+    assert EpisodeJournal(out, dict(policy="a", execute=8)).load([1]) == {1: dict(seed=1, success=True, length=10)}
+    assert EpisodeJournal(out, dict(policy="a", execute=5)).load([2]) == {}  # another evaluation: started afresh
+    assert EpisodeJournal(out, dict(policy="a", execute=8)).load([2]) == {}  # ... and the old records are gone
+    j.remove()
+    assert not j.path.exists()

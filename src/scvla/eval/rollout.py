@@ -16,7 +16,6 @@ import json
 import math
 import queue
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterator
@@ -33,6 +32,7 @@ from scvla.envs.milestones import MilestoneTracker
 from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError, environment_fault, is_environment_fault
 from scvla.eval.factory import PolicySpec, build_policy
+from scvla.eval.journal import EpisodeJournal, folder_fingerprint
 from scvla.eval.stats import wilson_interval
 from scvla.io import atomic_path, write_json_atomic
 from scvla.policies.base import GRIPPER_MODES, RESIDUAL_DIRECTIONS, SPI_EXECUTE, ChunkExecutor, Policy
@@ -178,26 +178,36 @@ def summarize(records: list[dict]) -> dict:
 
 def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, execute: int = SPI_EXECUTE,
              workers: int = 2, ds_horizon: int = 5, progress: bool = True,
-             seeds: list[int] | None = None) -> tuple[dict, list[dict]]:
-    """Run `episodes` episodes with seeds seed, seed + 1, ... (or the given `seeds`); returns (summary, records)."""
+             seeds: list[int] | None = None, journal: EpisodeJournal | None = None) -> tuple[dict, list[dict]]:
+    """Run `episodes` episodes with seeds seed, seed + 1, ... (or the given `seeds`); returns (summary, records).
+    With a `journal`, the episodes an interrupted run of the same evaluation finished are kept, not run again."""
     from tqdm import tqdm
 
     seeds = list(range(seed, seed + episodes)) if seeds is None else list(seeds)
     episodes = len(seeds)
-    records: list[dict] = []
-    bar = tqdm(total=episodes, desc=f"eval {env_cfg.task}", disable=not show_progress(progress), dynamic_ncols=True)
+    kept = journal.load(seeds) if journal is not None else {}
+    records: list[dict] = list(kept.values())
+    todo = [s for s in seeds if s not in kept]
+    if kept:
+        print(f"[eval] resuming: {len(kept)} of {episodes} episodes kept from {journal.path}")
+    bar = tqdm(total=episodes, initial=len(records), desc=f"eval {env_cfg.task}",
+               disable=not show_progress(progress), dynamic_ncols=True)
     args = (spec, env_cfg, execute, ds_horizon)
-    workers = min(workers, episodes)  # a worker with no episode would only import and build an env (~7 s)
-    results = _episodes(*args, seeds) if workers <= 1 else _from_workers(args, seeds, workers)
+    workers = min(workers, len(todo))  # a worker with no episode would only import and build an env (~7 s)
+    results = (_episodes(*args, todo) if workers == 1 else _from_workers(args, todo, workers) if workers > 1
+               else iter(()))
     try:
         for rec in results:
             records.append(rec)
+            if journal is not None:
+                journal.append(rec)
             bar.update(1)
             ok = sum(r["success"] for r in records)
             bar.set_postfix(success=f"{ok}/{len(records)}")
     finally:
         bar.close()
-        results.close()  # stops the worker processes
+        if hasattr(results, "close"):
+            results.close()  # stops the worker processes
     records.sort(key=lambda r: r["seed"])
     return summarize(records), records
 
@@ -372,20 +382,29 @@ def run_eval(cfg: EvalConfig) -> dict:
     if cfg.states == "demos":
         seeds = demo_state_seeds(cfg.demos or Path("data/demos") / cfg.task, policy_record.get("demo_hash"),
                                  cfg.episodes)
-    t0 = time.time()
+    out = cfg.out_path()
+    # what makes the episodes what they are: the policy's files and the settings they ran under (not the seeds: a
+    # journal's records are kept per seed; not the workers or the progress bar)
+    journal = EpisodeJournal(out, dict(
+        policy=policy_record, files=None if cfg.remote else folder_fingerprint(cfg.checkpoint),
+        base_files=(folder_fingerprint(info.residual.base_checkpoint)
+                    if cfg.remote is None and info.residual and info.residual.base_checkpoint.exists() else None),
+        env=asdict(env_cfg), execute=execute, ds_horizon=ds_horizon, device=device,
+        settings={k: str(getattr(cfg, k)) for k in ("remote", "task", "residual_scale", "gripper", "flow_noise",
+                                                    "residual_direction", "states", "demos")}))
     summary, records = evaluate(spec, env_cfg, cfg.episodes, cfg.seed, execute, cfg.workers,
-                                ds_horizon=ds_horizon, progress=cfg.progress, seeds=seeds)
+                                ds_horizon=ds_horizon, progress=cfg.progress, seeds=seeds, journal=journal)
     result = dict(
         kind="eval", task=cfg.task, policy=policy_record,
         summary=summary,
         config={k: (portable_path(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
         | {"execute": execute, "seed_range": "demo" if seeds is not None else seed_range(cfg.seed)}
         | ({"device": device} if cfg.remote is None else {}),  # the device that ran (remote: the server's)
-        command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(time.time() - t0, 1),
+        command=" ".join(["scvla"] + sys.argv[1:]), code=code_version(), seconds=round(journal.seconds(), 1),
         episodes=records,
     )
-    out = cfg.out_path()
     write_json_atomic(out, result)
+    journal.remove()
     if cfg.video:
         save_video(spec, env_cfg, seeds[0] if seeds else cfg.seed, execute, out.with_suffix(".mp4"), ds_horizon,
                    size=cfg.video_size)
