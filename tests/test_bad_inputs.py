@@ -180,6 +180,7 @@ CASES: dict[str, Case] = {
     "curve-no-run": Case("curve --run {in}/nothing --out {out}/c", "does not exist"),
     "curve-no-snapshots": Case("curve --run {in}/base --out {out}/c", "has no snapshots/"),
     "curve-execute-0": Case("curve --run {in}/base --execute 0 --out {out}/c", "--execute 0"),
+    "curve-every-0": Case("curve --run {in}/base --every 0 --out {out}/c", "--every 0"),
     "curve-test-seeds": Case("curve --run {in}/base --seed 1000000 --out {out}/c", "development seeds"),
     # pipeline
     "pipeline-demos-0": Case(f"{PL} --demos 0", "--demos 0"),
@@ -210,6 +211,7 @@ CASES: dict[str, Case] = {
     "reproduce-jobs-0": Case("reproduce --jobs 0 --dry-run", "--jobs 0"),
     "reproduce-unknown-task": Case("reproduce --tasks Nope-v1 --dry-run", "unknown task"),
     "train-lerobot-steps-0": Case("train-lerobot --steps 0 --out {out}/lr", "--steps 0"),
+    "train-lerobot-save-every-0": Case("train-lerobot --save-every 0 --out {out}/lr", "--save-every 0"),
     "train-lerobot-batch-size-0": Case("train-lerobot --batch-size 0 --out {out}/lr", "--batch-size 0"),
     "train-lerobot-policy-choice": Case("train-lerobot --policy pi0 --out {out}/lr", "--policy", usage=True),
     "train-lerobot-task-vs-manifest": Case(f"train-lerobot --task {TASK} --data-root {{in}}/mislabeled "

@@ -46,10 +46,24 @@ def test_short_lerobot_training_runs_in_the_harness(policy, execute, demo_root, 
         planned.append(p)
         actions.append(a)
         obs, *_ = env.step(a)
-    pol.close()
-    env.close()
     assert [i for i, p in enumerate(planned) if p] == [0, execute]
     assert np.isfinite(actions).all() and np.array(actions).shape == (2 * execute, 7)
+
+    def episode(seed: int) -> np.ndarray:  # what the harness does per episode, then two chunks' actions
+        pol.reset()
+        pol.reseed(seed)
+        obs, _ = env.reset_fresh(seed)
+        acts = []
+        for _ in range(2 * execute):
+            acts.append(pol.infer(obs)["actions"][0])
+            obs, *_ = env.step(acts[-1])
+        return np.array(acts)
+
+    # an episode is a pure function of its seed (DP's sampling noise too), whatever ran before it
+    first, _, again = episode(3_000_000), episode(3_000_001), episode(3_000_000)
+    np.testing.assert_array_equal(first, again)
+    pol.close()
+    env.close()
 
     out = tmp_path / "eval.json"
     res = run_eval(EvalConfig(checkpoint=ckpt, task="PlaceSphere-v1", episodes=2, workers=1, max_episode_steps=60,
@@ -100,3 +114,33 @@ def test_multitask_lerobot_policy_pads_each_tasks_state(demo_root, tmp_path):
     res = run_eval(EvalConfig(checkpoint=tmp_path / "run" / "checkpoint", task=narrow, episodes=1, workers=1,
                               max_episode_steps=30, progress=False, out=tmp_path / "eval.json"))
     assert res["policy"]["tasks"] == meta["tasks"] and res["summary"]["episodes"] == 1
+
+
+@needs_lerobot
+def test_lerobot_learning_curve_from_its_checkpoints(demo_root, tmp_path):
+    """Each LeRobot checkpoint (every --save-every steps) becomes a snapshot `scvla curve` evaluates, with the
+    samples it trained on; a re-run evaluates nothing again, and --every picks the snapshots."""
+    from scvla.eval.curve import CurveConfig, run_curve
+
+    cfg = TrainLeRobotConfig(task="PlaceSphere-v1", policy="act", budget="tiny", steps=40, save_every=20,
+                             data_root=demo_root, export_root=tmp_path / "exports", out=tmp_path / "run",
+                             progress=False)
+    final = read_meta(train_lerobot(cfg))
+    snaps = sorted((tmp_path / "run" / "snapshots").iterdir())
+    assert [s.name for s in snaps] == ["step_0000020", "step_0000040"]
+    metas = [read_meta(s) for s in snaps]
+    assert [m["step"] for m in metas] == [20, 40] and {m["batch_size"] for m in metas} == {16}
+    assert all(m["code"] == final["code"] and m["demo_hash"] == final["demo_hash"] for m in metas)
+    assert "seconds_last_session" not in metas[0]  # what a snapshot cannot know is not made up
+
+    out = run_curve(CurveConfig(run=tmp_path / "run", episodes=1, max_episode_steps=15, out=tmp_path / "curve",
+                                progress=False))
+    points = json.loads((out / "curve.json").read_text())["points"]
+    assert [(p["step"], p["samples"]) for p in points] == [(20, 320), (40, 640)]
+    assert "LeRobot's saved policy" in (out / "curve.md").read_text() and (out / "curve.png").exists()
+    evals = sorted(p.name for p in out.glob("step_*.json"))
+    stamps = [(out / e).stat().st_mtime_ns for e in evals]
+    run_curve(CurveConfig(run=tmp_path / "run", episodes=1, max_episode_steps=15, out=tmp_path / "curve",
+                          every=40, progress=False))
+    assert [(out / e).stat().st_mtime_ns for e in evals] == stamps  # nothing evaluated twice
+    assert [p["step"] for p in json.loads((out / "curve.json").read_text())["points"]] == [40]

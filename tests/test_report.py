@@ -55,15 +55,17 @@ def test_report_lerobot_rows_come_first(tmp_path):
     (root / "baselines_cpu").mkdir(parents=True)
     (root / "base_cpu").mkdir(parents=True)
     (root / "base_cpu" / "PlaceSphere-v1__full.json").write_text(json.dumps(_result("PlaceSphere-v1", "full", [1], [100])))
-    for ptype, succ in (("diffusion", [1, 0]), ("act", [0, 0])):
+    for ptype, succ, steps in (("diffusion", [1, 0], 3000), ("act", [0, 0], 2000), ("diffusion", [1, 1], 24000)):
         r = _result("PlaceSphere-v1", "", succ, [130, 500])
-        r["policy"] = dict(kind="lerobot", policy_type=ptype, budget="cpu", steps=1500, tasks=["PlaceSphere-v1"])
-        (root / "baselines_cpu" / f"PlaceSphere-v1__{ptype}.json").write_text(json.dumps(r))
+        r["policy"] = dict(kind="lerobot", policy_type=ptype, budget="cpu", steps=steps, tasks=["PlaceSphere-v1"])
+        (root / "baselines_cpu" / f"PlaceSphere-v1__{ptype}_{steps}.json").write_text(json.dumps(r))
     lines = write_report(ReportConfig(results=root)).read_text().splitlines()
     ours = [l for l in lines if l.startswith("| ours:")]
     assert ours[0].startswith("| ours: Diffusion Policy (LeRobot) (per-task, cpu budget) | — | 0.50")
-    assert ours[1].startswith("| ours: ACT (LeRobot) (per-task, cpu budget) | — | 0.00")
-    assert ours[2].startswith("| ours: SC-VLA (SPI) (per-task")
+    # trained beyond the budget's steps (a learning curve's snapshot): its own row, never pooled with the budget's
+    assert ours[1].startswith("| ours: Diffusion Policy (LeRobot) (per-task, cpu budget, 24k steps) | — | 1.00")
+    assert ours[2].startswith("| ours: ACT (LeRobot) (per-task, cpu budget) | — | 0.00")
+    assert ours[3].startswith("| ours: SC-VLA (SPI) (per-task")
     assert "| paper: ACT (per-task) | 198 | 126 | 203 | 230 | 189 |" in lines
 
 

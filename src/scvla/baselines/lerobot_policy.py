@@ -64,7 +64,10 @@ class LeRobotPolicy(BatchedPolicy):
         _recv(self.proc.stdout)
 
     def reseed(self, seed: int) -> None:
-        pass  # LeRobot's own sampling noise is left as LeRobot's evaluation leaves it
+        """Seed torch's generator in the server, which DP's noise draws use (ACT's inference draws none): an
+        episode is then a pure function of its seed, as with every other policy (whatever ran before it)."""
+        _send(self.proc.stdin, cmd=np.array("seed"), seed=np.array(int(seed)))
+        _recv(self.proc.stdout)
 
     def infer_batch(self, obs: Sequence[dict], envs: Sequence[int] | None = None) -> Chunks:
         """The action LeRobot executes now (from its own queue), as a 1-action chunk; `planned`: a new chunk."""

@@ -41,6 +41,7 @@ from scvla.provenance import code_version
 
 PolicyType = Literal["diffusion", "act"]
 SHORT = {"diffusion": "dp", "act": "act"}
+RUN_META = "scvla_run.json"  # what every checkpoint of a run records (command, code, budget), written at its start
 
 # The paper's settings (Appendix B) on top of LeRobot's defaults.
 PAPER_ARGS = {
@@ -98,6 +99,9 @@ class TrainLeRobotConfig:
     """Torch device for LeRobot ('cpu', 'cuda')."""
     num_threads: int = 1
     """Torch threads of the training process (run trainings side by side, one thread each)."""
+    save_every: int | None = None
+    """Steps between LeRobot's checkpoints (default: the budget's). Each becomes a snapshot `scvla curve`
+    evaluates (`<run>/snapshots/step_NNNNNNN`), and a resume restarts from the last one."""
     progress: bool = True
     """Show LeRobot's progress bar (off: its log lines only, in <run>/lerobot_train.log)."""
 
@@ -108,6 +112,7 @@ class TrainLeRobotConfig:
         checks.at_least("--steps", self.steps, 1)
         checks.at_least("--batch-size", self.batch_size, 1)
         checks.at_least("--num-threads", self.num_threads, 1)
+        checks.at_least("--save-every", self.save_every, 1)
         checks.at_least("--seed", self.seed, 0)
         checks.output_path("--out", self.run_dir(), "dir")
         checks.output_path("--export-root", self.export_root, "dir")
@@ -117,6 +122,13 @@ class TrainLeRobotConfig:
 
     def total_steps(self) -> int:
         return PROFILES[self.budget].lerobot.steps_for(self.policy) if self.steps is None else self.steps
+
+    def batch(self) -> int:
+        return PROFILES[self.budget].lerobot.batch_size if self.batch_size is None else self.batch_size
+
+    def save_freq(self) -> int:
+        return min(PROFILES[self.budget].lerobot.save_every if self.save_every is None else self.save_every,
+                   self.total_steps())
 
 
 def _source_digest(folders: list[Path]) -> str:
@@ -169,18 +181,16 @@ def _read_json(path: Path, default):
 
 
 def _lerobot_args(cfg: TrainLeRobotConfig, dataset: Path, out: Path) -> list[str]:
-    budget = PROFILES[cfg.budget].lerobot
-    steps, batch = cfg.total_steps(), budget.batch_size if cfg.batch_size is None else cfg.batch_size
+    steps = cfg.total_steps()
     return [f"--dataset.repo_id=scvla/{cfg.task}", f"--dataset.root={dataset}", f"--policy.type={cfg.policy}",
             f"--policy.device={cfg.device}", "--policy.push_to_hub=false", "--wandb.enable=false",
-            f"--output_dir={out}", f"--steps={steps}", f"--batch_size={batch}", "--num_workers=0",
-            f"--save_freq={min(budget.save_every, steps)}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
+            f"--output_dir={out}", f"--steps={steps}", f"--batch_size={cfg.batch()}", "--num_workers=0",
+            f"--save_freq={cfg.save_freq()}", f"--log_freq={max(1, min(100, steps // 10))}", "--eval_freq=0",
             f"--seed={cfg.seed}", *policy_args(cfg.policy, cfg.budget)]
 
 
-def _write_checkpoint(run: Path, pretrained: Path, meta: dict) -> Path:
-    """<run>/checkpoint = LeRobot's saved policy + our config.json, made in a temp folder and renamed."""
-    final = run / "checkpoint"
+def _write_checkpoint(final: Path, pretrained: Path, meta: dict) -> Path:
+    """`final` = LeRobot's saved policy + our config.json, made in a temp folder and renamed."""
     tmp = new_temp_folder(final)
     try:
         shutil.copytree(pretrained, tmp / PRETRAINED)
@@ -212,7 +222,8 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(cfg.num_threads),
            "MKL_NUM_THREADS": str(cfg.num_threads)}
     last = lr_out / "checkpoints" / "last" / "pretrained_model"
-    if (last / "train_config.json").exists():
+    resuming = (last / "train_config.json").exists()
+    if resuming:
         started = _read_json(last / "train_config.json", None)
         if started is None:
             raise ScvlaError(f"LeRobot's last checkpoint in {lr_out} is corrupt: delete {lr_out} to train from scratch")
@@ -224,23 +235,50 @@ def train_lerobot(cfg: TrainLeRobotConfig) -> Path:
     else:
         shutil.rmtree(lr_out, ignore_errors=True)  # LeRobot refuses an existing folder without a checkpoint
         cmd = [*train, *_lerobot_args(cfg, dataset.resolve(), lr_out.resolve())]
-    t0, code = time.time(), code_version()  # the code that started the training, not what HEAD is when it ends
+    t0 = time.time()
+    if not resuming or not (run / RUN_META).exists():  # a resume keeps the command and code that started the run
+        write_json_atomic(run / RUN_META, dict(
+            kind="lerobot", policy_type=cfg.policy, tasks=tasks, obs_mode="state", demo_hash=demo_hash,
+            budget=cfg.budget, batch_size=cfg.batch(), lerobot_args=_lerobot_args(cfg, dataset, lr_out),
+            budget_changes=CPU_CHANGES[cfg.policy] if cfg.budget == "cpu" else {},
+            train_config=dict(cfg={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}),
+            command=" ".join(["scvla"] + sys.argv[1:]), code=code_version()))
     rc = _run_logged(cmd, run / "lerobot_train.log", env, cfg.progress)
     if rc != 0:
         raise ScvlaError(f"lerobot-train failed (exit {rc}): see {run / 'lerobot_train.log'}; "
                          "re-run the same command to resume from its last checkpoint")
+    lerobot_snapshots(run)
     done = json.loads((last / "train_config.json").read_text())
-    meta = dict(kind="lerobot", policy_type=cfg.policy, tasks=tasks, obs_mode="state", step=done["steps"],
-                demo_hash=demo_hash,
-                n_action_steps=done["policy"]["n_action_steps"], budget=cfg.budget,
-                lerobot_args=_lerobot_args(cfg, dataset, lr_out),
-                budget_changes=CPU_CHANGES[cfg.policy] if cfg.budget == "cpu" else {},
-                train_config=dict(cfg={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}),
-                command=" ".join(["scvla"] + sys.argv[1:]), code=code,
-                seconds_last_session=round(time.time() - t0, 1))
-    _write_checkpoint(run, last, meta)
+    _write_checkpoint(ckpt, last, dict(_checkpoint_meta(run, last), step=done["steps"],
+                                       seconds_last_session=round(time.time() - t0, 1)))
     print(f"[train-lerobot] {cfg.policy} on {cfg.task}: {done['steps']} steps in {time.time() - t0:.0f} s -> {ckpt}")
     return ckpt
 
 
-__all__ = ["CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "policy_args", "train_lerobot"]
+def _checkpoint_meta(run: Path, pretrained: Path) -> dict:
+    """The config.json of a checkpoint made from LeRobot's saved policy `pretrained` of `run`."""
+    meta = _read_json(run / RUN_META, None)
+    if meta is None:
+        raise ScvlaError(f"{run / RUN_META} is missing or corrupt: re-run `scvla train-lerobot` with the run's "
+                         "command (it resumes), or delete the run to train again")
+    done = json.loads((pretrained / "train_config.json").read_text())
+    return dict(meta, n_action_steps=done["policy"]["n_action_steps"])
+
+
+def lerobot_snapshots(run: Path) -> list[Path]:
+    """LeRobot's numbered checkpoints of `run` (`lerobot/checkpoints/NNNNNN`, one per --save-every steps) as
+    checkpoints `scvla eval` and `scvla curve` load: `<run>/snapshots/step_NNNNNNN` (made once, atomically, so it
+    can follow a training that is still running). Returns the snapshot folders, oldest first."""
+    saved = run / "lerobot" / "checkpoints"
+    # LeRobot points `last` at a checkpoint once it is fully written: later ones may still be being written
+    newest = int((saved / "last").resolve().name) if (saved / "last").is_dir() else -1
+    for d in sorted(saved.glob("[0-9]*")) if saved.is_dir() else []:
+        pretrained, step = d / PRETRAINED, int(d.name)
+        snap = run / "snapshots" / f"step_{step:07d}"
+        if step <= newest and not (snap / META).exists():
+            (run / "snapshots").mkdir(exist_ok=True)
+            _write_checkpoint(snap, pretrained, dict(_checkpoint_meta(run, pretrained), step=step))
+    return sorted(p for p in (run / "snapshots").glob("step_*") if (p / META).exists())
+
+
+__all__ = ["CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "lerobot_snapshots", "policy_args", "train_lerobot"]

@@ -1,7 +1,8 @@
 """`scvla curve`: what training compute buys. Success on development seeds against training samples.
 
 A Stage I run trained with `--snapshot-every N` keeps a loadable checkpoint every N steps
-(`<run>/snapshots/step_NNNNNNN`, EMA weights). Each snapshot is evaluated closed loop on the
+(`<run>/snapshots/step_NNNNNNN`, EMA weights); a LeRobot run (`scvla train-lerobot`) has LeRobot's own
+checkpoints every `--save-every` steps, made into the same snapshots. Each snapshot is evaluated closed loop on the
 development seeds (3,000,000 on: never the test seeds, this chooses recipes), one result JSON
 per snapshot; re-running evaluates only the snapshots that have none yet, so the command can
 follow a training that is still running. Written next to the results: a table (Markdown), a
@@ -15,10 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scvla import checks
+from scvla.baselines.train_lerobot import lerobot_snapshots
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.io import atomic_path, write_json_atomic
-from scvla.runfolder.checkpoint_info import SPI_BASE, describe
+from scvla.runfolder.checkpoint_info import LEROBOT, SPI_BASE, describe
 from scvla.seeds import DEV_SEED_START
 
 
@@ -27,7 +29,7 @@ class CurveConfig:
     """`scvla curve`: evaluate a run's snapshots on development seeds; plot success against samples."""
 
     run: Path
-    """Stage I run folder trained with --snapshot-every (holds snapshots/step_*)."""
+    """Stage I run folder trained with --snapshot-every (holds snapshots/step_*), or a `scvla train-lerobot` run."""
     task: str | None = None
     """Task to evaluate (default: the run's only task)."""
     episodes: int = 50
@@ -44,6 +46,8 @@ class CurveConfig:
     shows both, and the gap between them says whether more compute fits the demos or generalises beyond them."""
     demos: Path | None = None
     """With --demo-states: the demo folder the run trained on (default: data/demos/<task>)."""
+    every: int | None = None
+    """Evaluate only the snapshots at multiples of this many steps (default: every snapshot)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -55,6 +59,7 @@ class CurveConfig:
             raise ScvlaError(f"--seed {self.seed}: learning curves choose recipes, so they use development seeds "
                              f"(>= {DEV_SEED_START}); test seeds are for final rows only")
         checks.at_least("--execute", self.execute, 1)
+        checks.at_least("--every", self.every, 1)
         checks.at_least("--max-episode-steps", self.max_episode_steps, 1)
         checks.input_dir("--run", self.run, "run folder")
         checks.output_path("--out", self.out_dir(), "dir")
@@ -64,20 +69,24 @@ class CurveConfig:
 
 
 def snapshots(run: Path) -> list[Path]:
+    if (run / "lerobot").is_dir():  # a LeRobot run: its numbered checkpoints, as snapshots (made as they appear)
+        lerobot_snapshots(run)
     folder = run / "snapshots"
     if not folder.is_dir():
-        raise ScvlaError(f"{run} has no snapshots/: train it with `scvla train-base --snapshot-every N`")
+        raise ScvlaError(f"{run} has no snapshots/: train it with `scvla train-base --snapshot-every N` "
+                         "(or `scvla train-lerobot`, whose checkpoints every --save-every steps are its snapshots)")
     return sorted(p for p in folder.glob("step_*") if (p / "config.json").exists())
 
 
 def run_curve(cfg: CurveConfig) -> Path:
-    snaps = snapshots(cfg.run)
+    snaps = [p for p in snapshots(cfg.run) if cfg.every is None or int(p.name.split("_")[1]) % cfg.every == 0]
     if not snaps:
-        raise ScvlaError(f"{cfg.run}/snapshots holds no finished snapshot yet")
+        raise ScvlaError(f"{cfg.run}/snapshots holds no finished snapshot yet"
+                         + (f" at a multiple of --every {cfg.every} steps" if cfg.every else ""))
     out = cfg.out_dir()
     points = []
     for snap in snaps:
-        info = describe(snap, (SPI_BASE,))
+        info = describe(snap, (SPI_BASE, LEROBOT))
         task = cfg.task or info.tasks[0]
         path = out / f"{snap.name}__{task}__s{cfg.seed}__n{cfg.episodes}.json"
         if not path.exists():
@@ -86,7 +95,8 @@ def run_curve(cfg: CurveConfig) -> Path:
                                 progress=cfg.progress))
         res = json.loads(path.read_text())
         step, s = info.trained.step, res["summary"]
-        points.append(dict(step=step, samples=step * info.spi.batch_size, success=s["success_rate"],
+        batch = info.spi.batch_size if info.spi else info.lerobot.batch_size
+        points.append(dict(step=step, samples=step * batch, success=s["success_rate"],
                            ci95=s["success_ci95"], mean_length=s["mean_length_success"],
                            train_seconds=info.trained.seconds, source=path.name))
         if cfg.demo_states:
@@ -108,8 +118,9 @@ def run_curve(cfg: CurveConfig) -> Path:
 
 
 def _table(points: list[dict], path: Path, cfg: CurveConfig) -> None:
+    weights = "LeRobot's saved policy" if (cfg.run / "lerobot").is_dir() else "EMA weights"
     lines = [f"# {cfg.run.name}: success on development seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1} "
-             "against training samples", "", "Generated by `scvla curve` (EMA weights of each snapshot).", "",
+             "against training samples", "", f"Generated by `scvla curve` ({weights} of each snapshot).", "",
              "| step | samples | train wall time (s) | success | 95% interval | length of successes | "
              "demo states |", "|---|---|---|---|---|---|---|"]
     for p in points:

@@ -107,7 +107,7 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
 class Scope:
     """Where a row's method stands, beyond its kind and variant: the task scope ("per-task" or "multi-task"), the
     budget, and one note per setting that makes it another method, as `(what, text)` pairs: `what` names the
-    setting (rl_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise),
+    setting (rl_steps, lerobot_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise),
     `text` is how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's
     protocol at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
 
@@ -151,6 +151,10 @@ def row_key(r: dict) -> tuple[str, str, Scope]:
         guidance = pol.get("guidance", REFERENCE_GUIDANCE)  # unrecorded: made before the option, the reference's
         if guidance != DEFAULT_GUIDANCE:  # another guidance geometry than today's: its own row, not compared
             notes.append(("guidance", f", {guidance} guidance"))
+    if kind == "lerobot" and pol.get("budget") in PROFILES and pol.get("steps") is not None:
+        default = PROFILES[pol["budget"]].lerobot.steps_for(pol.get("policy_type"))
+        if pol["steps"] != default:  # trained longer (a learning curve's snapshot): its own row
+            notes.append(("lerobot_steps", f", {pol['steps'] / 1000:g}k steps"))
     if kind in ("spi", "residual"):
         notes.append(("execute", period_note(r)))  # another execution period: its own row, compared only within it
         notes += _recipe_notes(r)  # another Stage I recipe: the same

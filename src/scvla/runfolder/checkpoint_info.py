@@ -103,6 +103,8 @@ class LeRobotInfo:
     """'diffusion' or 'act'."""
     budget_changes: dict | None
     """What the cpu budget changed from the paper's settings."""
+    batch_size: int | None = None
+    """Training batch size (training samples = step x batch_size)."""
 
 
 @dataclass(frozen=True)
@@ -171,7 +173,15 @@ def describe(folder: str | Path, kinds: tuple[str, ...] = KINDS, hint: str = "")
                           trained=Provenance(train_cfg.get("seed", LEGACY_LEROBOT_SEED), meta.get("demo_hash"),
                                              meta.get("code"), meta.get("budget"), meta.get("step"),
                                              meta.get("seconds_last_session")),
-                          lerobot=LeRobotInfo(meta["policy_type"], meta.get("budget_changes")))
+                          lerobot=LeRobotInfo(meta["policy_type"], meta.get("budget_changes"), _lerobot_batch(meta)))
+
+
+def _lerobot_batch(meta: dict) -> int | None:
+    """The batch size of a LeRobot checkpoint (recorded since the learning curves; before, only in its arguments)."""
+    if "batch_size" in meta:
+        return int(meta["batch_size"])
+    args = [a for a in meta.get("lerobot_args") or [] if str(a).startswith("--batch_size=")]
+    return int(args[0].split("=", 1)[1]) if args else None
 
 
 def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:

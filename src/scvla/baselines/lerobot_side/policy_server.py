@@ -8,6 +8,7 @@ observation history and action queue (DP: 2 frames in, 8 actions out; ACT: 20 of
 
 Framing: an 8-byte little-endian length, then an .npz archive (no pickles, so numpy 1 and 2 interoperate).
   request  {"cmd": "reset"}                                -> {"ok": 1}
+  request  {"cmd": "seed", "seed"}                         -> {"ok": 1}   (torch's generator, per episode)
   request  {"cmd": "act", "state", "tcp_pose", "gripper", "task"}  -> {"action": (7,), "planned": ()}
 Everything LeRobot logs goes to stderr; stdout carries replies only.
 """
@@ -67,6 +68,10 @@ def main(pretrained: str) -> None:
     while (msg := read_msg(requests)) is not None:
         if str(msg["cmd"]) == "reset":
             policy.reset()
+            write_msg(replies, ok=np.array(1))
+            continue
+        if str(msg["cmd"]) == "seed":  # the sampling noise of an episode: a pure function of its seed (DP's draws)
+            torch.manual_seed(int(msg["seed"]))
             write_msg(replies, ok=np.array(1))
             continue
         raw = msg["state"].astype(np.float32)
