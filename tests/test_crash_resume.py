@@ -42,17 +42,17 @@ def _env() -> dict:
         p for p in (src, os.environ.get("PYTHONPATH")) if p))
 
 
-def _run_and_kill(argv: list[str], ckpt: Path, timeout: float = 300) -> int:
-    """Start `scvla argv` in its own process, SIGKILL it as soon as `ckpt` holds a checkpoint; its step."""
+def _kill_when(argv: list[str], ready, what: str, timeout: float = 300) -> None:
+    """Start `scvla argv` in its own process and SIGKILL it as soon as `ready()` holds (`what`: what it waits for)."""
     proc = subprocess.Popen([sys.executable, "-m", "scvla.cli", *argv], cwd=ROOT, env=_env(),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
         t0 = time.time()
-        while not (ckpt / META).exists():
+        while not ready():
             if proc.poll() is not None:
-                pytest.fail(f"the run ended before its first checkpoint: {proc.stderr.read().decode()[-2000:]}")
+                pytest.fail(f"the run ended before {what}: {proc.stderr.read().decode()[-2000:]}")
             if time.time() - t0 > timeout:
-                pytest.fail("no checkpoint appeared")
+                pytest.fail(f"no {what} appeared")
             time.sleep(0.01)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -66,6 +66,11 @@ def _run_and_kill(argv: list[str], ckpt: Path, timeout: float = 300) -> int:
             pass
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL
+
+
+def _run_and_kill(argv: list[str], ckpt: Path, timeout: float = 300) -> int:
+    """Start `scvla argv` in its own process, SIGKILL it as soon as `ckpt` holds a checkpoint; its step."""
+    _kill_when(argv, lambda: (ckpt / META).exists(), "its first checkpoint", timeout)
     return json.loads((ckpt / META).read_text())["step"]
 
 
@@ -155,23 +160,9 @@ def test_eval_kill9_resumes_with_the_episodes_it_finished(tiny_base, tmp_path):
                         "--max-episode-steps", "40", "--seed", "3000000", "--out", str(out), "--no-progress"]
     out = tmp_path / "resumed.json"
     partial = out.with_name(out.name + ".partial")
-    proc = subprocess.Popen([sys.executable, "-m", "scvla.cli", *argv(out)], cwd=ROOT, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        t0 = time.time()
-        while not (partial.exists() and len(partial.read_text().splitlines()) >= 2):  # the header + one episode
-            if proc.poll() is not None:
-                pytest.fail(f"the evaluation ended before its first episode: {proc.stderr.read().decode()[-2000:]}")
-            if time.time() - t0 > 300:
-                pytest.fail("no episode was journalled")
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    # killed once the header and one episode are journalled
+    _kill_when(argv(out), lambda: partial.exists() and len(partial.read_text().splitlines()) >= 2,
+               "its first journalled episode")
     assert not out.exists()
     kept = [json.loads(line)["record"]["seed"] for line in partial.read_text().splitlines()[1:]]
     assert 1 <= len(kept) < 3
