@@ -265,6 +265,10 @@ def _checkpoint_meta(run: Path, pretrained: Path) -> dict:
     return dict(meta, n_action_steps=done["policy"]["n_action_steps"])
 
 
+def is_lerobot_run(run: Path) -> bool:
+    return (run / "lerobot").is_dir()
+
+
 def lerobot_snapshots(run: Path) -> list[Path]:
     """LeRobot's numbered checkpoints of `run` (`lerobot/checkpoints/NNNNNN`, one per --save-every steps) as
     checkpoints `scvla eval` and `scvla curve` load: `<run>/snapshots/step_NNNNNNN` (made once, atomically, so it
@@ -281,4 +285,4 @@ def lerobot_snapshots(run: Path) -> list[Path]:
     return sorted(p for p in (run / "snapshots").glob("step_*") if (p / META).exists())
 
 
-__all__ = ["CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "lerobot_snapshots", "policy_args", "train_lerobot"]
+__all__ = ["CPU_CHANGES", "TrainLeRobotConfig", "ensure_export", "is_lerobot_run", "lerobot_snapshots", "policy_args", "train_lerobot"]

@@ -195,7 +195,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
     args = (spec, env_cfg, execute, ds_horizon)
     workers = min(workers, len(todo))  # a worker with no episode would only import and build an env (~7 s)
     results = (_episodes(*args, todo) if workers == 1 else _from_workers(args, todo, workers) if workers > 1
-               else iter(()))
+               else (rec for rec in ()))  # all kept: nothing to build or run
     try:
         for rec in results:
             records.append(rec)
@@ -206,8 +206,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
             bar.set_postfix(success=f"{ok}/{len(records)}")
     finally:
         bar.close()
-        if hasattr(results, "close"):
-            results.close()  # stops the worker processes
+        results.close()  # stops the worker processes
     records.sort(key=lambda r: r["seed"])
     return summarize(records), records
 
