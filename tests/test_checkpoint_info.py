@@ -13,6 +13,7 @@ from scvla.runfolder.checkpoint_info import LEGACY_DS_HORIZON, RESIDUAL, SPI_BAS
 from scvla.data.normalize import Normalizer
 from scvla.data.normalize import Stats
 from scvla.errors import ScvlaError
+from scvla.eval.rollout import checkpoint_record
 from scvla.policies.loading import load_model
 from scvla.models.policy_config import PolicyConfig
 from scvla.policies.spi import SPIPolicyModel
@@ -63,6 +64,8 @@ def test_spi_base_is_described_and_loads(spi_ckpt):
     assert t.seconds == 12.5  # the compute a result row states
     assert info.spi.policy == PolicyConfig(dit_preset="tiny") and info.spi.weights == "ema"
     assert info.spi.batch_size == 8 and info.spi.instructions == ["place the sphere"]
+    record = checkpoint_record(info)  # what an evaluation result states about the training: its compute too
+    assert (record["steps"], record["batch_size"], record["train_seconds"]) == (40, 8, 12.5)
     assert info.spi.normalizer.to_dict() == _normalizer().to_dict()
     model, same = load_model(spi_ckpt)
     assert model.cfg == info.spi.policy and same.trained == info.trained

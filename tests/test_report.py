@@ -617,3 +617,25 @@ def test_a_row_with_a_state_history_is_paired_with_its_one_frame_twin_on_the_sam
     (cmp,) = [c for c in summary["comparisons"] if "beats one state frame" in c["claim"]]
     assert cmp["a"] == "spi/full with a 2-frame state history every 8 steps" and cmp["b"] == "spi/full on one state frame"
     assert cmp["diff"] == 0.5 and cmp["pairs"] == 8
+
+
+def test_each_stage1_and_lerobot_row_states_its_training_compute(tmp_path):
+    root = tmp_path / "results"
+    (root / "base_cpu").mkdir(parents=True)
+    for t in TASKS:  # the paper's protocol on every task: same steps, batch and time, so one line
+        r = _result(t, "full", [1, 0], [100, 800])
+        r["policy"].update(train_seconds=1800.0)  # a result made before batch sizes were recorded
+        (root / "base_cpu" / f"{t}__full.json").write_text(json.dumps(r))
+    for seed, secs in ((42, 3600.0), (43, 10800.0)):  # a longer recipe, batch recorded
+        r = _result("StackCube-v1", "no_both", [1, 1], [100, 110])
+        r["policy"].update(steps=30000, batch_size=64, train_seed=seed, train_seconds=secs, demos=1000)
+        (root / "base_cpu" / f"StackCube-v1__no_both__s{seed}.json").write_text(json.dumps(r))
+    text = write_report(ReportConfig(results=root)).read_text()
+    section = text.split("## Training compute per row")[1].split("\n## ")[0]
+    rows = [l for l in section.splitlines() if l.startswith("| ours:")]
+    assert len(rows) == 2
+    assert ("| StackCube, PlaceSphere, LiftPegUpright, PegInsertion | 1 | 12,000 x 32 (the budget's batch) | 0.38M "
+            "| 0.5 h |") in next(l for l in rows if "SC-VLA (SPI)" in l)
+    assert "| StackCube | 2 | 30,000 x 64 | 1.92M | 2.0 h |" in next(l for l in rows if "flow-matching DiT" in l)
+    paper = PROFILES["paper"]
+    assert f"{paper.lerobot.steps:,} x {paper.lerobot.batch_size}" in section  # the paper's budgets beside ours

@@ -19,6 +19,7 @@ from scvla.eval.rows import (CONTROLS, SHORT, TASKS, Row, Scope, collect_rows, c
                              execute_of, fig6_groups, generalisation_gap, in_tables, is_final, load_results,
                              period_note, recipe_comparisons, row_key, sorted_rows, summary, table8_comparisons)
 from scvla.io import atomic_path
+from scvla.profiles import PROFILES
 from scvla.runfolder.variants import LABELS as VARIANT_LABELS
 
 # The paper's numbers (reference.md section 3), for comparison only.
@@ -122,6 +123,7 @@ def build_tables(results: list[dict]) -> str:
         avg = f"{sum(lens) / len(lens):.0f}" if len(lens) == len(TASKS) else "—"
         lines.append(f"| ours: {_name(kind, variant)} ({scope}) | " + " | ".join(cells) + f" | {avg} |")
     lines += milestone_section(rows)
+    lines += compute_section(rows)
     # one block of ablation rows per per-task recipe (scope): rows of different recipes or data are never merged, and
     # the paper's protocol (the shortest scope, nothing beyond the paper) comes first
     ablations: dict[Scope, dict] = {}
@@ -211,6 +213,62 @@ def milestone_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
             "PegInsertionSide grasped / lined up with the hole. A gap between the last milestone and success is "
             "where the failures stop.", "",
             "| method | task | seeds | milestones reached | success |", "|---|---|---|---|---|"] + lines
+
+
+def _batch_of(r: dict) -> tuple[int | None, bool]:
+    """A training's batch size and whether the result recorded it (results made before session 32 did not: their
+    named budget's batch, which every final row trained at, stands in)."""
+    pol = r["policy"]
+    if pol.get("batch_size") is not None:
+        return int(pol["batch_size"]), True
+    prof = PROFILES.get(pol.get("budget"))
+    if prof is None:
+        return None, False
+    return (prof.lerobot.batch_size if pol.get("kind") == "lerobot" else prof.base.batch_size), False
+
+
+def compute_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
+    """What each Stage I and LeRobot row cost to train: optimiser steps x batch = samples seen, and the mean wall time
+    of one training, beside the paper's budgets (issue 32: "report each row's training compute beside ours")."""
+    lines = []
+    for (kind, variant, scope), by_task in sorted_rows(rows):
+        if kind not in ("spi", "lerobot"):
+            continue
+        cells: dict[tuple, list[str]] = {}
+        for t in TASKS + sorted(set(by_task) - set(TASKS)):
+            row = by_task.get(t)
+            if row is None:
+                continue
+            steps = sorted({r["policy"].get("steps") for r in row.results if r["policy"].get("steps") is not None})
+            batches = {_batch_of(r) for r in row.results}
+            secs = [r["policy"]["train_seconds"] for r in row.results if r["policy"].get("train_seconds")]
+            batch = {b for b, _ in batches}
+            if len(steps) != 1 or len(batch) != 1 or None in batch:
+                shape, samples = "mixed or unrecorded", "—"
+            else:
+                b = next(iter(batch))
+                recorded = all(rec for _, rec in batches)
+                shape = f"{steps[0]:,} x {b}" + ("" if recorded else " (the budget's batch)")
+                samples = f"{steps[0] * b / 1e6:.2f}M"
+            wall = f"{sum(secs) / len(secs) / 3600:.1f} h" + ("" if len(secs) == len(row.results) else
+                                                                f" ({len(secs)} of {len(row.results)} recorded)") \
+                if secs else "—"
+            cells.setdefault((len(row.results), shape, samples, wall), []).append(SHORT.get(t, t))
+        for (n, shape, samples, wall), tasks in cells.items():  # tasks that cost the same share a line
+            lines.append(f"| ours: {_name(kind, variant)} ({scope}) | {', '.join(tasks)} | {n} | {shape} | {samples} "
+                         f"| {wall} |")
+    if not lines:
+        return []
+    paper = PROFILES["paper"]
+    return ["", "## Training compute per row (Stage I and the LeRobot baselines)", "",
+            f"Samples seen = optimiser steps x batch size; wall time: one training's mean over the row's seeds, on "
+            f"the machine that trained it (this project's: a 2-core CPU, one training per core), with whatever ran "
+            f"beside it, so compare samples rather than hours; `—`: not recorded. The paper: Stage I "
+            f"{paper.base.steps:,} x {paper.base.batch_size} = {paper.base.steps * paper.base.batch_size / 1e6:.2f}M "
+            f"samples of a 16 x 1536 head on a pretrained VLM; DP and ACT {paper.lerobot.steps:,} x "
+            f"{paper.lerobot.batch_size} = {paper.lerobot.steps * paper.lerobot.batch_size / 1e6:.1f}M samples.", "",
+            "| method | tasks | seeds | steps x batch | samples | wall time per training |",
+            "|---|---|---|---|---|---|"] + lines
 
 
 FIG6_LABELS = VARIANT_LABELS

@@ -424,7 +424,7 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
     if info.kind == LEROBOT:
         return dict(kind="lerobot", policy_type=info.lerobot.policy_type, checkpoint=ckpt, train_seed=t.seed,
                     demo_hash=t.demo_hash, steps=t.step, train_seconds=t.seconds, budget=t.budget,
-                    n_action_steps=info.execute,
+                    batch_size=info.lerobot.batch_size, n_action_steps=info.execute,
                     budget_changes=info.lerobot.budget_changes, train_code=t.code, tasks=info.tasks)
     if info.kind == RESIDUAL:
         res = info.residual
@@ -446,7 +446,7 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     curves=training_curves(info.folder.parent))
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, demos=t.demos, recovery_demos=t.recovery_demos, weights=info.spi.weights,
-                weights_hash=weights_hash(info.folder), steps=t.step,
+                weights_hash=weights_hash(info.folder), steps=t.step, batch_size=info.spi.batch_size,
                 train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
                 state_features=info.spi.normalizer.state_features, obs_history=info.spi.normalizer.obs_history,
                 history_stride=info.spi.normalizer.history_stride, train_code=t.code, tasks=info.tasks)
