@@ -250,9 +250,9 @@ def compute_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
                 recorded = all(rec for _, rec in batches)
                 shape = f"{steps[0]:,} x {b}" + ("" if recorded else " (the budget's batch)")
                 samples = f"{steps[0] * b / 1e6:.2f}M"
-            wall = f"{sum(secs) / len(secs) / 3600:.1f} h" + ("" if len(secs) == len(row.results) else
-                                                                f" ({len(secs)} of {len(row.results)} recorded)") \
-                if secs else "—"
+            wall = f"{sum(secs) / len(secs) / 3600:.1f} h" if secs else "—"
+            if secs and len(secs) < len(row.results):
+                wall += f" ({len(secs)} of {len(row.results)} recorded)"
             cells.setdefault((len(row.results), shape, samples, wall), []).append(SHORT.get(t, t))
         for (n, shape, samples, wall), tasks in cells.items():  # tasks that cost the same share a line
             lines.append(f"| ours: {_name(kind, variant)} ({scope}) | {', '.join(tasks)} | {n} | {shape} | {samples} "
