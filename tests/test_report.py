@@ -639,3 +639,47 @@ def test_each_stage1_and_lerobot_row_states_its_training_compute(tmp_path):
     assert "| StackCube | 2 | 30,000 x 64 | 1.92M | 2.0 h |" in next(l for l in rows if "flow-matching DiT" in l)
     paper = PROFILES["paper"]
     assert f"{paper.lerobot.steps:,} x {paper.lerobot.batch_size}" in section  # the paper's budgets beside ours
+
+
+def test_success_against_the_number_of_demonstrations_is_one_curve_per_recipe(tmp_path):
+    """Bases that differ only in their demo count (and the samples fitted to it) are one curve: test rows with their
+    interval, development studies per seed; a count another result of the same set records fills in an older
+    result's; another recipe, a recovery set or a curve's snapshot is not a point of it."""
+    root = tmp_path / "results"
+    for seed in (42, 43):  # test rows: 100 demos at the budget, 1,000 at 30k steps
+        r = _result("StackCube-v1", "full", [1, 0, 0, 0], [100, 800, 800, 800])
+        r["policy"].update(train_seed=seed, demo_hash="sha256:ship")
+        _write(root, f"base_cpu/StackCube-v1__full__s{seed}.json", r)
+        r = _result("StackCube-v1", "full", [1, 1, 1, 0], [100, 100, 100, 800])
+        r["policy"].update(train_seed=seed, demo_hash="sha256:k1", demos=1000, steps=30000, batch_size=32)
+        _write(root, f"base_cpu_demos1000/StackCube-v1__full__s{seed}.json", r)
+
+    def dev(name, successes, train_seed=42, **policy):
+        r = _result("LiftPegUpright-v1", "full", successes, [200] * len(successes))
+        r["policy"].update(train_seed=train_seed, **policy)
+        r["config"]["seed"] = 3_000_000
+        r["episodes"] = [dict(e, seed=e["seed"] + 2_000_000) for e in r["episodes"]]
+        _write(root, f"dev/stage1_LiftPegUpright_s42_e8/{name}.json", r)
+
+    dev("base", [1, 0, 0, 0], demo_hash="sha256:lship")  # made before counts were recorded: 100
+    dev("demos300_18k", [1, 1, 0, 0], demo_hash="sha256:l300", demos=300, steps=18000)
+    dev("demos300_s43", [1, 1, 1, 1], 43, demo_hash="sha256:l300", steps=18000)  # count unrecorded: from the set
+    dev("relative_state", [0, 0, 0, 0], demo_hash="sha256:lship", state_features="relative")  # another recipe
+    dev("rec", [1, 1, 1, 1], demo_hash="sha256:lrec", demos=400, recovery_demos=100, steps=18000)
+    dev("snapshot", [1, 1, 1, 1], demo_hash="sha256:l300", demos=300, steps=6000,
+        checkpoint="runs/dev/x/snapshots/step_0006000")
+    text = write_report(ReportConfig(results=root)).read_text()
+    curves = json.loads((root / "summary.json").read_text())["demo_curves"]
+    test, liftpeg = curves
+    assert (test["seeds"], test["task"], test["recipe"]) == ("test", "StackCube-v1", "the paper's recipe")
+    assert [(p["demos"], p["samples"], p["train_seeds"]) for p in test["points"]] == [
+        (100, 12000 * 32, [42, 43]), (1000, 30000 * 32, [42, 43])]
+    assert test["points"][0]["success_mean"] == 0.25 and test["points"][1]["success_mean"] == 0.75
+    assert (liftpeg["seeds"], liftpeg["task"]) == ("dev", "LiftPegUpright-v1")
+    assert [(p["demos"], p["train_seeds"], p["success_per_seed"]) for p in liftpeg["points"]] == [
+        (100, [42], [0.25]), (300, [42, 43], [0.5, 1.0])]
+    section = text.split("## Success against the number of demonstrations")[1].split("\n## ")[0]
+    assert "| test | SC-VLA (SPI) | the paper's recipe | StackCube | 100: 0.25 [" in section
+    assert ("| dev | SC-VLA (SPI) | the paper's recipe | LiftPegUpright | 100: 0.25 (s42; 384k) -> 300: 0.50 / 1.00 "
+            "(s42, s43; 576k) |") in section
+    assert (root / "figures" / "demo_curves.png").stat().st_size > 0

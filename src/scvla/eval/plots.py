@@ -83,3 +83,38 @@ def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, so
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     return out
+
+
+def plot_demo_curves(curves: list[dict], out: str | Path) -> Path:
+    """Success against demonstrations per task (`scvla.eval.rows.demo_curves`): one panel per task, one line per
+    curve through its points' mean success (log demo axis), each training seed's success as a dot; test-seed
+    curves solid, development-seed ones dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not curves:
+        raise ValueError("plot_demo_curves: no curves given")
+    tasks = list(dict.fromkeys(c["task"] for c in curves))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 4.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for c in (c for c in curves if c["task"] == task):
+            x = [p["demos"] for p in c["points"]]
+            line, = ax.plot(x, [p["success_mean"] for p in c["points"]], "-" if c["seeds"] == "test" else "--",
+                            marker="o", label=f"{c['seeds']}: {c['method']}, {c['recipe']}")
+            for p in c["points"]:
+                ax.scatter([p["demos"]] * len(p["success_per_seed"]), p["success_per_seed"], s=10, alpha=0.5,
+                           color=line.get_color())
+        ax.set(xscale="log", xlabel="demonstrations per task", ylabel="success rate", ylim=(-0.02, 1.02), title=task)
+        counts = sorted({p["demos"] for c in curves if c["task"] == task for p in c["points"]})
+        ax.set_xticks(counts, [f"{n:,}" for n in counts])
+        ax.minorticks_off()
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize="x-small")
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return out

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scvla import checks
-from scvla.eval.plots import curve_from_rows, plot_learning_curves
-from scvla.eval.rows import (CONTROLS, SHORT, TASKS, Row, Scope, collect_rows, comparisons, dev_comparisons,
-                             execute_of, fig6_groups, generalisation_gap, in_tables, is_final, load_results,
-                             period_note, recipe_comparisons, row_key, sorted_rows, summary, table8_comparisons)
+from scvla.eval.plots import curve_from_rows, plot_demo_curves, plot_learning_curves
+from scvla.eval.rows import (CONTROLS, SHORT, TASKS, Row, Scope, batch_of, collect_rows, comparisons, demo_curves,
+                             dev_comparisons, execute_of, fig6_groups, generalisation_gap, in_tables, is_final,
+                             load_results, period_note, recipe_comparisons, row_key, sorted_rows, summary, table8_comparisons)
 from scvla.io import atomic_path
 from scvla.profiles import PROFILES
 from scvla.runfolder.variants import LABELS as VARIANT_LABELS
@@ -215,18 +215,6 @@ def milestone_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
             "| method | task | seeds | milestones reached | success |", "|---|---|---|---|---|"] + lines
 
 
-def _batch_of(r: dict) -> tuple[int | None, bool]:
-    """A training's batch size and whether the result recorded it (results made before session 32 did not: their
-    named budget's batch, which every final row trained at, stands in)."""
-    pol = r["policy"]
-    if pol.get("batch_size") is not None:
-        return int(pol["batch_size"]), True
-    prof = PROFILES.get(pol.get("budget"))
-    if prof is None:
-        return None, False
-    return (prof.lerobot.batch_size if pol.get("kind") == "lerobot" else prof.base.batch_size), False
-
-
 def compute_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
     """What each Stage I and LeRobot row cost to train: optimiser steps x batch = samples seen, and the mean wall time
     of one training, beside the paper's budgets (issue 32: "report each row's training compute beside ours")."""
@@ -240,7 +228,7 @@ def compute_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
             if row is None:
                 continue
             steps = sorted({r["policy"].get("steps") for r in row.results if r["policy"].get("steps") is not None})
-            batches = {_batch_of(r) for r in row.results}
+            batches = {batch_of(r) for r in row.results}
             secs = [r["policy"]["train_seconds"] for r in row.results if r["policy"].get("train_seconds")]
             batch = {b for b, _ in batches}
             if len(steps) != 1 or len(batch) != 1 or None in batch:
@@ -269,6 +257,35 @@ def compute_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
             f"{paper.lerobot.batch_size} = {paper.lerobot.steps * paper.lerobot.batch_size / 1e6:.1f}M samples.", "",
             "| method | tasks | seeds | steps x batch | samples | wall time per training |",
             "|---|---|---|---|---|---|"] + lines
+
+
+def demo_curve_section(curves: list[dict], root: Path) -> list[str]:
+    """Success against the number of demonstrations per task (`demo_curves`), one line per curve, and its figure."""
+    if not curves:
+        return []
+    lines = ["", "## Success against the number of demonstrations (Stage I, beyond the paper's 100)", "",
+             "Bases whose recipe differs only in the number of demonstrations per task and in the training samples "
+             "fitted to them (steps x batch, in brackets). Test seeds: the tables' rows, mean over training seeds "
+             "[95% interval]; development seeds (3,000,000 on, recipe choices): each training seed's success, in "
+             "seed order. Whether a step up is an effect is read from the paired comparisons, not from this table.",
+             "", "| seeds | method | recipe | task | demos: success (samples) |", "|---|---|---|---|---|"]
+    for c in curves:
+        cells = []
+        for p in c["points"]:
+            samples = "?" if p["samples"] is None else f"{p['samples'] / 1e3:.0f}k"
+            if c["seeds"] == "test":
+                lo, hi = p["success_ci95"]
+                value = f"{p['success_mean']:.2f} [{lo:.2f}, {hi:.2f}] ({len(p['train_seeds'])} seeds, {samples})"
+            else:
+                per = " / ".join(f"{v:.2f}" for v in p["success_per_seed"])
+                value = f"{per} (s{', s'.join(map(str, p['train_seeds']))}; {samples})"
+            cells.append(f"{p['demos']:,}: {value}")
+        lines.append(f"| {c['seeds']} | {_name(c['kind'], c['variant'])} | {c['recipe']} | "
+                     f"{SHORT.get(c['task'], c['task'])} | {' -> '.join(cells)} |")
+    figure = root / "figures" / "demo_curves.png"
+    if figure.exists():
+        lines += ["", f"![]({figure.relative_to(root).as_posix()})"]
+    return lines + [""]
 
 
 FIG6_LABELS = VARIANT_LABELS
@@ -486,7 +503,10 @@ def write_report(cfg: ReportConfig) -> Path:
     table8 = [r for r in results if not in_tables(r)]
     results = [r for r in results if in_tables(r)]
     out = cfg.out_path()
+    curves = demo_curves(results)
     figures = write_figures(results, out.parent) + write_table8_figures(table8, out.parent)
+    if curves:
+        figures.append(plot_demo_curves(curves, out.parent / "figures" / "demo_curves.png"))
     dev = dev_comparisons(results)
     head = ("# Results\n\nGenerated by `scvla report` from the JSON files below (do not edit by hand). "
             "`cpu` budget: 12k Stage I steps of the 1.6M-parameter 128 x 4 DiT on 100 demos (the paper: 50k steps "
@@ -504,11 +524,12 @@ def write_report(cfg: ReportConfig) -> Path:
             "between seeds then) and are never compared with each other. Test seeds 1,000,000 on only; development "
             "seeds (3,000,000 on) choose recipes and are reported under `dev/`. Machine-readable: `summary.json`.\n\n")
     with atomic_path(out) as tmp:
-        sections = (table8_section(table8, out.parent) + gap_section(results) + diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
+        sections = (table8_section(table8, out.parent) + demo_curve_section(curves, out.parent) + gap_section(results)
+                    + diagnosis_section(cfg.results) + dev_section(cfg.results) + dev_comparison_section(dev)
                     + dev_milestone_section(results))
         tmp.write_text(head + build_tables(results) + "\n".join(sections))
     with atomic_path(out.parent / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary(results) | {"dev_comparisons": dev,
+        tmp.write_text(json.dumps(summary(results) | {"dev_comparisons": dev, "demo_curves": curves,
                                                        "oar_table8": table8_comparisons(table8)}, indent=2) + "\n")
     print(f"[report] {len(results)} result files, {len(figures)} figures -> {out} (+ summary.json)")
     return out

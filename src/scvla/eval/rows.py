@@ -511,6 +511,114 @@ def is_final(r: dict) -> bool:
     return cfg.get("states", "new") == "new" and seed_range(cfg.get("seed", TEST_SEED_START)) == "test"
 
 
+def demos_of(r: dict) -> int:
+    """Demonstrations per task a base was trained on, its recovery demos apart (unrecorded: the paper's 100)."""
+    pol = r["policy"]
+    return PAPER_DEMOS if pol.get("demos") is None else pol["demos"] - (pol.get("recovery_demos") or 0)
+
+
+def batch_of(r: dict) -> tuple[int | None, bool]:
+    """A training's batch size and whether the result recorded it (results made before session 32 did not: their
+    named budget's batch, which every final row trained at, stands in)."""
+    pol = r["policy"]
+    if pol.get("batch_size") is not None:
+        return int(pol["batch_size"]), True
+    prof = PROFILES.get(pol.get("budget"))
+    if prof is None:
+        return None, False
+    return (prof.lerobot.batch_size if pol.get("kind") == "lerobot" else prof.base.batch_size), False
+
+
+def samples_of(r: dict) -> int | None:
+    """Training samples seen (optimiser steps x batch; None: unrecorded)."""
+    batch, steps = batch_of(r)[0], r["policy"].get("steps")
+    return None if batch is None or steps is None else int(steps) * batch
+
+
+STAGE1_STUDY = "stage1_"  # results/dev/stage1_<task>_s<seed>[_e<period>]/: `scripts/dev_stage1.sh`'s studies
+
+
+def _counts_by_demo_set(results: list[dict]) -> dict[str, tuple[int, int]]:
+    """Demo hash -> (demonstrations per task, recovery demos among them), from the results that record the counts
+    (results made before session 21 record the set's hash only)."""
+    out = {}
+    for r in results:
+        pol = r["policy"]
+        if pol.get("demo_hash") and pol.get("demos") is not None:
+            out.setdefault(pol["demo_hash"], (pol["demos"], pol.get("recovery_demos") or 0))
+    return out
+
+
+def _with_counts(r: dict, counts: dict[str, tuple[int, int]]) -> dict:
+    """`r` with its demo counts filled in from another result on the same demo set, where it did not record them."""
+    pol = r["policy"]
+    if pol.get("demo_hash") not in counts or (pol.get("demos") is not None and "recovery_demos" in pol):
+        return r
+    demos, recovery = counts[pol["demo_hash"]]
+    return r | {"policy": pol | {"demos": demos} | ({"recovery_demos": recovery} if recovery else {})}
+
+
+def is_snapshot(r: dict) -> bool:
+    """An evaluation of a training's intermediate snapshot (`scvla curve`), not of the training's result."""
+    return Path(r["policy"].get("checkpoint") or "").parent.name == "snapshots"
+
+
+def demo_curves(results: list[dict]) -> list[dict]:
+    """Success against the number of demonstrations per task (issue 32: "learning curves over the number of
+    demonstrations, with compute scaled to fit them"): Stage I bases whose recipe differs only in that number and in
+    the training samples, one curve per (seed range, method, recipe, task) with two demo counts or more.
+
+    Test seeds: the tables' rows (`collect_rows`), mean over training seeds with its interval. Development seeds:
+    the Stage I studies (`scripts/dev_stage1.sh`: dev/stage1_<task>_s<seed>[_e<period>]/, each a training seed's
+    base beside its options), one evaluation per training seed and point; a point never pools demo sets (the set
+    with the most seeds is kept).
+    Recovery sets are their own recipe (`Scope` note "recovery")."""
+    counts = _counts_by_demo_set(results)
+    results = [_with_counts(r, counts) for r in results]
+    # (seed range, kind, variant, scope less demos, task) -> (demos, samples) -> demo hash -> train seed -> result
+    curves: dict[tuple, dict[tuple, dict]] = defaultdict(lambda: defaultdict(lambda: defaultdict(dict)))
+    for (kind, variant, scope), by_task in collect_rows(results).items():
+        if kind != "spi":
+            continue
+        for task, row in by_task.items():
+            for r in row.results:
+                point = curves[("test", kind, variant, scope.without("demos"), task)][(demos_of(r), samples_of(r))]
+                point[r["policy"].get("demo_hash")][seed_result(r).train_seed] = r
+    seen: set[tuple] = set()
+    for r in sorted(results, key=lambda r: r["_path"]):
+        cfg = r.get("config", {})
+        parts = Path(r["_path"]).parts
+        if (len(parts) != 3 or parts[0] != "dev" or not parts[1].startswith(STAGE1_STUDY)
+                or r["policy"].get("kind", "spi") != "spi" or cfg.get("states", "new") != "new" or is_snapshot(r)
+                or seed_range(cfg.get("seed", TEST_SEED_START)) != "dev"):
+            continue
+        same = (r["policy"].get("weights_hash") or r["_path"], cfg.get("seed"), r["summary"]["episodes"],
+                execute_of(r), cfg.get("gripper"), cfg.get("flow_noise"))
+        if same in seen:
+            continue
+        seen.add(same)
+        kind, variant, scope = row_key(r)
+        point = curves[("dev", kind, variant, scope.without("demos"), r["task"])][(demos_of(r), samples_of(r))]
+        point[r["policy"].get("demo_hash")].setdefault(seed_result(r).train_seed, r)
+    out = []
+    for (seeds, kind, variant, scope, task), points in sorted(curves.items(), key=lambda kv: (
+            kv[0][0] != "test", TASKS.index(kv[0][4]) if kv[0][4] in TASKS else 9, ROW_ORDER.get(kv[0][1:3], 9),
+            str(kv[0][3]))):
+        if len({d for d, _ in points}) < 2:
+            continue
+        pts = []
+        for (demos, samples), by_set in sorted(points.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0)):
+            demo_hash, by_seed = max(sorted(by_set.items(), key=lambda kv: str(kv[0])), key=lambda kv: len(kv[1]))
+            st = row_stats([seed_result(r) for _, r in sorted(by_seed.items())])
+            pts.append(dict(demos=demos, samples=samples, demo_hash=demo_hash, train_seeds=st["seeds"],
+                            episodes=st["episodes"], success_mean=st["success_mean"], success_ci95=st["success_ci95"],
+                            success_per_seed=st["success_per_seed"],
+                            sources=[r["_path"] for _, r in sorted(by_seed.items())]))
+        out.append(dict(seeds=seeds, method=name_of(kind, variant), kind=kind, variant=variant, scope=str(scope),
+                        recipe=scope.notes_text or "the paper's recipe", task=task, points=pts))
+    return out
+
+
 def generalisation_gap(results: list[dict]) -> list[dict]:
     """Every evaluation on a checkpoint's own demo states (`--states demos`) beside the same weights on new test
     states: success there minus success here is how much the policy memorises instead of generalising."""
