@@ -16,6 +16,6 @@ suffix=""; [ "$period" = 5 ] || suffix=_e$period  # the period-5 studies keep th
 dev=results/dev/execute_${task%-v*}_b${seed}${tag}${suffix}
 mkdir -p "$dev"
 ev() { out=$1; shift; [ -f "$out" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 \
-  --seed 3000000 --workers 1 --no-progress --out "$out" "$@"; }
+  --seed 3000000 --workers 1 --out "$out" "$@"; }
 ev "$dev/base.json" --execute "$period"
 if [ -n "${EXECUTE:-}" ]; then ev "$dev/${name}.json" --execute "$period" "$@"; else ev "$dev/${name}.json" "$@"; fi

@@ -10,6 +10,6 @@ base="$base_run/checkpoint"
 dev=results/dev/execute_${task%-v*}_b${seed}${tag}
 mkdir -p "$dev"
 run() { [ -f "$2" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 --seed 3000000 \
-  --execute "$1" --workers 1 --no-progress --out "$2"; }
+  --execute "$1" --workers 1 --out "$2"; }
 run 5 "$dev/base.json"
 for k in ${@:-2 8 16}; do run "$k" "$dev/execute_$k.json"; done

@@ -18,8 +18,8 @@ study=oar_${task%-v*}_b${seed}${tag}_e${period}
 dev=results/dev/$study
 mkdir -p "$dev"
 [ -f "$dev/base.json" ] || $bin/scvla eval --checkpoint "$base" --task "$task" --episodes 50 --seed 3000000 \
-  --execute "$period" --workers 1 --no-progress --out "$dev/base.json"
+  --execute "$period" --workers 1 --out "$dev/base.json"
 out="runs/dev/${study}_${name}"
-$bin/scvla train-residual --base "$base" --task "$task" --budget cpu --execute "$period" --out "$out" --no-progress "$@"
+$bin/scvla train-residual --base "$base" --task "$task" --budget cpu --execute "$period" --out "$out" "$@"
 $bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --workers 1 \
-  --no-progress --out "$dev/${name}.json"
+  --out "$dev/${name}.json"

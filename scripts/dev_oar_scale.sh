@@ -15,5 +15,5 @@ dev=results/dev/$study
 [ -d "$run" ] || { echo "$run is missing: run scripts/dev_oar.sh $task $seed $name first" >&2; exit 2; }
 for s in ${@:-0.01 0.02}; do
   [ -f "$dev/${name}_lam_eval_$s.json" ] || $bin/scvla eval --checkpoint "$run" --task "$task" --episodes 50 \
-    --seed 3000000 --workers 1 --no-progress --out "$dev/${name}_lam_eval_$s.json" --residual-scale "$s"
+    --seed 3000000 --workers 1 --out "$dev/${name}_lam_eval_$s.json" --residual-scale "$s"
 done

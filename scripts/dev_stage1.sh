@@ -21,12 +21,12 @@ part=${PART:-both}
 case $part in both|base|option) ;; *) echo "PART=$part: use base, option or leave it unset" >&2; exit 2;; esac
 if [ "$part" != option ] && [ ! -f "$dev/base.json" ]; then
   [ -f "$base/train_summary.json" ] || $bin/scvla train-base --task "$task" --policy.ablation full --budget cpu \
-    --seed "$seed" --no-progress
+    --seed "$seed"
   $bin/scvla eval --checkpoint "$base/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
-    --workers 1 --no-progress --out "$dev/base.json"
+    --workers 1 --out "$dev/base.json"
 fi
 [ "$part" = base ] && exit 0
 out="runs/dev/stage1_${task%-v*}_s${seed}${tag}_${name}"
-$bin/scvla train-base --task "$task" --budget cpu --seed "$seed" --out "$out" --no-progress "$@"
+$bin/scvla train-base --task "$task" --budget cpu --seed "$seed" --out "$out" "$@"
 $bin/scvla eval --checkpoint "$out/checkpoint" --task "$task" --episodes 50 --seed 3000000 --execute "$period" \
-  --workers 1 --no-progress --out "$dev/${name}.json"
+  --workers 1 --out "$dev/${name}.json"

@@ -13,4 +13,4 @@ esac
 run=runs/lerobot/${task}__${short}__s42__$((steps / 1000))k  # apart from the cpu-budget run of the same seed
 $bin/scvla train-lerobot --task "$task" --policy "$policy" --budget cpu --steps "$steps" --save-every 2000 \
   --out "$run" --no-progress
-$bin/scvla curve --run "$run" --task "$task" --every "$every" --episodes 50 --workers 1 --no-progress
+$bin/scvla curve --run "$run" --task "$task" --every "$every" --episodes 50 --workers 1

@@ -1,5 +1,6 @@
 """`scvla.runtime`: threads that fit the free cores, ManiSkill's harmless warnings dropped (only those)."""
 
+import io
 import logging
 import os
 
@@ -50,13 +51,26 @@ def test_only_the_known_harmless_maniskill_warnings_are_dropped():
     assert seen == ["something else went wrong"]
 
 
-def test_no_progress_bar_into_a_log_file(monkeypatch):
-    class NotATerminal:
+def test_into_a_log_file_progress_is_a_plain_line_a_minute_and_none_without_the_flag(monkeypatch):
+    class Log(io.StringIO):
         def isatty(self):
             return False
 
-    monkeypatch.setattr("sys.stderr", NotATerminal())
-    assert runtime.show_progress(True) is False and runtime.show_progress(False) is False
+    log = Log()
+    monkeypatch.setattr("sys.stderr", log)
+    bar = runtime.progress_bar(300, "train-base", initial=100)
+    for _ in range(200):
+        bar.update(1)  # well inside LOG_EVERY_S: no line until the end
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) == 2, lines
+    assert lines[0].startswith("train-base:  33%") and "100/300" in lines[0] and "300/300" in lines[1]
+    quiet = Log()
+    monkeypatch.setattr("sys.stderr", quiet)
+    for bar in (runtime.progress_bar(5, "eval", progress=False), runtime.progress_bar(5, "eval", enabled=False)):
+        bar.update(5)
+        bar.close()
+    assert quiet.getvalue() == ""
 
 
 

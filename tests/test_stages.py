@@ -167,8 +167,8 @@ except KeyboardInterrupt:
 
 
 def test_progress_bars_change_what_runs_not_the_stage_keys(tmp_path):
-    """--progress turns a stage's --no-progress into --progress when it runs alone on the terminal; the key hashes
-    the argv as defined, so a pipeline cached without bars stays cached with them."""
+    """--progress turns a stage's --no-progress into --progress (a bar on the terminal, lines into a stage's log);
+    the key hashes the argv as defined, so a pipeline cached without bars stays cached with them."""
     s = Stage("t", ["train-base", "--seed", "1", "--no-progress"], [tmp_path / "x"])
     assign_keys([s])
     key = s.key
@@ -176,6 +176,6 @@ def test_progress_bars_change_what_runs_not_the_stage_keys(tmp_path):
     shown = StageRunner(tmp_path / "b.json", progress=True)
     assert quiet.argv_to_run(s, None) == s.argv
     assert shown.argv_to_run(s, None) == ["train-base", "--seed", "1", "--progress"]
-    assert shown.argv_to_run(s, tmp_path / "log") == s.argv  # several at a time, into log files: no bars
+    assert shown.argv_to_run(s, tmp_path / "log") == shown.argv_to_run(s, None)  # into a log: a line a minute
     assign_keys([s])
     assert s.key == key and s.argv[-1] == "--no-progress"

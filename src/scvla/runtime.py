@@ -2,7 +2,7 @@
 
     threads_for(requested)  torch threads: `requested`, or (0) the cores free to this process now
     quiet_maniskill()       drop ManiSkill's known-harmless warnings (and only those)
-    show_progress(flag)     progress bars only where someone watches: the flag, and stderr a terminal
+    progress_bar(...)       a progress bar on a terminal, one plain line a minute into a log file
     resolve_device(name)    `--device auto|cpu|cuda` as a torch.device, or one line saying why not
     check_resume_device     a run resumes on the kind of device it started on
     worker_context()        how worker processes start: a fork of a server that imported torch and ManiSkill once
@@ -72,9 +72,38 @@ def quiet_maniskill() -> None:
     warnings.filterwarnings("ignore", message="The 'warn' method is deprecated", category=DeprecationWarning)
 
 
-def show_progress(flag: bool) -> bool:
-    """A progress bar redraws with carriage returns: into a log file it is thousands of lines of noise."""
-    return flag and sys.stderr.isatty()
+LOG_EVERY_S = 60.0
+"""Seconds between a progress line and the next where stderr is a log file (a background run's)."""
+
+
+class _Lines:
+    """A stream for tqdm that writes each redraw as its own line: a bar redraws with carriage returns, which in a
+    log file read as one endless line."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        text = text.replace("\r", "").strip("\n")
+        if text.strip():
+            self.stream.write(text + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+def progress_bar(total: int, desc: str, initial: int = 0, progress: bool = True, enabled: bool = True):
+    """A tqdm bar of `total` steps: the usual bar where stderr is a terminal; into a log file (stderr redirected,
+    as a background run's is) the same line with its rate and time left, once every LOG_EVERY_S seconds and at the
+    end; none with `--no-progress` (`progress` False) or where `enabled` is False (a DDP rank other than 0)."""
+    from tqdm import tqdm
+
+    if not (progress and enabled):
+        return tqdm(total=total, initial=initial, disable=True)
+    if sys.stderr.isatty():
+        return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, desc=desc, file=_Lines(sys.stderr), mininterval=LOG_EVERY_S,
+                ascii=True)
 
 
 Device = Literal["auto", "cpu", "cuda"]

@@ -29,7 +29,7 @@ from typing import Literal
 import h5py
 import numpy as np
 
-from scvla.runtime import show_progress
+from scvla.runtime import progress_bar
 from scvla.data.format import (
     CONTROL_MODE,
     FORMAT_VERSION,
@@ -413,10 +413,7 @@ def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWork
     t_start = time.time()
 
     if len(successes) < cfg.num:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.num, initial=min(len(successes), cfg.num), desc=f"demos {cfg.task}",
-                   disable=not show_progress(progress), dynamic_ncols=True)
+        bar = progress_bar(cfg.num, f"demos {cfg.task}", min(len(successes), cfg.num), progress)
         todo = (s for s in range(cfg.seed_start, cfg.seed_start + max_attempts) if s not in attempts)
         ctx = mp.get_context("spawn")
         per_seed_process = None if _fork_per_seed(cfg) else 1  # see _run_seed
@@ -446,7 +443,8 @@ def make_demos(cfg: DemoConfig, progress: bool = True, worker_cls: type[DemoWork
                     successes.append(res["seed"])
                     bar.update(1 if len(successes) <= cfg.num else 0)
                 n_att = len(attempts)
-                bar.set_postfix(ok=f"{len(successes)}/{n_att}", planner=f"{sum(r['planned'] for r in attempts.values())}/{n_att}")
+                bar.set_postfix(ok=f"{len(successes)}/{n_att}", refresh=False,
+                                planner=f"{sum(r['planned'] for r in attempts.values())}/{n_att}")
                 while submit():
                     pass
         bar.close()

@@ -23,7 +23,7 @@ from typing import Iterator
 import numpy as np
 
 from scvla import checks
-from scvla.runtime import Device, resolve_device, show_progress, worker_context
+from scvla.runtime import Device, progress_bar, resolve_device, worker_context
 from scvla.checkpoint import weights_hash
 from scvla.data.format import MANIFEST_FILE
 from scvla.data.targets import delta_state
@@ -181,8 +181,6 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
              seeds: list[int] | None = None, journal: EpisodeJournal | None = None) -> tuple[dict, list[dict]]:
     """Run `episodes` episodes with seeds seed, seed + 1, ... (or the given `seeds`); returns (summary, records).
     With a `journal`, the episodes an interrupted run of the same evaluation finished are kept, not run again."""
-    from tqdm import tqdm
-
     seeds = list(range(seed, seed + episodes)) if seeds is None else list(seeds)
     episodes = len(seeds)
     kept = journal.load(seeds) if journal is not None else {}
@@ -190,8 +188,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
     todo = [s for s in seeds if s not in kept]
     if kept:
         print(f"[eval] resuming: {len(kept)} of {episodes} episodes kept from {journal.path}")
-    bar = tqdm(total=episodes, initial=len(records), desc=f"eval {env_cfg.task}",
-               disable=not show_progress(progress), dynamic_ncols=True)
+    bar = progress_bar(episodes, f"eval {env_cfg.task}", len(records), progress)
     args = (spec, env_cfg, execute, ds_horizon)
     workers = min(workers, len(todo))  # a worker with no episode would only import and build an env (~7 s)
     results = (_episodes(*args, todo) if workers == 1 else _from_workers(args, todo, workers) if workers > 1
@@ -203,7 +200,7 @@ def evaluate(spec: PolicySpec, env_cfg: EnvConfig, episodes: int, seed: int, exe
                 journal.append(rec)
             bar.update(1)
             ok = sum(r["success"] for r in records)
-            bar.set_postfix(success=f"{ok}/{len(records)}")
+            bar.set_postfix(success=f"{ok}/{len(records)}", refresh=False)
     finally:
         bar.close()
         results.close()  # stops the worker processes

@@ -63,7 +63,7 @@ class PipelineConfig:
     dry_run: bool = False
     """Print the stages and whether each is cached, then stop."""
     progress: bool = True
-    """Progress bars of the stages, where they run one at a time on a terminal (their stage keys and cached
+    """Progress of the stages: a bar on a terminal, a line a minute into a log file (their stage keys and cached
     results do not depend on it: stages are recorded with --no-progress)."""
 
     def __post_init__(self):

@@ -100,7 +100,7 @@ class ReproduceConfig:
     jobs: int = 1
     """Stages run at once (one torch thread each); with > 1 each stage logs to runs/reproduce_<profile>/logs/."""
     progress: bool = True
-    """Progress bars of the stages, where they run one at a time on a terminal (their stage keys and cached
+    """Progress of the stages: a bar on a terminal, a line a minute into a log file (their stage keys and cached
     results do not depend on it: stages are recorded with --no-progress)."""
     dry_run: bool = False
     """Print every stage with its state (done / todo / changed) and stop."""

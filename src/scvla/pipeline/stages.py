@@ -121,7 +121,7 @@ class StageRunner:
         self.adopt = adopt
         self.env = env
         self.program = program or [sys.executable, "-m", "scvla.cli"]  # tests pass a stand-in
-        self.progress = progress  # stages are defined with --no-progress; one at a time on a terminal: bars on
+        self.progress = progress  # stages are defined with --no-progress; with it on: a bar, or lines in a log
         self.state = self._load()
 
     def _load(self) -> dict:
@@ -201,9 +201,10 @@ class StageRunner:
             self.state.pop(s.name, None)
 
     def argv_to_run(self, s: Stage, log: Path | None) -> list[str]:
-        """The stage's argv as it runs: its --no-progress turned into --progress where bars can be seen (the key
-        hashes the argv as defined, so a cached stage stays cached either way)."""
-        if not self.progress or log is not None:
+        """The stage's argv as it runs: its --no-progress turned into --progress where progress is on (a bar on the
+        terminal, or, several stages at a time, a line a minute into each stage's log: `runtime.progress_bar`); the
+        key hashes the argv as defined, so a cached stage stays cached either way."""
+        if not self.progress:
             return list(s.argv)
         return ["--progress" if a == "--no-progress" else a for a in s.argv]
 

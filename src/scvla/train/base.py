@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.runtime import Device, check_resume_device, resolve_device, show_progress, threads_for
+from scvla.runtime import Device, check_resume_device, progress_bar, resolve_device, threads_for
 from scvla.provenance import code_version
 from scvla.checkpoint import (checkpoint_exists, dataclass_dict, load_train_state, load_weights, read_meta,
                               save_checkpoint, with_defaults)
@@ -405,10 +405,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
             print(f"[train-base] {', '.join(tasks)}: {len(train_idx)} train / {len(val_idx)} val frames, "
                   f"{meta_base['num_parameters'] / 1e6:.2f}M parameters, {steps} steps x batch {batch_size}, "
                   f"{world} process(es) -> {run}")
-    from tqdm import tqdm
-
-    bar = tqdm(total=steps, initial=start, desc="train-base", disable=not (show_progress(cfg.progress) and rank == 0),
-               dynamic_ncols=True)
+    bar = progress_bar(steps, "train-base", start, cfg.progress, enabled=rank == 0)
     model.train()
     eval_model = ema.module if ema is not None else model  # what validation, checkpoints and evaluation use
     per_rank = batch_size // world
@@ -431,7 +428,7 @@ def train_base(cfg: TrainBaseConfig) -> Path:
             if done_steps % 25 == 0 or done_steps == steps:
                 vals = {k: float(v.detach()) for k, v in losses.items()}
                 bar.set_postfix(loss=f"{vals['loss']:.4f}", fm=f"{vals['fm']:.4f}", prog=f"{vals['prog']:.4f}",
-                                ds=f"{vals['ds']:.4f}")
+                                ds=f"{vals['ds']:.4f}", refresh=False)
                 for k, v in vals.items():
                     writer.add_scalar(f"losses/{k}", v, done_steps)
                 writer.add_scalar("charts/lr", sched.get_last_lr()[0], done_steps)

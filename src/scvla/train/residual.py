@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from scvla import checks
-from scvla.runtime import Device, check_resume_device, resolve_device, show_progress, threads_for
+from scvla.runtime import Device, check_resume_device, progress_bar, resolve_device, threads_for
 from scvla.checkpoint import (checkpoint_exists, load_train_state, read_meta, require, save_checkpoint, weights_hash,
                               with_defaults)
 from scvla.runfolder.checkpoint_info import SPI_BASE, describe
@@ -393,13 +393,10 @@ class OnlineRefinement:
                                         self.rb.state_dict(), device=str(self.agent.device))
 
     def open_logs(self, resumed: bool) -> None:
-        from tqdm import tqdm
-
         self.start = self.step
         self.log = RunLog(self.cfg.run_dir(), self.start, resumed)
         self.venv = VectorEnv(self.env_cfg, self.n)
-        self.bar = tqdm(total=self.sac.schedule.total_steps, initial=self.start, desc="train-residual",
-                        disable=not show_progress(self.cfg.progress), dynamic_ncols=True)
+        self.bar = progress_bar(self.sac.schedule.total_steps, "train-residual", self.start, self.cfg.progress)
         self.next_log = self.step + self.sac.algo.training_freq
         self.t0, self.eval_seconds, self.sps = time.time(), 0.0, 0.0
 
