@@ -14,9 +14,9 @@ Groups (`--only`):
                with a constant guidance weight, next to the full OAR run (Fig. 6)
     baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
                isolated LeRobot venv: `make lerobot-env`), evaluated by the same harness (Tables 1 and 2)
-    demos1000  (named only; beyond the paper's data) StackCube: SPI and the plain DiT on 1,000 demonstrations with
-               relative state features, 30k steps (the recipe development seeds chose, docs/development.md), three
-               seeds each, into results/base_<profile>_relative_demos1000/; the demos are planned here
+    demos1000  (named only; beyond the paper's data) each task's recipe in DATA_GROUPS (StackCube: SPI and the
+               plain DiT on 1,000 demonstrations with relative state features, 30k steps, as development seeds
+               chose, docs/development.md), three seeds each, into results/base_<profile>_relative_demos1000/; the demos are planned here
                (data/demos_1000, ~20 min of two workers)
     demos1000_hist2  (named only; beyond the paper) the demos1000 rows with a two-frame state history
                (`--data.obs-history 2`, frames 8 steps apart), into results/base_<profile>_relative_hist2_demos1000/
@@ -64,19 +64,35 @@ PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
 do `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data) and `table8` (long)."""
-# Beyond the paper's data (issue 32): the Stage I recipe development seeds chose for StackCube (docs/development.md,
-# "Relative state features on 1,000 demos"): 1,000 demos per task, relative state features, and the steps that fit
-# them on this machine (30k x 32: 2.5x the cpu budget's samples for 10x the demos; the paper profile keeps its 50k).
+# Beyond the paper's data (issue 32): per group, the Stage I recipe development seeds chose for each task it covers
+# (docs/development.md): the demos per task, the state features, the state history and the recovery demos. The
+# trainings fit the larger sets with more steps on this machine (DEMOS1000_STEPS; the paper profile keeps its 50k).
+
+
+@dataclass(frozen=True)
+class DataRecipe:
+    """A Stage I recipe beyond the paper's data: `demos` per task in data/demos_<demos>, `features`
+    (`--data.state-features`), `history` state frames (`--data.obs-history`), and, with `recovery`, that many
+    recovery demos after the set (`scvla demos --recover-from`: the failures of this recipe's SPI seed
+    RECOVERY_FROM_SEED without them, rolled out from seeds from RECOVERY_SEED_START)."""
+
+    demos: int
+    features: str = "raw"
+    history: int = 1
+    recovery: int | None = None
+
+
 DEMOS1000 = 1000
-DEMOS1000_TASKS = ("StackCube-v1",)
-DEMOS1000_STEPS = {"cpu": 30_000}
-DEMOS1000_FEATURES = "relative"
-# ... and the same with two state frames (development seeds, docs/development.md "A state history").
-DEMOS1000_HISTORY = 2
-# ... and the same on the 1,000 demos followed by recovery demos from one of those bases' failures (development seeds,
-# docs/development.md "Recovery demos"): the policy of SPI seed 43, rolled out from seeds past the 1,000-demo set's
-# (which used seeds 0..1023), hands over to the planner where it loses the cube or stops.
+DEMOS1000_STEPS = {"cpu": 30_000}  # 2.5x the cpu budget's samples for 10x the demos
+# StackCube: "Relative state features on 1,000 demos", then "A state history", then "Recovery demos" (the policy of
+# SPI seed 43, from seeds past the 1,000-demo set's, which used seeds 0..1023, hands over to the planner where it
+# loses the cube or stops).
 RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
+DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
+    "demos1000": {"StackCube-v1": DataRecipe(DEMOS1000, "relative")},
+    "demos1000_hist2": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2)},
+    "demos1000_rec": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2, recovery=RECOVERY_DEMOS)},
+}
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
@@ -305,16 +321,12 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for seed in prof.seeds:
                     eval_base(t, "no_both", seed=seed, features="relative")
                     eval_base(t, "full", seed=seed, features="relative")
-            elif group in ("demos1000", "demos1000_hist2") and t in DEMOS1000_TASKS:  # beyond the paper's data
-                history = DEMOS1000_HISTORY if group == "demos1000_hist2" else 1
+            elif group in DATA_GROUPS and t in DATA_GROUPS[group]:  # beyond the paper's data
+                r = DATA_GROUPS[group][t]
                 for ablation in ("full", "no_both"):  # SPI's seeds first
                     for seed in prof.seeds:
-                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000, history=history)
-            elif group == "demos1000_rec" and t in DEMOS1000_TASKS:  # beyond the paper's data
-                for ablation in ("full", "no_both"):
-                    for seed in prof.seeds:
-                        eval_base(t, ablation, seed=seed, features=DEMOS1000_FEATURES, num=DEMOS1000,
-                                  history=DEMOS1000_HISTORY, recovery=RECOVERY_DEMOS)
+                        eval_base(t, ablation, seed=seed, features=r.features, num=r.demos, history=r.history,
+                                  recovery=r.recovery)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
