@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -147,8 +148,10 @@ def test_resume_continues_exactly(place_sphere_demos, tmp_path):
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
         assert ka == kb
         torch.testing.assert_close(va, vb, rtol=0, atol=0)
-    # A finished run is not re-trained; another config in the same folder is refused.
+    # A finished run is not re-trained, nor is a copy of it in another folder; another config there is refused.
     assert train_base(_tiny_cfg(place_sphere_demos, out_b, steps=40)) == resumed
+    shutil.copytree(out_b, tmp_path / "copied")
+    assert train_base(_tiny_cfg(place_sphere_demos, tmp_path / "copied", steps=40)) == tmp_path / "copied" / "checkpoint"
     with pytest.raises(ScvlaError, match="another config"):
         train_base(_tiny_cfg(place_sphere_demos, out_b, steps=41))
 

@@ -222,7 +222,7 @@ def test_the_1000_demo_group_trains_on_its_own_set_in_its_own_folders_and_adopts
                                                                                                monkeypatch):
     """`--only demos1000` (beyond the paper's data): its demos, trainings and rows never share a path with the
     paper's 100-demo ones, and an earlier row is adopted only if it trained on the 1,000-demo set here."""
-    from scvla.pipeline.reproduce import DEMOS1000_STEPS
+    from scvla.pipeline.reproduce import DEMOS_STEPS
 
     monkeypatch.chdir(tmp_path)
     stages = build_plan(ReproduceConfig(only=("demos1000",)))
@@ -233,7 +233,7 @@ def test_the_1000_demo_group_trains_on_its_own_set_in_its_own_folders_and_adopts
     evals = [s for s in stages if s.argv[0] == "eval"]
     assert [s.name.split("/")[2:4] for s in evals] == [[a, f"s{k}"] for a in ("full", "no_both") for k in (42, 43, 44)]
     train = by["train-base/StackCube-v1/no_both/s43/relative/demos1000"]
-    steps = DEMOS1000_STEPS["cpu"]
+    steps = DEMOS_STEPS["cpu"][1000]
     for flag, value in (("--data-root", "data/demos_1000"), ("--steps", str(steps)),
                         ("--data.state-features", "relative"), ("--policy.ablation", "no_both"),
                         ("--out", "runs/base/StackCube-v1__no_both__s43__relative__demos1000")):
@@ -300,3 +300,25 @@ def test_the_recovery_group_makes_its_set_from_the_history_base_of_seed_43_and_t
     assert "policy.recovery_demos" not in by["eval-base/StackCube-v1/no_both/s44/relative/hist2/demos1000"].expect
     assert len({tuple(s.outputs) for s in by.values()}) == len(by)
     assert not [s for s in build_plan(ReproduceConfig(only=("demos1000_hist2",))) if "rec" in s.name]
+
+
+def test_each_data_group_trains_its_tasks_recipe_at_the_steps_fitted_to_its_demo_count(tmp_path, monkeypatch):
+    """A group beyond the paper's data plans only the tasks its recipe was chosen on, each training at the steps
+    DEMOS_STEPS fits to the demo count (300 demos: 18k; 1,000: 30k), into folders named by the count."""
+    from scvla.pipeline.reproduce import DATA_GROUPS, DEMOS_STEPS
+
+    monkeypatch.chdir(tmp_path)
+    for group, recipes in DATA_GROUPS.items():
+        stages = build_plan(ReproduceConfig(only=(group,)))
+        trained = {s.argv[s.argv.index("--task") + 1] for s in stages if s.argv[0] == "train-base"}
+        assert set(recipes) <= trained, group  # (a recovery set also trains the recipe without it)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("demos300",)))}
+    train = by["train-base/LiftPegUpright-v1/no_both/s44/demos300"]
+    for flag, value in (("--data-root", "data/demos_300"), ("--steps", str(DEMOS_STEPS["cpu"][300])),
+                        ("--out", "runs/base/LiftPegUpright-v1__no_both__s44__demos300")):
+        assert train.argv[train.argv.index(flag) + 1] == value
+    assert "--data.state-features" not in train.argv and DEMOS_STEPS["cpu"][300] == 18_000
+    ev = by["eval-base/LiftPegUpright-v1/no_both/s44/demos300"]
+    assert ev.outputs == [Path("results/base_cpu_demos300/LiftPegUpright-v1__no_both__s44.json")]
+    assert ev.expect["policy.demos"] == 300 and ev.expect["policy.steps"] == 18_000
+    assert not [n for n in by if "StackCube" in n or "/relative" in n]

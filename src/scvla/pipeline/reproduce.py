@@ -14,10 +14,13 @@ Groups (`--only`):
                with a constant guidance weight, next to the full OAR run (Fig. 6)
     baselines  per task: LeRobot's Diffusion Policy and ACT (state mode, `scvla train-lerobot`, in the
                isolated LeRobot venv: `make lerobot-env`), evaluated by the same harness (Tables 1 and 2)
+    demos300   (named only; beyond the paper's data) LiftPegUpright: SPI and the plain DiT on 300 demonstrations
+               (the shipped 100 and 200 more planned here), raw state, 18k steps, three seeds each, into
+               results/base_<profile>_demos300/
     demos1000  (named only; beyond the paper's data) each task's recipe in DATA_GROUPS (StackCube: SPI and the
                plain DiT on 1,000 demonstrations with relative state features, 30k steps, as development seeds
-               chose, docs/development.md), three seeds each, into results/base_<profile>_relative_demos1000/; the demos are planned here
-               (data/demos_1000, ~20 min of two workers)
+               chose, docs/development.md), three seeds each, into results/base_<profile>_relative_demos1000/;
+               the demos are planned here (data/demos_1000, ~20 min of two workers)
     demos1000_hist2  (named only; beyond the paper) the demos1000 rows with a two-frame state history
                (`--data.obs-history 2`, frames 8 steps apart), into results/base_<profile>_relative_hist2_demos1000/
     demos1000_rec  (named only; beyond the paper) the demos1000_hist2 rows on the 1,000 demos followed by 200
@@ -58,15 +61,15 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos1000", "demos1000_hist2",
-          "demos1000_rec", "table8")
+GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos300", "demos1000",
+          "demos1000_hist2", "demos1000_rec", "table8")
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
-do `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data) and `table8` (long)."""
+do `demos300`, `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data) and `table8` (long)."""
 # Beyond the paper's data (issue 32): per group, the Stage I recipe development seeds chose for each task it covers
 # (docs/development.md): the demos per task, the state features, the state history and the recovery demos. The
-# trainings fit the larger sets with more steps on this machine (DEMOS1000_STEPS; the paper profile keeps its 50k).
+# trainings fit the larger sets with more steps on this machine (DEMOS_STEPS; the paper profile keeps its 50k).
 
 
 @dataclass(frozen=True)
@@ -83,12 +86,18 @@ class DataRecipe:
 
 
 DEMOS1000 = 1000
-DEMOS1000_STEPS = {"cpu": 30_000}  # 2.5x the cpu budget's samples for 10x the demos
+# Stage I steps x 32 per demo count on this machine: 300 demos 18k (~8 passes over their ~70k frames; 100 demos at
+# the budget's 12k make ~16), 1,000 demos 30k (2.5x the budget's samples for 10x the demos).
+DEMOS_STEPS = {"cpu": {300: 18_000, DEMOS1000: 30_000}}
 # StackCube: "Relative state features on 1,000 demos", then "A state history", then "Recovery demos" (the policy of
 # SPI seed 43, from seeds past the 1,000-demo set's, which used seeds 0..1023, hands over to the planner where it
 # loses the cube or stops).
 RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
 DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
+    # LiftPegUpright: 300 demos (the shipped 100 + 200 planned here) on ManiSkill's raw state (relative features broke
+    # its grasp), shown on development seeds: 0.46 / 0.60 -> 0.86 / 0.86, +0.33 [+0.19, +0.48] (seeds 42, 43;
+    # results/dev/comparison_liftpeg_demos300_s33.json).
+    "demos300": {"LiftPegUpright-v1": DataRecipe(300)},
     "demos1000": {"StackCube-v1": DataRecipe(DEMOS1000, "relative")},
     "demos1000_hist2": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2)},
     "demos1000_rec": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2, recovery=RECOVERY_DEMOS)},
@@ -107,10 +116,10 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos1000",
+    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos300", "demos1000",
                         "demos1000_hist2", "demos1000_rec", "table8"], ...] = PAPER_GROUPS
-    """Groups of runs to include (default: the paper's; `relative`, `demos1000`, `demos1000_hist2` and `demos1000_rec`
-    are beyond the paper, `table8` a long run)."""
+    """Groups of runs to include (default: the paper's; `relative`, `demos300`, `demos1000`, `demos1000_hist2` and
+    `demos1000_rec` are beyond the paper, `table8` a long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -192,7 +201,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
 
     def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None,
              history: int = 1, recovery: int | None = None) -> str:
-        """A Stage I training; with `num`, on data/demos_<num> for DEMOS1000_STEPS, in its own run folder; with
+        """A Stage I training; with `num`, on data/demos_<num> for DEMOS_STEPS, in its own run folder; with
         `history` > 1, on that many state frames (`--data.obs-history`); with `recovery`, on that set followed by
         that many recovery demos (`recovery_demos`)."""
         needs = ([recovery_demos(t, num, recovery, features, history)] if recovery else
@@ -216,7 +225,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 + ("" if num is None else f"/demos{num}") + ("" if not recovery else f"rec{recovery}"))
 
     def steps_for(num: int | None) -> int:
-        return base_steps if num is None else DEMOS1000_STEPS.get(cfg.profile, base_steps)
+        return base_steps if num is None else DEMOS_STEPS.get(cfg.profile, {}).get(num, base_steps)
 
     def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw",
                   num: int | None = None, history: int = 1, recovery: int | None = None) -> None:

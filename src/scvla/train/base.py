@@ -244,13 +244,14 @@ def validate(model: SPIPolicyModel, ds: DemoDataset, val_idx: np.ndarray, n: int
 
 
 def _comparable(record: dict | None) -> dict | None:
-    """A run's identity: its config without the switches that don't change the result; options the run predates
-    count at their defaults (what it ran with), so adding an option never strands a run in progress."""
+    """A run's identity: its config without the switches that don't change the result (its folder among them: a run
+    moved or copied to another `--out` is the same run there); options the run predates count at their defaults
+    (what it ran with), so adding an option never strands a run in progress."""
     if record is None:
         return None
     defaults = json.loads(json.dumps(dataclass_dict(TrainBaseConfig()), default=str))
     cfg = {k: v for k, v in with_defaults(record["cfg"], defaults).items()
-           if k not in ("progress", "resume", "num_threads", "snapshot_every", "device")}
+           if k not in ("progress", "resume", "num_threads", "snapshot_every", "device", "out")}
     # The noise a run trains with, however it was recorded: `--state-noise 0.1` and a budget default of 0.1 are the
     # same run.
     budget = dict(record.get("budget") or {}, state_noise=recorded_state_noise(record))
