@@ -50,6 +50,18 @@ def curve_from_rows(rows: list[list[float]], source: str = "train", window: int 
     return dict(env_step=step, success_rate=success, length=length)
 
 
+def _save(fig, out: str | Path, dpi: int) -> Path:
+    """Lay `fig` out, write it as a PNG at `out` (atomically) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return out
+
+
 def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, source: str = "train", window: int = 20,
                          from_step: int = 0, title: str | None = None,
                          ylabels: tuple[str, str] | None = None) -> Path:
@@ -77,12 +89,7 @@ def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, so
     ax_s.legend(loc="best", fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    return out
+    return _save(fig, out, dpi=120)
 
 
 def plot_demo_curves(curves: list[dict], out: str | Path) -> Path:
@@ -112,9 +119,4 @@ def plot_demo_curves(curves: list[dict], out: str | Path) -> Path:
         ax.minorticks_off()
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize="x-small")
-    fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return out
+    return _save(fig, out, dpi=110)
