@@ -47,7 +47,7 @@ import json
 import shlex
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from scvla.data.shipped import shipped_folder, shipped_hash
 from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
@@ -61,8 +61,9 @@ from scvla.rl.config import TABLE8
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
-GROUPS = ("table1", "fig6", "table3", "baselines", "multitask", "relative", "demos300", "demos1000",
-          "demos1000_hist2", "demos1000_rec", "table8")
+Group = Literal["table1", "fig6", "table3", "baselines", "multitask", "relative", "demos300", "demos1000",
+                "demos1000_hist2", "demos1000_rec", "table8"]
+GROUPS: tuple[str, ...] = get_args(Group)  # in run order; `--only` takes the same names (tyro reads the Literal)
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
@@ -116,8 +117,7 @@ class ReproduceConfig:
 
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
-    only: tuple[Literal["table1", "table3", "multitask", "fig6", "baselines", "relative", "demos300", "demos1000",
-                        "demos1000_hist2", "demos1000_rec", "table8"], ...] = PAPER_GROUPS
+    only: tuple[Group, ...] = PAPER_GROUPS
     """Groups of runs to include (default: the paper's; `relative`, `demos300`, `demos1000`, `demos1000_hist2` and
     `demos1000_rec` are beyond the paper, `table8` a long run)."""
     tasks: str = "all"
