@@ -683,3 +683,26 @@ def test_success_against_the_number_of_demonstrations_is_one_curve_per_recipe(tm
     assert ("| dev | SC-VLA (SPI) | the paper's recipe | LiftPegUpright | 100: 0.25 (s42; 384k) -> 300: 0.50 / 1.00 "
             "(s42, s43; 576k) |") in section
     assert (root / "figures" / "demo_curves.png").stat().st_size > 0
+
+
+def test_an_ablation_the_papers_recipe_alone_has_is_not_refused_on_a_recipe_beyond_it(tmp_path):
+    """Table 3's ablations run on the paper's recipe only: a 300-demo SPI row without a w/o-ds row is not a stale
+    comparison to re-make, while a row under a stale setting (another execution period) still says so."""
+    root = tmp_path / "results"
+    for folder, extra in (("base_cpu", {}), ("base_cpu_demos300", dict(demos=300))):
+        r = _result("LiftPegUpright-v1", "full", [1] * 8 + [0] * 2, [100] * 10)
+        r["policy"] |= dict(train_seed=42, demo_hash="sha256:" + folder, **extra)
+        _write(root, f"{folder}/LiftPegUpright-v1__full__s42.json", r)
+    ablated = _result("LiftPegUpright-v1", "no_ds", [1] * 5 + [0] * 5, [100] * 10)
+    ablated["policy"] |= dict(train_seed=42, demo_hash="sha256:base_cpu")
+    _write(root, "base_cpu/LiftPegUpright-v1__no_ds__s42.json", ablated)
+    write_report(ReportConfig(results=root))
+    summary = json.loads((root / "summary.json").read_text())
+    assert [c["a"] for c in summary["comparisons"] if c["b"] == "spi/no_ds"] == ["spi/full"]  # the paper's scope
+    assert not [x for x in summary["refused"] if "no_ds" in x], summary["refused"]
+    stale = dict(ablated, config=dict(ablated["config"], execute=SPI_EXECUTE - 3))  # only under an older period
+    _write(root, "base_cpu/LiftPegUpright-v1__no_ds__s42.json", stale)
+    write_report(ReportConfig(results=root))
+    refused = json.loads((root / "summary.json").read_text())["refused"]
+    assert [x for x in refused if "vs spi/no_ds" in x and "(cpu profile)" in x and "re-makes" in x], refused
+    assert not [x for x in refused if "vs spi/no_ds" in x and "300 demos" in x], refused

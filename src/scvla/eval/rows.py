@@ -333,6 +333,13 @@ def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult],
     return keep, mismatch
 
 
+RECIPE_NOTES = ("features", "history", "demos", "recovery")  # the Stage I recipes beyond the paper's (`_recipe_notes`)
+
+
+def _beyond_paper_recipe(scope: Scope) -> bool:
+    return any(scope.note(what) for what in RECIPE_NOTES)
+
+
 def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str]]:
     """The paired comparisons of COMPARISONS, and why each impossible one was refused."""
     out, refused = [], []
@@ -349,9 +356,13 @@ def comparisons(rows: dict[tuple, dict[str, Row]]) -> tuple[list[dict], list[str
             for task in TASKS:
                 ra, rb = by_task.get(task), other.get(task)
                 label = f"{name_of(*a)} vs {name_of(*b)} on {SHORT[task]} ({setting.replace(' budget', ' profile')})"
-                elsewhere = sorted(st.notes_text or "today's"
-                                   for (k, v, st), rows_b in by_kv.items()
-                                   if (k, v) == b and st != scope and task in rows_b and st.budget == scope.budget)
+                scopes_b = [st for (k, v, st), rows_b in by_kv.items()
+                            if (k, v) == b and st != scope and task in rows_b and st.budget == scope.budget]
+                # A beyond-the-paper recipe trains SPI and the plain DiT only: an ablation that exists only on the
+                # paper's recipe is not a stale row of this one, so there is nothing to refuse or re-make.
+                if _beyond_paper_recipe(scope) and not any(map(_beyond_paper_recipe, scopes_b)):
+                    scopes_b = []
+                elsewhere = sorted(st.notes_text or "today's" for st in scopes_b)
                 if ra is not None and rb is None and elsewhere:
                     refused.append(f"{label}: {name_of(*b)} has rows only under other settings "
                                    f"({'; '.join(elsewhere)}; `scvla reproduce` re-makes the stale rows)")
