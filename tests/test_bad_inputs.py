@@ -93,6 +93,7 @@ CASES: dict[str, Case] = {
     "train-base-budget-choice": Case(f"{TB} --budget huge", "--budget", usage=True),
     "train-base-policy-depth-0": Case(f"{TB} --policy.depth 0", "--policy.depth 0"),
     "train-base-policy-width-odd": Case(f"{TB} --policy.width 33", "--policy.width 33"),
+    "train-base-policy-dropout-1": Case(f"{TB} --policy.dropout 1", "--policy.dropout 1.0"),
     "train-base-policy-preset": Case(f"{TB} --policy.dit-preset huge", "--policy.dit-preset 'huge' is unknown"),
     "train-base-action-horizon-0": Case(f"{TB} --data.action-horizon 0", "--data.action-horizon 0"),
     # train-base: data and paths

@@ -258,6 +258,32 @@ def test_the_budget_names_the_model(place_sphere_demos, tmp_path):
     assert PolicyConfig().dit_config().width == 128  # outside training: the cpu preset
 
 
+def test_dropout_overrides_the_preset_and_is_active_in_training_only():
+    from scvla.bench.model_bench import _synthetic_normalizer
+
+    assert PolicyConfig().dit_config().dropout == 0.0 and PolicyConfig(dit_preset="paper").dit_config().dropout == 0.2
+    assert PolicyConfig(dit_preset="tiny", dropout=0.5).dit_config().dropout == 0.5
+    b, d = 4, 12
+    batch = {"observation.state": torch.randn(b, d), "observation.proprio": torch.randn(b, 8),
+             "action": torch.randn(b, 16, 7), "action_mask": torch.ones(b, 16), "progress": torch.rand(b, 1),
+             "delta_state": torch.randn(b, 7)}
+    plain = SPIPolicyModel(PolicyConfig(dit_preset="tiny"), _synthetic_normalizer(d), ["x"])
+    dropped = SPIPolicyModel(PolicyConfig(dit_preset="tiny", dropout=0.5), _synthetic_normalizer(d), ["x"])
+    with torch.no_grad():  # adaLN-Zero gates start at zero, which would hide every block's output
+        for w in plain.parameters():
+            w.add_(0.1 * torch.randn_like(w))
+    dropped.load_state_dict(plain.state_dict())  # the same weights: dropout has none
+
+    def loss(model, train: bool) -> float:
+        model.train(train)
+        torch.manual_seed(0)  # the same flow draws for both models
+        return model.loss(batch)["loss"].item()
+
+    assert loss(plain, False) == loss(dropped, False)  # evaluation: no dropout
+    assert loss(plain, True) != loss(dropped, True)  # training: dropout on
+
+
+
 def test_device_cpu_trains_evaluates_and_serves_what_no_flag_does(place_sphere_demos, tmp_path, monkeypatch):
     """Without CUDA, `--device auto` (no flag) is the CPU: `--device cpu` gives the same weights, chunks and served
     replies, and the records name the device that ran."""

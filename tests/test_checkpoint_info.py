@@ -15,6 +15,7 @@ from scvla.data.normalize import Stats
 from scvla.errors import ScvlaError
 from scvla.eval.rollout import checkpoint_record
 from scvla.policies.loading import load_model
+from scvla.models.dit import DIT_PRESETS
 from scvla.models.policy_config import PolicyConfig
 from scvla.policies.spi import SPIPolicyModel
 
@@ -66,6 +67,9 @@ def test_spi_base_is_described_and_loads(spi_ckpt):
     assert info.spi.batch_size == 8 and info.spi.instructions == ["place the sphere"]
     record = checkpoint_record(info)  # what an evaluation result states about the training: its compute too
     assert (record["steps"], record["batch_size"], record["train_seconds"]) == (40, 8, 12.5)
+    tiny = DIT_PRESETS["tiny"]  # and the model it trained, so a row of another size or regularisation is its own
+    assert record["model"] == dict(width=tiny.width, depth=tiny.depth, dropout=tiny.dropout)
+    assert record["weight_decay"] is None  # this train config does not name it
     assert info.spi.normalizer.to_dict() == _normalizer().to_dict()
     model, same = load_model(spi_ckpt)
     assert model.cfg == info.spi.policy and same.trained == info.trained

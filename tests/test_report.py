@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from scvla.models.dit import DIT_PRESETS
 from scvla.eval.report import ReportConfig, write_report
 from scvla.eval.rows import fig6_groups, load_results, row_key
 from scvla.policies.base import SPI_EXECUTE
@@ -706,3 +707,27 @@ def test_an_ablation_the_papers_recipe_alone_has_is_not_refused_on_a_recipe_beyo
     refused = json.loads((root / "summary.json").read_text())["refused"]
     assert [x for x in refused if "vs spi/no_ds" in x and "(cpu profile)" in x and "re-makes" in x], refused
     assert not [x for x in refused if "vs spi/no_ds" in x and "300 demos" in x], refused
+
+
+def test_a_base_of_another_size_or_regularisation_is_its_own_row_compared_with_its_twin(tmp_path):
+    """A wider DiT, or dropout / weight decay, is another recipe: kept apart from the budget's rows, paired with them."""
+    root = tmp_path / "results"
+    cpu = DIT_PRESETS["cpu"]
+    recipes = {"": ({}, [1] * 4 + [0] * 6),  # older results record neither: the preset at the default
+               "_drop": (dict(model=dict(width=cpu.width, depth=cpu.depth, dropout=0.1), weight_decay=0.01), [1] * 8 + [0] * 2),
+               "_wide": (dict(model=dict(width=256, depth=cpu.depth, dropout=cpu.dropout)), [1] * 6 + [0] * 4)}
+    for seed in (42, 43):
+        for suffix, (extra, wins) in recipes.items():
+            r = _result("StackCube-v1", "full", wins, [100] * 10)
+            r["policy"] |= dict(train_seed=seed, demo_hash="sha256:x", **extra)
+            _write(root, f"base_cpu{suffix}/StackCube-v1__full__s{seed}.json", r)
+    text = write_report(ReportConfig(results=root)).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    rows = {r["scope"]: r["success_mean"] for r in summary["rows"] if r["method"] == "spi"}
+    assert rows == {"per-task, cpu budget": 0.4,  # three rows, none pooled with another
+                    "per-task, cpu budget, dropout 0.1, weight decay 0.01": 0.8,
+                    "per-task, cpu budget, DiT 256 x 4 (the budget's: 128 x 4)": 0.6}, rows
+    assert "dropout 0.1, weight decay 0.01" in text and "DiT 256 x 4 (the budget's: 128 x 4)" in text
+    claims = {c["claim"]: c["diff"] for c in summary["comparisons"]}
+    assert claims["dropout 0.1, weight decay 0.01 beats the budget's regularisation (beyond the paper)"] == pytest.approx(0.4)
+    assert claims["DiT 256 x 4 beats the budget's model (beyond the paper)"] == pytest.approx(0.2)

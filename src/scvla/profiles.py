@@ -156,6 +156,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
     ),
 )}
 NAMES = tuple(PROFILES)
+STAGE1_WEIGHT_DECAY = 1e-5  # AdamW's on Stage I weights (`train-base --weight-decay`); rows name a run that changed it
 
 
 def get_profile(name: str) -> Profile:
@@ -165,4 +166,4 @@ def get_profile(name: str) -> Profile:
 
 
 __all__ = ["NAMES", "PROFILES", "BaseBudget", "Budget", "LeRobotBudget", "Profile", "ReproduceSettings", "ResidualBudget",
-           "get_profile"]
+           "STAGE1_WEIGHT_DECAY", "get_profile"]

@@ -441,12 +441,14 @@ def checkpoint_record(info: CheckpointInfo) -> dict:
                     residual_scale_eval=res.scale(), train_code=t.code, tasks=info.tasks,
                     batch_size=res.sac.get("batch_size"), learner=res.train_cfg.get("learner", "sync"),
                     curves=training_curves(info.folder.parent))
+    dit = info.spi.policy.dit_config()
     return dict(kind="spi", checkpoint=ckpt, ablation=info.spi.policy.ablation, train_seed=t.seed,
                 demo_hash=t.demo_hash, demos=t.demos, recovery_demos=t.recovery_demos, weights=info.spi.weights,
                 weights_hash=weights_hash(info.folder), steps=t.step, batch_size=info.spi.batch_size,
                 train_seconds=t.seconds, budget=t.budget, state_noise=info.spi.state_noise,
                 state_features=info.spi.normalizer.state_features, obs_history=info.spi.normalizer.obs_history,
-                history_stride=info.spi.normalizer.history_stride, train_code=t.code, tasks=info.tasks)
+                history_stride=info.spi.normalizer.history_stride, train_code=t.code, tasks=info.tasks,
+                model=dict(width=dit.width, depth=dit.depth, dropout=dit.dropout), weight_decay=info.spi.weight_decay)
 
 
 def save_video(spec: PolicySpec, env_cfg: EnvConfig, seed: int, execute: int, path: Path,

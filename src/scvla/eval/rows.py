@@ -17,7 +17,8 @@ from pathlib import Path
 from scvla.data.shipped import shipped_hash
 from scvla.eval.compare import SeedResult, paired_comparison, paired_length, row_stats, verdict
 from scvla.policies.base import RESIDUAL_DIRECTIONS, SPI_EXECUTE
-from scvla.profiles import PROFILES
+from scvla.models.dit import DIT_PRESETS
+from scvla.profiles import PROFILES, STAGE1_WEIGHT_DECAY
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, REFERENCE_GUIDANCE
 from scvla.seeds import TEST_SEED_START, seed_range
 
@@ -84,8 +85,9 @@ def history_note(pol: dict) -> str:
 def _recipe_notes(r: dict) -> list[tuple[str, str]]:
     """The Stage I recipe of a base (or a residual's base) where it is not the paper's: its state features
     (`--data.state-features`), its state history (`--data.obs-history`), its number of demonstrations per task, and
-    a state noise other than its budget's today. Rows of such a recipe are their own, compared only with rows of
-    the same recipe (and each with its paper-recipe twin, `recipe_comparisons`)."""
+    a state noise other than its budget's today; for a base, also another DiT size or regularisation than its
+    budget's (`_model_notes`). Rows of such a recipe are their own, compared only with rows of the same recipe (and
+    each with its paper-recipe twin, `recipe_comparisons`)."""
     pol = r["policy"]
     residual = pol.get("kind") == "residual"
     features = pol.get("base_state_features" if residual else "state_features") or "raw"
@@ -100,6 +102,26 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
     default = profile.base.state_noise if profile is not None else 0.0
     if noise != default:
         notes.append(("state_noise", ", no state noise" if noise == 0 else f", state noise {noise:g}"))
+    if not residual and profile is not None:
+        notes += _model_notes(pol, DIT_PRESETS[profile.dit_preset])
+    return notes
+
+
+def _model_notes(pol: dict, preset) -> list[tuple[str, str]]:
+    """Another DiT size than the budget's preset, or other regularisation (dropout, weight decay): its own row.
+    Results made before these were recorded trained the preset at the default weight decay."""
+    model = pol.get("model") or {}
+    notes = []
+    width, depth = model.get("width", preset.width), model.get("depth", preset.depth)
+    if (width, depth) != (preset.width, preset.depth):
+        notes.append(("model", f", DiT {width} x {depth} (the budget's: {preset.width} x {preset.depth})"))
+    reg = []
+    if model.get("dropout", preset.dropout) != preset.dropout:
+        reg.append(f"dropout {model['dropout']:g}")
+    if pol.get("weight_decay", STAGE1_WEIGHT_DECAY) not in (None, STAGE1_WEIGHT_DECAY):
+        reg.append(f"weight decay {pol['weight_decay']:g}")
+    if reg:
+        notes.append(("regularisation", ", " + ", ".join(reg)))
     return notes
 
 
@@ -107,7 +129,8 @@ def _recipe_notes(r: dict) -> list[tuple[str, str]]:
 class Scope:
     """Where a row's method stands, beyond its kind and variant: the task scope ("per-task" or "multi-task"), the
     budget, and one note per setting that makes it another method, as `(what, text)` pairs: `what` names the
-    setting (rl_steps, lerobot_steps, guidance, execute, features, history, demos, recovery, state_noise, gripper, flow_noise),
+    setting (rl_steps, lerobot_steps, guidance, execute, features, history, demos, recovery, state_noise, model,
+    regularisation, gripper, flow_noise),
     `text` is how tables print it (", 1,000 demos (beyond the paper's data)"). A scope without notes is the paper's
     protocol at that budget. Tables print `str(scope)`; code asks for a note by name, never by parsing the text."""
 
@@ -333,7 +356,7 @@ def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult],
     return keep, mismatch
 
 
-RECIPE_NOTES = ("features", "history", "demos", "recovery")  # the Stage I recipes beyond the paper's (`_recipe_notes`)
+RECIPE_NOTES = ("features", "history", "demos", "recovery", "model", "regularisation")  # the Stage I recipes beyond the paper's (`_recipe_notes`)
 
 
 def _beyond_paper_recipe(scope: Scope) -> bool:
@@ -395,7 +418,9 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
       sets differ by design; the pairs are the same training seeds on the same test episodes;
     - a row with a state history against its twin on one state frame, on the same demo set: what the history buys;
     - a relative-state row against its twin on ManiSkill's raw state, on the same demo set: what the observation
-      design buys (not asked of a row on other demos, whose data twin says more)."""
+      design buys (not asked of a row on other demos, whose data twin says more);
+    - a row on another DiT size, or with other regularisation, against its twin on the budget's: what capacity or
+      regularisation buys, on the same demo set."""
     out = []
     for (kind, variant, scope), by_task in sorted(rows.items()):
         def twin(what: str) -> dict[str, Row]:
@@ -423,6 +448,11 @@ def recipe_comparisons(rows: dict[tuple, dict[str, Row]]) -> list[dict]:
             what = features.removeprefix(", ").split(" state")[0]
             _pair_twins(out, kind, variant, scope, by_task, twin("features"), same_demos=True, a=f" {what} state",
                         b=" raw state", claim=f"{what} state features beat ManiSkill's raw state (beyond the paper)")
+        for note, b in (("model", " on the budget's DiT"), ("regularisation", " without it")):
+            if text := scope.note(note):
+                what = text.removeprefix(", ").split(" (")[0]
+                _pair_twins(out, kind, variant, scope, by_task, twin(note), same_demos=True, a=f" with {what}", b=b,
+                            claim=f"{what} beats the budget's {note} (beyond the paper)")
     return out
 
 

@@ -37,6 +37,8 @@ class PolicyConfig:
     """Override the preset's number of blocks."""
     width: int | None = None
     """Override the preset's width (obs token size follows)."""
+    dropout: float | None = None
+    """Override the preset's dropout (attention and MLP outputs, training only; 'cpu' has none, 'paper' 0.2)."""
     obs_encoders: tuple[str, ...] = ("state",)
     """Observation token sources: any of 'state', 'rgb', 'language'."""
     state_tokens: int = 4
@@ -56,6 +58,8 @@ class PolicyConfig:
                              "state, rgb, language")
         checks.at_least("--policy.depth", self.depth, 1)
         checks.at_least("--policy.width", self.width, 1)
+        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
+            raise ScvlaError(f"--policy.dropout {self.dropout}: use a probability in [0, 1)")
         checks.at_least("--policy.state-tokens", self.state_tokens, 1)
         checks.at_least("--policy.num-views", self.num_views, 1)
         checks.at_least("--policy.lambda-prog", self.lambda_prog, 0.0)
@@ -67,7 +71,7 @@ class PolicyConfig:
             raise ScvlaError(msg) from None
 
     def dit_config(self, state_dim: int = 8) -> DiTConfig:
-        over = {k: v for k, v in dict(depth=self.depth, width=self.width).items() if v is not None}
+        over = {k: v for k, v in dict(depth=self.depth, width=self.width, dropout=self.dropout).items() if v is not None}
         if "width" in over:
             over["obs_token_dim"] = over["width"]
         use_p, use_ds = ABLATIONS[self.ablation]

@@ -72,6 +72,8 @@ class SPIBaseInfo:
     """Stage I batch size (training samples = step x batch_size; its wall time is `Provenance.seconds`)."""
     state_noise: float = 0.0
     """Std of the state-noise augmentation it trained with (`TrainBaseConfig.state_noise`; unrecorded: none)."""
+    weight_decay: float | None = None
+    """AdamW weight decay it trained with (`TrainBaseConfig.weight_decay`; None: unrecorded)."""
 
 
 @dataclass(frozen=True)
@@ -200,7 +202,7 @@ def _spi_base(folder: Path, meta: dict) -> SPIBaseInfo:
     train_config = meta.get("train_config") or {}
     budget = train_config.get("budget") or {}
     return SPIBaseInfo(policy, normalizer, meta["instructions"], meta.get("weights", "raw"), budget.get("batch_size"),
-                       recorded_state_noise(train_config))
+                       recorded_state_noise(train_config), (train_config.get("cfg") or {}).get("weight_decay"))
 
 
 def recorded_state_noise(train_config: dict) -> float:

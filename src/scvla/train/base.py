@@ -34,7 +34,7 @@ from scvla.envs.tasks import resolve_tasks
 from scvla.errors import ScvlaError
 from scvla.io import write_json_atomic
 from scvla.policies.spi import PolicyConfig, SPIPolicyModel
-from scvla.profiles import PROFILES, Budget
+from scvla.profiles import PROFILES, STAGE1_WEIGHT_DECAY, Budget
 
 
 
@@ -55,7 +55,7 @@ class TrainBaseConfig:
     batch_size: int | None = None
     """Override the budget's (global) batch size."""
     lr: float = 1e-4
-    weight_decay: float = 1e-5
+    weight_decay: float = STAGE1_WEIGHT_DECAY
     warmup_frac: float = 0.05
     """Linear warm-up fraction of the cosine schedule."""
     seed: int = 42
