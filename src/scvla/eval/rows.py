@@ -356,7 +356,8 @@ def _refining_the_evaluated_weights(ra: Row, rb: Row) -> tuple[list[SeedResult],
     return keep, mismatch
 
 
-RECIPE_NOTES = ("features", "history", "demos", "recovery", "model", "regularisation")  # the Stage I recipes beyond the paper's (`_recipe_notes`)
+# The notes of a Stage I recipe beyond the paper's (`_recipe_notes`).
+RECIPE_NOTES = ("features", "history", "demos", "recovery", "model", "regularisation")
 
 
 def _beyond_paper_recipe(scope: Scope) -> bool:

@@ -71,7 +71,8 @@ class PolicyConfig:
             raise ScvlaError(msg) from None
 
     def dit_config(self, state_dim: int = 8) -> DiTConfig:
-        over = {k: v for k, v in dict(depth=self.depth, width=self.width, dropout=self.dropout).items() if v is not None}
+        over = dict(depth=self.depth, width=self.width, dropout=self.dropout)
+        over = {k: v for k, v in over.items() if v is not None}
         if "width" in over:
             over["obs_token_dim"] = over["width"]
         use_p, use_ds = ABLATIONS[self.ablation]
