@@ -8,6 +8,8 @@
 # every session is its own group and `nice` orders processes only inside one, so a plain `nice -n 19` job in its own
 # session still takes an equal share from a job in another. Measured: two LOW Stage I trainings beside a Table 8 run
 # (`--learner async`, learner-bound) left it at 53-55 env steps/s against 55 alone, and took ~0.9 core between them.
+# The same grouping halves a multi-process job: `scvla reproduce --jobs 2`'s two stages share its session, so beside
+# one other background job they got one core between them (50% each, measured s34); start the other LOW=1.
 set -euo pipefail
 if [ $# -lt 2 ]; then
   echo "usage: [LOW=1] scripts/background.sh LOG CMD... (got $# argument(s))" >&2
