@@ -724,6 +724,8 @@ def test_a_base_of_another_size_or_regularisation_is_its_own_row_compared_with_i
     text = write_report(ReportConfig(results=root)).read_text()
     summary = json.loads((root / "summary.json").read_text())
     rows = {r["scope"]: r["success_mean"] for r in summary["rows"] if r["method"] == "spi"}
+    settings = [r["settings"] for r in summary["rows"] if r["method"] == "spi"]
+    assert {} in settings and {"regularisation": "dropout 0.1, weight decay 0.01"} in settings  # a row, machine-readable
     assert rows == {"per-task, cpu budget": 0.4,  # three rows, none pooled with another
                     "per-task, cpu budget, dropout 0.1, weight decay 0.01": 0.8,
                     "per-task, cpu budget, DiT 256 x 4 (the budget's: 128 x 4)": 0.6}, rows

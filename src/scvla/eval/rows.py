@@ -486,6 +486,8 @@ def summary(results: list[dict]) -> dict:
             st = row.stats()
             out_rows.append(dict(method=method_of(kind, variant), variant=variant or "full", task=task,
                                  profile=row.results[0]["policy"].get("budget") or "?", scope=str(scope),
+                                 # what makes the row another method than the paper's, by setting (filterable)
+                                 settings={what: text.removeprefix(", ") for what, text in scope.notes},
                                  seeds=st["seeds"], episodes=st["episodes"], success_mean=st["success_mean"],
                                  success_ci95=st["success_ci95"], success_per_seed=st["success_per_seed"],
                                  length_mean=st["length_mean"], milestones_reached=row.milestones(),
