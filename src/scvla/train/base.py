@@ -382,7 +382,8 @@ def train_base(cfg: TrainBaseConfig) -> Path:
     def save(step: int, done: bool) -> None:
         gens = gather_generators()
         if rank == 0:
-            seconds = round(prev_seconds + time.time() - t0, 1)
+            # Milliseconds: a fast host trains a short snapshot interval in under 0.05 s, which 0.1 s rounding records as 0.
+            seconds = round(prev_seconds + time.time() - t0, 3)
             state = dict(step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(), generators=gens,
                          train_seconds=seconds)
             meta = dict(meta_base, step=step, done=done, train_seconds=seconds)
