@@ -302,6 +302,24 @@ def test_the_recovery_group_makes_its_set_from_the_history_base_of_seed_43_and_t
     assert not [s for s in build_plan(ReproduceConfig(only=("demos1000_hist2",))) if "rec" in s.name]
 
 
+def test_liftpeg_recovery_rows_train_on_raw_state_from_its_own_seed_start(tmp_path, monkeypatch):
+    """LiftPegUpright's recovery set (s36 pre-registration): the seed-43 SPI base on its raw-state 1,000 demos,
+    rolled out from seed 1100 (its 1,000 used seeds up to 1074), and raw-state one-frame rows in their own folders."""
+    monkeypatch.chdir(tmp_path)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("demos1000_rec",), tasks="LiftPegUpright-v1"))}
+    rec = by["demos/LiftPegUpright-v1/1000rec200"]
+    assert rec.needs == ["demos/LiftPegUpright-v1/1000", "train-base/LiftPegUpright-v1/full/s43/demos1000"]
+    for flag, value in (("--seed-start", "1100"), ("--recover-base", "data/demos_1000/LiftPegUpright-v1"),
+                        ("--recover-from", "runs/base/LiftPegUpright-v1__full__s43__demos1000/checkpoint")):
+        assert rec.argv[rec.argv.index(flag) + 1] == value
+    train = by["train-base/LiftPegUpright-v1/full/s42/demos1000rec200"]
+    assert "--data.state-features" not in train.argv and "--data.obs-history" not in train.argv
+    assert train.argv[train.argv.index("--out") + 1] == "runs/base/LiftPegUpright-v1__full__s42__demos1000rec200"
+    ev = by["eval-base/LiftPegUpright-v1/no_both/s44/demos1000rec200"]
+    assert ev.outputs == [Path("results/base_cpu_demos1000_rec200/LiftPegUpright-v1__no_both__s44.json")]
+    assert not any(s.argv[0] == "eval" and "StackCube" in s.name for s in by.values())
+
+
 def test_each_data_group_trains_its_tasks_recipe_at_the_steps_fitted_to_its_demo_count(tmp_path, monkeypatch):
     """A group beyond the paper's data plans only the tasks its recipe was chosen on, each training at the steps
     DEMOS_STEPS fits to the demo count (300 demos: 18k; 1,000: 30k), into folders named by the count."""

@@ -26,6 +26,8 @@ Groups (`--only`):
     demos1000_rec  (named only; beyond the paper) the demos1000_hist2 rows on the 1,000 demos followed by 200
                recovery demos (`scvla demos --recover-from`: DAgger with the planner as the expert, from the
                failures of demos1000_hist2's SPI seed 43), into results/base_<profile>_relative_hist2_demos1000_rec200/
+               (StackCube); LiftPegUpright: its raw-state 1,000 demos and 200 recovery demos from its seed-43 SPI base,
+               one frame, into results/base_<profile>_demos1000_rec200/
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -78,12 +80,13 @@ class DataRecipe:
     """A Stage I recipe beyond the paper's data: `demos` per task in data/demos_<demos>, `features`
     (`--data.state-features`), `history` state frames (`--data.obs-history`), and, with `recovery`, that many
     recovery demos after the set (`scvla demos --recover-from`: the failures of this recipe's SPI seed
-    RECOVERY_FROM_SEED without them, rolled out from seeds from RECOVERY_SEED_START)."""
+    RECOVERY_FROM_SEED without them, rolled out from seeds from `recovery_seed_start`, past the set's own)."""
 
     demos: int
     features: str = "raw"
     history: int = 1
     recovery: int | None = None
+    recovery_seed_start: int = 1024  # RECOVERY_SEED_START: past StackCube's 1,000-demo set
 
 
 DEMOS1000 = 1000
@@ -92,7 +95,7 @@ DEMOS1000 = 1000
 DEMOS_STEPS = {"cpu": {300: 18_000, DEMOS1000: 30_000}}
 # StackCube: "Relative state features on 1,000 demos", then "A state history", then "Recovery demos" (the policy of
 # SPI seed 43, from seeds past the 1,000-demo set's, which used seeds 0..1023, hands over to the planner where it
-# loses the cube or stops).
+# loses the cube or stops). LiftPegUpright's 1,000 used seeds 0..1074; its recovery rollouts start at 1100.
 RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
 DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
     # LiftPegUpright: 300 demos (the shipped 100 + 200 planned here) on ManiSkill's raw state (relative features broke
@@ -101,7 +104,11 @@ DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
     "demos300": {"LiftPegUpright-v1": DataRecipe(300)},
     "demos1000": {"StackCube-v1": DataRecipe(DEMOS1000, "relative")},
     "demos1000_hist2": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2)},
-    "demos1000_rec": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2, recovery=RECOVERY_DEMOS)},
+    # LiftPegUpright: the 1,000 on raw state (1,000 = 300 on development seeds, 0.84 / 0.84 against 0.86 / 0.86) and
+    # 200 recovery demos, the highest development point (0.88 / 0.92; against the 1,000 +0.06 [-0.02, +0.14], not
+    # shown): chosen by results/dev/preregistration_2026-12-24_s36_liftpeg_final_row.md, a selection, not an effect.
+    "demos1000_rec": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2, recovery=RECOVERY_DEMOS),
+                      "LiftPegUpright-v1": DataRecipe(DEMOS1000, recovery=RECOVERY_DEMOS, recovery_seed_start=1100)},
 }
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
@@ -187,24 +194,24 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   [folder / "manifest.json"], owned=False))
         return f"demos/{t}/{num}"
 
-    def recovery_demos(t: str, num: int, recovery: int, features: str, history: int) -> str:
+    def recovery_demos(t: str, num: int, recovery: int, features: str, history: int, seed_start: int) -> str:
         """`recovery` recovery demos after the `num`-demo set, from the failures of the SPI base of seed
-        RECOVERY_FROM_SEED trained on that set with the same recipe."""
+        RECOVERY_FROM_SEED trained on that set with the same recipe, rolled out from seeds from `seed_start`."""
         policy = base(t, "full", RECOVERY_FROM_SEED, features, num, history)
         ckpt = base_run_dir(t, "full", RECOVERY_FROM_SEED, noise, features, num, obs_history=history) / "checkpoint"
         folder = demo_root(num, recovery) / t
         name = f"demos/{t}/{num}rec{recovery}"
         add(Stage(name, ["demos", "--task", t, "--num", str(recovery), "--recover-from", str(ckpt), "--recover-base",
-                         str(demo_root(num) / t), "--seed-start", str(RECOVERY_SEED_START), "--out", str(folder)],
+                         str(demo_root(num) / t), "--seed-start", str(seed_start), "--out", str(folder)],
                   [folder / "manifest.json"], needs=[demos(t, num), policy], owned=False))
         return name
 
     def base(t: str, ablation: str, seed: int = 42, features: str = "raw", num: int | None = None,
-             history: int = 1, recovery: int | None = None) -> str:
+             history: int = 1, recovery: int | None = None, recovery_seed_start: int = RECOVERY_SEED_START) -> str:
         """A Stage I training; with `num`, on data/demos_<num> for DEMOS_STEPS, in its own run folder; with
         `history` > 1, on that many state frames (`--data.obs-history`); with `recovery`, on that set followed by
         that many recovery demos (`recovery_demos`)."""
-        needs = ([recovery_demos(t, num, recovery, features, history)] if recovery else
+        needs = ([recovery_demos(t, num, recovery, features, history, recovery_seed_start)] if recovery else
                  [demos(x, num) for x in (PAPER_TASK_SPECS if t == "all" else [t])])
         run = base_run_dir(t, ablation, seed, noise, features, num, obs_history=history, recovery=recovery)
         name = f"train-base/{t}/{ablation}/s{seed}" + recipe_suffix(features, num, history, recovery)
@@ -228,8 +235,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         return base_steps if num is None else DEMOS_STEPS.get(cfg.profile, {}).get(num, base_steps)
 
     def eval_base(t: str, ablation: str, on: str | None = None, seed: int = 42, features: str = "raw",
-                  num: int | None = None, history: int = 1, recovery: int | None = None) -> None:
-        trained = base(t, ablation, seed, features, num, history, recovery)
+                  num: int | None = None, history: int = 1, recovery: int | None = None,
+                  recovery_seed_start: int = RECOVERY_SEED_START) -> None:
+        trained = base(t, ablation, seed, features, num, history, recovery, recovery_seed_start)
         on = on or t
         tag = ("" if features == "raw" else f"_{features}") + ("" if history == 1 else f"_hist{history}")
         folder = Path(f"{res_base}{tag}" + ("" if num is None else f"_demos{num}")
@@ -335,7 +343,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                 for ablation in ("full", "no_both"):  # SPI's seeds first
                     for seed in prof.seeds:
                         eval_base(t, ablation, seed=seed, features=r.features, num=r.demos, history=r.history,
-                                  recovery=r.recovery)
+                                  recovery=r.recovery, recovery_seed_start=r.recovery_seed_start)
         if group == "multitask":
             for ablation in ("full", "no_both"):
                 for t in PAPER_TASK_SPECS:
