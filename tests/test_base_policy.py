@@ -231,6 +231,10 @@ def test_learning_curve_from_snapshots(place_sphere_demos, tmp_path):
     data = json.loads((out / "curve.json").read_text())
     assert [p["step"] for p in data["points"]] == [10, 20] and [p["samples"] for p in data["points"]] == [80, 160]
     assert all(p["train_seconds"] > 0 for p in data["points"])
+    first, last = data["points"]  # each snapshot after the first is paired, episode by episode, with the one before
+    assert "vs_previous" not in first and last["vs_previous"]["diff"] == last["success"] - first["success"]
+    assert data["still_rising"] == last["vs_previous"]["rising"] == (last["vs_previous"]["ci95"][0] > 0)
+    assert "against the previous snapshot" in (out / "curve.md").read_text()
     for p in data["points"]:
         res = json.loads((out / p["source"]).read_text())
         assert [e["seed"] for e in res["episodes"]] == [3_000_000] and res["config"]["seed_range"] == "dev"

@@ -733,3 +733,21 @@ def test_a_base_of_another_size_or_regularisation_is_its_own_row_compared_with_i
     claims = {c["claim"]: c["diff"] for c in summary["comparisons"]}
     assert claims["dropout 0.1, weight decay 0.01 beats the budget's regularisation (beyond the paper)"] == pytest.approx(0.4)
     assert claims["DiT 256 x 4 beats the budget's model (beyond the paper)"] == pytest.approx(0.2)
+
+
+def test_dev_curves_say_whether_their_last_snapshot_still_rises(tmp_path):
+    """A development curve's row names what its last interval of training bought (the paired difference that
+    `scvla curve` records) and reads it: still rising if the interval lies above zero, else plateau."""
+    from scvla.eval.report import dev_section
+
+    def curve(name, lo):
+        pts = [dict(step=s, samples=s * 32, success=x, ci95=[x - 0.1, x + 0.1]) for s, x in ((8000, 0.2), (16000, 0.4))]
+        pts[1]["vs_previous"] = dict(diff=0.2, ci95=[lo, lo + 0.3], p_value=0.01, rising=lo > 0)
+        (tmp_path / "dev" / name).mkdir(parents=True)
+        (tmp_path / "dev" / name / "curve.json").write_text(json.dumps(dict(run=name, task="StackCube-v1",
+                                                                            seeds=[3000000, 3000049], points=pts)))
+
+    curve("a_rising", 0.05)
+    curve("b_flat", -0.05)
+    rows = [line for line in dev_section(tmp_path) if line.startswith("| a_") or line.startswith("| b_")]
+    assert "+0.20 [+0.05, +0.35]: still rising" in rows[0] and "+0.20 [-0.05, +0.25]: plateau" in rows[1]

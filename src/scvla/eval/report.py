@@ -345,8 +345,8 @@ def dev_section(root: Path) -> list[str]:
     if not curves:
         return []
     lines = ["", "## Development seeds: what training compute buys (`scvla curve`, not final rows)", "",
-             "| run | task | eval seeds | training samples -> success (95% interval) | table | plot |",
-             "|---|---|---|---|---|---|"]
+             "| run | task | eval seeds | training samples -> success (95% interval) | last snapshot against the one "
+             "before it (paired) | table | plot |", "|---|---|---|---|---|---|---|"]
     for path in curves:
         try:
             c = json.loads(path.read_text())
@@ -355,7 +355,10 @@ def dev_section(root: Path) -> list[str]:
         pts = ", ".join(f"{p['samples'] / 1e3:.0f}k: {p['success']:.2f} [{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}]"
                         for p in sorted(c["points"], key=lambda p: p["samples"]))
         rel = path.parent.relative_to(root)
-        lines.append(f"| {c['run']} | {c['task']} | {c['seeds'][0]}..{c['seeds'][1]} | {pts} | "
+        last = max(c["points"], key=lambda p: p["samples"]).get("vs_previous")
+        trend = "—" if last is None else (f"{last['diff']:+.2f} [{last['ci95'][0]:+.2f}, {last['ci95'][1]:+.2f}]: "
+                                          + ("still rising" if last["rising"] else "plateau"))
+        lines.append(f"| {c['run']} | {c['task']} | {c['seeds'][0]}..{c['seeds'][1]} | {pts} | {trend} | "
                      f"[curve.md]({rel}/curve.md) | ![]({rel}/curve.png) |")
     return lines + [""]
 
