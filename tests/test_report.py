@@ -750,4 +750,4 @@ def test_dev_curves_say_whether_their_last_snapshot_still_rises(tmp_path):
     curve("a_rising", 0.05)
     curve("b_flat", -0.05)
     rows = [line for line in dev_section(tmp_path) if line.startswith("| a_") or line.startswith("| b_")]
-    assert "+0.20 [+0.05, +0.35]: still rising" in rows[0] and "+0.20 [-0.05, +0.25]: plateau" in rows[1]
+    assert "+0.20 [+0.05, +0.35]: still rising" in rows[0] and "+0.20 [-0.05, +0.25]: plateau (not shown rising)" in rows[1]

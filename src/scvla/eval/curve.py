@@ -127,7 +127,8 @@ def run_curve(cfg: CurveConfig) -> Path:
               f"[{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}]" + (f"  vs previous {_vs(p)}" if "vs_previous" in p else ""))
     if rising is not None:
         print("still rising: the last snapshot beats the one before it" if rising else
-              "plateau: the last snapshot is not shown better than the one before it")
+              "plateau: the last snapshot is not shown better than the one before it (not shown rising; not shown flat "
+              "either)")
     return out
 
 

@@ -357,7 +357,7 @@ def dev_section(root: Path) -> list[str]:
         rel = path.parent.relative_to(root)
         last = max(c["points"], key=lambda p: p["samples"]).get("vs_previous")
         trend = "—" if last is None else (f"{last['diff']:+.2f} [{last['ci95'][0]:+.2f}, {last['ci95'][1]:+.2f}]: "
-                                          + ("still rising" if last["rising"] else "plateau"))
+                                          + ("still rising" if last["rising"] else "plateau (not shown rising)"))
         lines.append(f"| {c['run']} | {c['task']} | {c['seeds'][0]}..{c['seeds'][1]} | {pts} | {trend} | "
                      f"[curve.md]({rel}/curve.md) | ![]({rel}/curve.png) |")
     return lines + [""]
