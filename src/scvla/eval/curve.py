@@ -6,7 +6,8 @@ checkpoints every `--save-every` steps, made into the same snapshots. Each snaps
 development seeds (3,000,000 on: never the test seeds, this chooses recipes), one result JSON
 per snapshot; re-running evaluates only the snapshots that have none yet, so the command can
 follow a training that is still running. Written next to the results: a table (Markdown), a
-plot (PNG) and the points (JSON), each with the training samples and wall-clock time.
+plot (PNG) and the points (JSON), each with the training samples and wall-clock time, and each snapshot paired
+episode by episode with the one before it: the curve is still rising if its last step's 95% interval lies above zero.
 """
 
 from __future__ import annotations
