@@ -73,6 +73,10 @@ do `demos300`, `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the pa
 # Beyond the paper's data (issue 32): per group, the Stage I recipe development seeds chose for each task it covers
 # (docs/development.md): the demos per task, the state features, the state history and the recovery demos. The
 # trainings fit the larger sets with more steps on this machine (DEMOS_STEPS; the paper profile keeps its 50k).
+# StackCube: "Relative state features on 1,000 demos", then "A state history", then "Recovery demos" (the policy of
+# SPI seed 43, from seeds past the 1,000-demo set's, which used seeds 0..1023, hands over to the planner where it
+# loses the cube or stops). LiftPegUpright's 1,000 used seeds 0..1074; its recovery rollouts start at 1100.
+RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
 
 
 @dataclass(frozen=True)
@@ -86,17 +90,13 @@ class DataRecipe:
     features: str = "raw"
     history: int = 1
     recovery: int | None = None
-    recovery_seed_start: int = 1024  # RECOVERY_SEED_START: past StackCube's 1,000-demo set
+    recovery_seed_start: int = RECOVERY_SEED_START
 
 
 DEMOS1000 = 1000
 # Stage I steps x 32 per demo count on this machine: 300 demos 18k (~8 passes over their ~70k frames; 100 demos at
 # the budget's 12k make ~16), 1,000 demos 30k (2.5x the budget's samples for 10x the demos).
 DEMOS_STEPS = {"cpu": {300: 18_000, DEMOS1000: 30_000}}
-# StackCube: "Relative state features on 1,000 demos", then "A state history", then "Recovery demos" (the policy of
-# SPI seed 43, from seeds past the 1,000-demo set's, which used seeds 0..1023, hands over to the planner where it
-# loses the cube or stops). LiftPegUpright's 1,000 used seeds 0..1074; its recovery rollouts start at 1100.
-RECOVERY_DEMOS, RECOVERY_FROM_SEED, RECOVERY_SEED_START = 200, 43, 1024
 DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
     # LiftPegUpright: 300 demos (the shipped 100 + 200 planned here) on ManiSkill's raw state (relative features broke
     # its grasp), shown on development seeds: 0.46 / 0.60 -> 0.86 / 0.86, +0.33 [+0.19, +0.48] (seeds 42, 43;
