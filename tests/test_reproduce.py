@@ -227,10 +227,13 @@ def test_the_1000_demo_group_trains_on_its_own_set_in_its_own_folders_and_adopts
     monkeypatch.chdir(tmp_path)
     stages = build_plan(ReproduceConfig(only=("demos1000",)))
     by = {s.name: s for s in stages}
-    assert [n for n in by if n.startswith("demos/")] == ["demos/StackCube-v1/1000"]  # the task it was chosen on
+    # the tasks it was chosen on (StackCube, then PegInsertionSide: results/dev/preregistration_*_s37_*final_row.md)
+    assert [n for n in by if n.startswith("demos/")] == ["demos/StackCube-v1/1000", "demos/PegInsertionSide-v1/1000"]
+    assert [n for n in by if n.startswith("train-base/PegInsertionSide")] == [
+        f"train-base/PegInsertionSide-v1/{a}/s{k}/relative/demos1000" for a in ("full", "no_both") for k in (42, 43, 44)]
     assert by["demos/StackCube-v1/1000"].argv == ["demos", "--task", "StackCube-v1", "--num", "1000", "--out",
                                                   "data/demos_1000/StackCube-v1"]
-    evals = [s for s in stages if s.argv[0] == "eval"]
+    evals = [s for s in stages if s.argv[0] == "eval" and "StackCube" in s.name]
     assert [s.name.split("/")[2:4] for s in evals] == [[a, f"s{k}"] for a in ("full", "no_both") for k in (42, 43, 44)]
     train = by["train-base/StackCube-v1/no_both/s43/relative/demos1000"]
     steps = DEMOS_STEPS["cpu"][1000]
@@ -263,7 +266,7 @@ def test_the_history_group_trains_two_frame_bases_on_the_1000_demo_set_in_folder
     stage but never a run folder or a result file with the one-frame rows; its rows must record the history."""
     monkeypatch.chdir(tmp_path)
     by = {s.name: s for s in build_plan(ReproduceConfig(only=("demos1000", "demos1000_hist2")))}
-    assert [n for n in by if n.startswith("demos/")] == ["demos/StackCube-v1/1000"]
+    assert [n for n in by if n.startswith("demos/StackCube")] == ["demos/StackCube-v1/1000"]
     train = by["train-base/StackCube-v1/full/s44/relative/hist2/demos1000"]
     for flag, value in (("--data-root", "data/demos_1000"), ("--data.obs-history", "2"),
                         ("--data.state-features", "relative"),

@@ -102,7 +102,11 @@ DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
     # its grasp), shown on development seeds: 0.46 / 0.60 -> 0.86 / 0.86, +0.33 [+0.19, +0.48] (seeds 42, 43;
     # results/dev/comparison_liftpeg_demos300_s33.json).
     "demos300": {"LiftPegUpright-v1": DataRecipe(300)},
-    "demos1000": {"StackCube-v1": DataRecipe(DEMOS1000, "relative")},
+    # PegInsertionSide: the same recipe, the highest development point (0.56 / 0.56; 1,000 over 300 demos +0.18
+    # [+0.08, +0.28], relative over raw on the 1,000 +0.19 [+0.06, +0.32], each shown): chosen by
+    # results/dev/preregistration_2026-12-24_s37_peginsertion_final_row.md.
+    "demos1000": {"StackCube-v1": DataRecipe(DEMOS1000, "relative"),
+                  "PegInsertionSide-v1": DataRecipe(DEMOS1000, "relative")},
     "demos1000_hist2": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2)},
     # LiftPegUpright: the 1,000 on raw state (1,000 = 300 on development seeds, 0.84 / 0.84 against 0.86 / 0.86) and
     # 200 recovery demos, the highest development point (0.88 / 0.92; against the 1,000 +0.06 [-0.02, +0.14], not
