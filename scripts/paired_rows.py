@@ -6,6 +6,7 @@ rows the report has no twin rule for (e.g. a recipe chosen on development seeds 
 
 from __future__ import annotations
 
+import argparse
 import glob
 import json
 import shlex
@@ -19,14 +20,14 @@ from scvla.provenance import code_version
 
 
 def main(args: list[str]) -> None:
-    out = None
-    if "--json" in args:
-        i = args.index("--json")
-        out, args = Path(args[i + 1]), args[:i] + args[i + 2:]
-    if len(args) != 2:
-        sys.exit("usage: paired_rows.py 'GLOB_A' 'GLOB_B' [--json OUT]")
-    files = [sorted(glob.glob(g)) for g in args]
-    for g, f in zip(args, files):
+    parser = argparse.ArgumentParser(description="Two rows paired by (training seed, evaluation seed): A - B.")
+    parser.add_argument("glob_a", help="row A's result files, e.g. 'results/A/T__full__s*.json'")
+    parser.add_argument("glob_b", help="row B's result files")
+    parser.add_argument("--json", type=Path, help="also write the comparison here (atomically)")
+    ns = parser.parse_args(args)
+    out, globs = ns.json, [ns.glob_a, ns.glob_b]
+    files = [sorted(glob.glob(g)) for g in globs]
+    for g, f in zip(globs, files):
         if not f:
             sys.exit(f"{g}: no result file matches")
     a, b = ([seed_result(json.loads(Path(p).read_text())) for p in f] for f in files)
