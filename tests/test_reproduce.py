@@ -343,3 +343,63 @@ def test_each_data_group_trains_its_tasks_recipe_at_the_steps_fitted_to_its_demo
     assert ev.outputs == [Path("results/base_cpu_demos300/LiftPegUpright-v1__no_both__s44.json")]
     assert ev.expect["policy.demos"] == 300 and ev.expect["policy.steps"] == 18_000
     assert not [n for n in by if "StackCube" in n or "/relative" in n]
+
+
+def _curve(path: Path, points: list[tuple[int, float]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"points": [{"step": k, "success": v} for k, v in points]}))
+
+
+def test_the_plateau_group_trains_past_the_budget_and_tests_the_snapshot_its_curve_chose(tmp_path, monkeypatch):
+    """`--only baselines_plateau` (the s31 pre-registration): DP 24k / ACT 16k steps with a checkpoint every 2k, the
+    curve on development seeds, then the best development snapshot (ties: the earliest) on the test seeds; that last
+    stage exists only once the curve reaches the training's last step."""
+    monkeypatch.chdir(tmp_path)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("baselines_plateau",), tasks="PlaceSphere-v1"))}
+    assert list(by) == ["demos/PlaceSphere-v1", "train-lerobot/PlaceSphere-v1/dp/24k", "curve/PlaceSphere-v1/dp/24k",
+                        "train-lerobot/PlaceSphere-v1/act/16k", "curve/PlaceSphere-v1/act/16k"]
+    train = by["train-lerobot/PlaceSphere-v1/act/16k"]
+    for flag, value in (("--policy", "act"), ("--budget", "cpu"), ("--steps", "16000"), ("--save-every", "2000"),
+                        ("--out", "runs/lerobot/PlaceSphere-v1__act__s42__16k")):
+        assert train.argv[train.argv.index(flag) + 1] == value
+    curve = by["curve/PlaceSphere-v1/dp/24k"]
+    assert curve.needs == ["train-lerobot/PlaceSphere-v1/dp/24k"] and "--seed" not in curve.argv  # development seeds
+    assert curve.argv[curve.argv.index("--every") + 1] == "8000"
+    assert curve.outputs == [Path("results/dev/PlaceSphere-v1__dp__s42__24k/curve.json")]
+    _curve(curve.outputs[0], [(8000, 0.3), (16000, 0.5)])  # a curve made while the training still ran
+    assert "eval-lerobot/PlaceSphere-v1/dp/plateau" not in {s.name for s in build_plan(
+        ReproduceConfig(only=("baselines_plateau",), tasks="PlaceSphere-v1"))}
+    _curve(curve.outputs[0], [(8000, 0.3), (16000, 0.5), (24000, 0.5)])
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("baselines_plateau",), tasks="PlaceSphere-v1"))}
+    ev = by["eval-lerobot/PlaceSphere-v1/dp/plateau"]
+    assert ev.needs == ["curve/PlaceSphere-v1/dp/24k"] and ev.expect == {"policy.steps": 16000, "policy.budget": "cpu"}
+    assert ev.argv[ev.argv.index("--checkpoint") + 1] == "runs/lerobot/PlaceSphere-v1__dp__s42__24k/snapshots/step_0016000"
+    assert ev.outputs == [Path("results/baselines_cpu_plateau/PlaceSphere-v1__dp.json")] and "--seed" not in ev.argv
+    assert "eval-lerobot/PlaceSphere-v1/act/plateau" not in by
+    assert not [s for s in build_plan(ReproduceConfig(only=("baselines",))) if "plateau" in s.name or "curve" in s.name]
+    with pytest.raises(ScvlaError, match="cpu profile"):
+        ReproduceConfig(profile="paper", only=("baselines_plateau",))
+
+
+def test_reproduce_plans_again_after_a_pass_so_a_curves_choice_is_evaluated_in_the_same_command(tmp_path, monkeypatch):
+    from scvla.pipeline import reproduce
+
+    monkeypatch.chdir(tmp_path)
+    passes = []
+
+    def run(self, stages):  # the runner's work, as far as planning sees it: the curves' results appear
+        passes.append([s.name for s in stages])
+        for s in stages:
+            if s.argv[0] == "curve":
+                _curve(s.outputs[0], [(4000, 0.2), (8000, 0.3), (12000, 0.3), (16000, 0.1)] if "/act/" in s.name
+                       else [(8000, 0.0), (16000, 0.4), (24000, 0.6)])
+        return {}
+
+    monkeypatch.setattr(reproduce.StageRunner, "run", run)
+    stages = reproduce.run_reproduce(ReproduceConfig(only=("baselines_plateau",), tasks="LiftPegUpright-v1",
+                                                     report=False))
+    assert len(passes) == 2 and len(passes[1]) == len(passes[0]) + 2
+    chosen = {s.name: s.argv[s.argv.index("--checkpoint") + 1].rsplit("/", 1)[1] for s in stages
+              if s.name.startswith("eval-lerobot/")}
+    assert chosen == {"eval-lerobot/LiftPegUpright-v1/dp/plateau": "step_0024000",
+                      "eval-lerobot/LiftPegUpright-v1/act/plateau": "step_0008000"}

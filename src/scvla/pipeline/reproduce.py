@@ -28,6 +28,12 @@ Groups (`--only`):
                failures of demos1000_hist2's SPI seed 43), into results/base_<profile>_relative_hist2_demos1000_rec200/
                (StackCube); LiftPegUpright: its raw-state 1,000 demos and 200 recovery demos from its seed-43 SPI base,
                one frame, into results/base_<profile>_demos1000_rec200/
+    baselines_plateau  (named only; the cpu profile) DP and ACT past the cpu budget, to the plateau of their learning
+               curves (results/dev/preregistration_2026-12-24_s31_lerobot_plateau.md): `scvla train-lerobot` for
+               PLATEAU's steps with a checkpoint every 2k, `scvla curve` on development seeds, then the snapshot with
+               the highest development success (ties: the earliest) on the test seeds, into
+               results/baselines_cpu_plateau/; that last stage is planned once its curve exists (run_reproduce
+               plans again after each pass)
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -64,12 +70,13 @@ from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_
 from scvla.train.base import base_run_dir, base_run_tag
 
 Group = Literal["table1", "fig6", "table3", "baselines", "multitask", "relative", "demos300", "demos1000",
-                "demos1000_hist2", "demos1000_rec", "table8"]
+                "demos1000_hist2", "demos1000_rec", "baselines_plateau", "table8"]
 GROUPS: tuple[str, ...] = get_args(Group)  # in run order; `--only` takes the same names (tyro reads the Literal)
 PAPER_GROUPS = GROUPS[:5]
 """The paper's tables and figure; `relative` (beyond the paper: SPI and the plain DiT on relative state features,
 `--data.state-features relative`, three seeds each, into results/base_<profile>_relative/) runs only when named, and so
-do `demos300`, `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data) and `table8` (long)."""
+do `demos300`, `demos1000`, `demos1000_hist2` and `demos1000_rec` (beyond the paper's data), `baselines_plateau`
+(beyond the cpu budget) and `table8` (long)."""
 # Beyond the paper's data (issue 32): per group, the Stage I recipe development seeds chose for each task it covers
 # (docs/development.md): the demos per task, the state features, the state history and the recovery demos. The
 # trainings fit the larger sets with more steps on this machine (DEMOS_STEPS; the paper profile keeps its 50k).
@@ -114,6 +121,25 @@ DATA_GROUPS: dict[str, dict[str, DataRecipe]] = {
     "demos1000_rec": {"StackCube-v1": DataRecipe(DEMOS1000, "relative", history=2, recovery=RECOVERY_DEMOS),
                       "LiftPegUpright-v1": DataRecipe(DEMOS1000, recovery=RECOVERY_DEMOS, recovery_seed_start=1100)},
 }
+# LeRobot baselines to their plateau (the s31 pre-registration), per policy: the training's steps (the cpu budget's
+# networks and batch 32, about two core-hours each here) and the spacing of its curve's points on development seeds
+# (a DP episode that fails runs to the step limit, hence fewer DP points).
+PLATEAU: dict[str, tuple[int, int]] = {"diffusion": (24_000, 8_000), "act": (16_000, 4_000)}
+PLATEAU_SAVE_EVERY = 2_000
+
+
+def plateau_choice(curve: Path, steps: int) -> int | None:
+    """The step of the snapshot a finished curve (`scvla curve`'s curve.json, its last point at `steps`) chose: the
+    highest development success, ties to the earliest. None while the curve is missing or does not reach `steps`."""
+    try:
+        points = json.loads(curve.read_text())["points"]
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        return None
+    if not points or points[-1].get("step") != steps:
+        return None
+    return max(points, key=lambda p: (p["success"], -p["step"]))["step"]
+
+
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
@@ -129,8 +155,8 @@ class ReproduceConfig:
     profile: Literal["paper", "cpu"] = "cpu"
     """Budgets: 'paper' (the paper's step counts, for a GPU) or 'cpu' (fits a 2-core machine)."""
     only: tuple[Group, ...] = PAPER_GROUPS
-    """Groups of runs to include (default: the paper's; `relative`, `demos300`, `demos1000`, `demos1000_hist2` and
-    `demos1000_rec` are beyond the paper, `table8` a long run)."""
+    """Groups of runs to include (default: the paper's; `relative`, `demos300`, `demos1000`, `demos1000_hist2`,
+    `demos1000_rec` and `baselines_plateau` are beyond the paper, `table8` a long run)."""
     tasks: str = "all"
     """'all' (the paper's four) or a comma-separated subset (per-task groups only)."""
     jobs: int = 1
@@ -151,6 +177,9 @@ class ReproduceConfig:
         unknown = [g for g in self.only if g not in GROUPS]
         if unknown or not self.only:
             raise ScvlaError(f"--only {' '.join(self.only)!r}: use one or more of {', '.join(GROUPS)}")
+        if "baselines_plateau" in self.only and self.profile != "cpu":
+            raise ScvlaError(f"--only baselines_plateau is the cpu profile's (the {self.profile} profile's `baselines` "
+                             "already train the paper's 200k steps): use --profile cpu")
 
 
 def demo_root(num: int, recovery: int | None = None) -> Path:
@@ -315,6 +344,27 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                       Path(f"results/baselines_{cfg.profile}") / file, prof,
                       {"policy.steps": profile.lerobot.steps_for(policy), "policy.budget": budget}))
 
+    def baseline_plateau(t: str, policy: str) -> None:
+        """DP or ACT trained to PLATEAU's steps, its curve on development seeds, and (once that curve exists) its
+        chosen snapshot on the test seeds."""
+        steps, every = PLATEAU[policy]
+        short = {"diffusion": "dp", "act": "act"}[policy]
+        run = Path("runs/lerobot") / f"{t}__{short}__s42__{steps // 1000}k"  # apart from the cpu-budget run
+        name = f"train-lerobot/{t}/{short}/{steps // 1000}k"
+        add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", budget, "--steps", str(steps),
+                         "--save-every", str(PLATEAU_SAVE_EVERY), "--out", str(run), "--no-progress"],
+                  [run / "checkpoint" / "config.json"], needs=[demos(t)], owned=False))
+        curve = Path("results/dev") / run.name / "curve.json"
+        add(Stage(f"curve/{t}/{short}/{steps // 1000}k",
+                  ["curve", "--run", str(run), "--task", t, "--every", str(every), "--episodes", "50", "--workers", "1",
+                   "--no-progress"], [curve], needs=[name], owned=False))
+        step = plateau_choice(curve, steps)
+        if step is not None:
+            add(_eval(f"eval-lerobot/{t}/{short}/plateau", f"curve/{t}/{short}/{steps // 1000}k",
+                      run / "snapshots" / f"step_{step:07d}", t,
+                      Path(f"results/baselines_{cfg.profile}_plateau") / f"{t}__{short}.json", prof,
+                      {"policy.steps": step, "policy.budget": budget}))
+
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
         for t in tasks:
@@ -335,6 +385,9 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             elif group == "baselines":
                 baseline(t, "diffusion")
                 baseline(t, "act")
+            elif group == "baselines_plateau":
+                baseline_plateau(t, "diffusion")
+                baseline_plateau(t, "act")
             elif group == "table8" and t in TABLE8_TASKS:
                 for seed in prof.oar_base_seeds:
                     oar_table8(t, seed)
@@ -468,12 +521,19 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
             st = dry_run_label(runner, s, needed)
             counts[st] = counts.get(st, 0) + 1
             print(f"[{i:3d}/{len(stages)}] {st:10s} {s.name:42s} $ {s.command}")
+            if s.argv[0] == "curve" and s.name.replace("curve/", "eval-lerobot/").rsplit("/", 1)[0] + "/plateau" \
+                    not in {x.name for x in stages}:
+                print(f"      {'later':10s} its chosen snapshot on the test seeds, planned once this curve has run")
         print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists;"
               " 'stale': made by the same command at settings that have changed since; 'resumes': its outputs are "
               "here, it only checks or finishes them)")
         return stages
     print(f"[reproduce] profile {cfg.profile}, groups {', '.join(cfg.only)}: {len(stages)} stages, {cfg.jobs} at a time")
     runner.run(stages)
+    while len(again := build_plan(cfg)) > len(stages):  # stages planned from what the last pass made (a curve's choice)
+        stages = again
+        print(f"[reproduce] {len(stages)} stages now that earlier ones have chosen what follows them")
+        runner.run(stages)
     if cfg.report:
         report = ReportConfig()
         with single_writer(report.out_path().parent, "scvla reproduce (report)"):  # as `scvla report` would
