@@ -142,6 +142,7 @@ def plateau_choice(curve: Path, steps: int) -> int | None:
 
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
+LEROBOT_SHORT = {"diffusion": "dp", "act": "act"}  # a LeRobot policy's name in run folders, stages and result files
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
 # Table 8's schedule (`--budget paper`) with what this machine changes: batch 256 (1024's updates cost ~3x), the
 # updates in a learner process (`--learner async`), 20 development episodes per in-training evaluation (50k apart).
@@ -332,7 +333,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   {"policy.steps": TABLE8[t][0], "config.execute": SPI_EXECUTE}, episodes=TABLE8_EPISODES))
 
     def baseline(t: str, policy: str) -> None:
-        short = {"diffusion": "dp", "act": "act"}[policy]
+        short = LEROBOT_SHORT[policy]
         run = Path("runs/lerobot") / f"{t}__{short}__s42"
         name = f"train-lerobot/{t}/{short}"
         needs = [demos(x) for x in (PAPER_TASK_SPECS if t == "all" else [t])]
@@ -348,7 +349,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
         """DP or ACT trained to PLATEAU's steps, its curve on development seeds, and (once that curve exists) its
         chosen snapshot on the test seeds."""
         steps, every = PLATEAU[policy]
-        short = {"diffusion": "dp", "act": "act"}[policy]
+        short = LEROBOT_SHORT[policy]
         run = Path("runs/lerobot") / f"{t}__{short}__s42__{steps // 1000}k"  # apart from the cpu-budget run
         name = f"train-lerobot/{t}/{short}/{steps // 1000}k"
         add(Stage(name, ["train-lerobot", "--task", t, "--policy", policy, "--budget", budget, "--steps", str(steps),
@@ -521,8 +522,7 @@ def run_reproduce(cfg: ReproduceConfig) -> list[Stage]:
             st = dry_run_label(runner, s, needed)
             counts[st] = counts.get(st, 0) + 1
             print(f"[{i:3d}/{len(stages)}] {st:10s} {s.name:42s} $ {s.command}")
-            if s.argv[0] == "curve" and s.name.replace("curve/", "eval-lerobot/").rsplit("/", 1)[0] + "/plateau" \
-                    not in {x.name for x in stages}:
+            if s.argv[0] == "curve" and not any(s.name in x.needs for x in stages):  # its test row is not planned yet
                 print(f"      {'later':10s} its chosen snapshot on the test seeds, planned once this curve has run")
         print("  ".join(f"{k}: {v}" for k, v in counts.items()) + "   ('not needed': every result after it exists;"
               " 'stale': made by the same command at settings that have changed since; 'resumes': its outputs are "
