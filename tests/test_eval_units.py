@@ -80,3 +80,65 @@ def test_episode_journal_keeps_records_of_the_same_evaluation_only(tmp_path):
     assert EpisodeJournal(out, dict(policy="a", execute=8)).load([2]) == {}  # ... and the old records are gone
     j.remove()
     assert not j.path.exists()
+
+
+class _Oracle:
+    """A policy that knows the demo: the chunk planned at frame t is the demo's actions t .. t + 15 (read from the
+    step index the test writes into state[0]), so open loop must give the demo back exactly."""
+
+    def __init__(self, actions):
+        from scvla.policies.base import PolicyInfo
+
+        self.actions, self.info, self.seeds = actions, PolicyInfo(chunk_length=16), []
+
+    def reset(self, envs=None):
+        pass
+
+    def reseed(self, seed):
+        self.seeds.append(seed)
+
+    def infer_batch(self, obs, envs=None):
+        from scvla.policies.base import Chunks
+
+        t = int(obs[0]["state"][0])
+        idx = np.minimum(np.arange(t, t + 16), len(self.actions) - 1)
+        return Chunks(actions=self.actions[idx][None].astype(np.float32))
+
+
+def _episode(length=40, close_at=25):
+    from scvla.data.format import Episode
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.1, 0.1, (length, 7))
+    actions[:, 6] = np.where(np.arange(length) < close_at, 1.0, -1.0)
+    state = np.zeros((length + 1, 4))
+    state[:, 0] = np.arange(length + 1)
+    tcp = np.zeros((length + 1, 7))
+    tcp[:, 2] = np.linspace(0.2, 0.02, length + 1)
+    return Episode(seed=7, actions=actions, state=state, tcp_pose=tcp, gripper=np.full(length + 1, 0.04),
+                   qpos=np.zeros((length + 1, 9)), success=np.zeros(length, bool), env_state_init={}, instruction="")
+
+
+def test_open_loop_gives_a_policy_that_knows_the_demo_its_actions_back_at_every_step():
+    from scvla.eval.open_loop import compare, replay, summarize as summarize_open_loop
+    from scvla.policies.base import ChunkExecutor
+
+    ep = _episode()
+    oracle = _Oracle(ep.actions)
+    actions = replay(ChunkExecutor(oracle, execute=8), ep, seed=5)  # chunks of 16, 8 executed: frames 0, 8, 16, ...
+    np.testing.assert_allclose(actions, ep.actions, atol=1e-6)
+    assert oracle.seeds == [5]
+    rec = compare(ep, actions, scale=np.ones(7), closed_below=0.0)
+    assert rec["error"] == [0.0] * 7 and rec["gripper_agreement"] == 1.0 and rec["close_offset"] == 0
+    assert rec["close_demo"] == dict(step=25, tcp_z=round(float(ep.tcp_pose[25, 2]), 4))
+
+    late = actions.copy()  # a policy that closes 3 steps late and is 0.05 off in dx
+    late[25:28, 6] = 1.0
+    late[:, 0] += 0.05
+    rec = compare(ep, late, scale=np.full(7, 0.1), closed_below=0.0)
+    assert rec["close_policy"]["step"] == 28 and rec["close_offset"] == 3
+    assert rec["error"][0] == pytest.approx(0.5) and rec["gripper_agreement"] == pytest.approx(37 / 40)
+    never = actions.copy()
+    never[:, 6] = 1.0
+    s = summarize_open_loop([rec, compare(ep, never, np.ones(7), 0.0)])
+    assert s["close_offsets"] == [3] and s["never_closed"] == 1 and s["episodes"] == 2

@@ -31,6 +31,7 @@ from scvla.data.format import load_manifest
 from scvla.errors import EXIT_CODE as FAULT_EXIT_CODE
 from scvla.errors import ScvlaError, environment_fault, is_environment_fault
 from scvla.eval.curve import CurveConfig, run_curve
+from scvla.eval.open_loop import OpenLoopConfig, run_open_loop
 from scvla.eval.report import ReportConfig, write_report
 from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.io import single_writer
@@ -127,6 +128,15 @@ class Curve(CurveConfig):
 
 
 @dataclass(frozen=True)
+class OpenLoop(OpenLoopConfig):
+    """A policy fed its own demos' frames: its actions against theirs per dimension and its gripper closes (did it
+    fit its data, or does it drift off it in closed loop?)."""
+
+    def run(self) -> None:
+        run_open_loop(self)
+
+
+@dataclass(frozen=True)
 class Diagnose(DiagnoseConfig):
     """Why a Stage II run does or does not improve its base: reward terms, what the critic learned about the
     residual, and how far the residual moves actions, read from the run's checkpoint (no simulation)."""
@@ -192,6 +202,7 @@ Commands = Union[
     Annotated[TrainResidual, tyro.conf.subcommand("train-residual")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Curve, tyro.conf.subcommand("curve")],
+    Annotated[OpenLoop, tyro.conf.subcommand("open-loop")],
     Annotated[Diagnose, tyro.conf.subcommand("diagnose")],
     Annotated[Serve, tyro.conf.subcommand("serve")],
     Annotated[Report, tyro.conf.subcommand("report")],
@@ -216,6 +227,8 @@ def _written(cmd) -> tuple[Path, bool] | None:
             return (cmd.out_path(), True) if cmd.out is not None else None
         case Curve():
             return cmd.out_dir(), False
+        case OpenLoop():
+            return cmd.out_path(), True
         case Report():
             return cmd.out_path().parent, False  # README.md, summary.json, figures/
         case ExportLeRobot():
