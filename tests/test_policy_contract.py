@@ -182,6 +182,10 @@ def test_binary_gripper_snaps_only_the_gripper_and_keeps_the_rest():
     np.testing.assert_array_equal(got.progress, raw.progress)
     np.testing.assert_array_equal(got.delta_state, raw.delta_state)
     assert wrapped.info == inner.info and wrapped.infer(_obs(1)[0])["actions"].shape == (16, 7)
+    # LiftPegUpright's planner closes to -0.6: snapped there, at the midpoint 0.2 of its two commands
+    peg = BinaryGripper(Fixed(), closed=-0.6).infer_batch(_obs(2)).actions[..., -1]
+    np.testing.assert_array_equal(peg, np.where(raw.actions[..., -1] < 0.2, np.float32(-0.6), 1.0))
+    assert set(np.unique(peg)) == {np.float32(-0.6), 1.0} and peg[0, 3] == np.float32(-0.6)  # 0 closes there
 
 
 def test_gripper_latch_closes_at_once_and_opens_only_after_hold_executed_open_steps():
@@ -216,3 +220,5 @@ def test_gripper_latch_closes_at_once_and_opens_only_after_hold_executed_open_st
     with pytest.raises(ScvlaError, match="hold"):
         GripperLatch(Numbered(), execute=8, hold=0)
     assert GripperLatch(Numbered(), execute=8).hold == 9  # default: more than one chunk's executed part
+    peg = GripperLatch(Scripted([[0.5] * 4 + [0.1] * 12]), execute=8, closed=-0.6)  # 0.1 < 0.2: closes, to -0.6
+    assert peg.infer_batch(_obs(1)).actions[0, :, -1].tolist() == pytest.approx([1.0] * 4 + [-0.6] * 12)

@@ -145,3 +145,13 @@ def test_a_set_planned_here_is_kept_and_named(tmp_path):
     assert "planned on this machine" in note and "sha256:1111111111111111" in note and "delete" in note
     (folder / "manifest.json").write_text(json.dumps(load_manifest(SHIPPED_ROOT / "StackCube-v1")))
     assert planned_note(folder, SHIPPED_ROOT / "StackCube-v1") is None
+
+
+def test_each_tasks_demos_close_the_gripper_to_the_command_the_task_registry_snaps_to(demo_root):
+    """`--gripper binary | latch` execute `TaskSpec.gripper_closed`: it must be what the planner's demos command."""
+    from scvla.envs.tasks import PAPER_TASK_SPECS
+
+    for task, spec in PAPER_TASK_SPECS.items():
+        _, episodes = load_dataset_episodes(demo_root / task, load_rgb=False)
+        commands = np.unique(np.concatenate([ep.actions[:, -1] for ep in episodes]).round(4))
+        assert commands.tolist() == pytest.approx([spec.gripper_closed, 1.0]), task

@@ -22,6 +22,15 @@ class TaskSpec:
     # Steps to hold the last pose (gripper open) after the plan, until success holds;
     # PlaceSphere's planner ends with the sphere still rolling (reference.md section 4).
     settle_steps: int = 20
+    # The gripper command the task's motion planner closes with (open is always +1). LiftPegUpright's solution
+    # closes to -0.6 (`close_gripper(gripper_state=-0.6)`), loose enough for the peg to pivot upright in the hand;
+    # a snapped gripper (`--gripper binary | latch`) executes this value, as the demonstrations did.
+    gripper_closed: float = -1.0
+
+    @property
+    def gripper_threshold(self) -> float:
+        """A command below this closes: the midpoint of the planner's open (+1) and closed commands."""
+        return (1.0 + self.gripper_closed) / 2
 
 
 PAPER_TASK_SPECS: dict[str, TaskSpec] = {
@@ -29,7 +38,7 @@ PAPER_TASK_SPECS: dict[str, TaskSpec] = {
     for t in [
         TaskSpec("StackCube-v1", 800, "stack the red cube on top of the green cube"),
         TaskSpec("PlaceSphere-v1", 500, "pick up the ball and place it in the target position"),
-        TaskSpec("LiftPegUpright-v1", 800, "pick up the peg and place it upright"),
+        TaskSpec("LiftPegUpright-v1", 800, "pick up the peg and place it upright", gripper_closed=-0.6),
         TaskSpec("PegInsertionSide-v1", 800, "pick up the peg and insert it into the hole in the box"),
     ]
 }

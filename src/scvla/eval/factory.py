@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from scvla.baselines.lerobot_policy import LeRobotPolicy
+from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.policies.base import SPI_EXECUTE, BinaryGripper, GripperLatch, Policy
 from scvla.policies.loading import load_policy
@@ -26,8 +27,8 @@ class PolicySpec:
     residual_scale: float | None = None
     """"residual" only: lambda, the residual scale (default: the checkpoint's evaluation scale)."""
     gripper: str = "continuous"
-    """"binary": the gripper command snapped to -1 / +1 (`BinaryGripper`); "latch": binary with hysteresis
-    (`GripperLatch`); "continuous": as the policy gives it."""
+    """"binary": the gripper command snapped to the task planner's closed / open commands (`BinaryGripper`); "latch":
+    binary with hysteresis (`GripperLatch`); "continuous": as the policy gives it."""
     execute: int | None = None
     """"latch" only: the actions executed per chunk (default SPI_EXECUTE)."""
     flow_noise: float = 1.0
@@ -49,10 +50,11 @@ class PolicySpec:
 
 def build_policy(spec: PolicySpec, task: str, obs_mode: str | None) -> Policy:
     policy = _build(spec, task, obs_mode)
+    closed = get_task(task).gripper_closed
     if spec.gripper == "binary":
-        return BinaryGripper(policy)
+        return BinaryGripper(policy, closed)
     if spec.gripper == "latch":
-        return GripperLatch(policy, spec.execute or SPI_EXECUTE)
+        return GripperLatch(policy, spec.execute or SPI_EXECUTE, closed=closed)
     if spec.gripper != "continuous":
         raise ScvlaError(f"unknown gripper mode {spec.gripper!r}: use 'continuous', 'binary' or 'latch'")
     return policy

@@ -7,8 +7,9 @@ chunks, its re-planning period, its observation history), with the policy's nois
 action it would execute is set beside the demo's. Reported per demo and on average:
 
     error     |a - a_demo| per action dimension, in units of the demos' own standard deviation of that dimension
-    gripper   the first step each closes the gripper (the command below the midpoint of the demos' open and closed
-              commands) and the TCP height there; the share of steps whose open / closed command agrees
+    gripper   the first step each closes the gripper (the command below the midpoint of the task planner's open and
+              closed commands, `TaskSpec.gripper_threshold`) and the TCP height there; the share of steps whose
+              open / closed command agrees
 
 A policy that closes at the demos' step and height here but closes early in `scvla eval` fits its data and drifts;
 one that closes early here did not learn when to grasp.
@@ -151,7 +152,7 @@ def run_open_loop(cfg: OpenLoopConfig) -> dict:
     executor = ChunkExecutor(policy, execute=execute)
     demo_actions = np.concatenate([ep.actions for ep in episodes]).astype(np.float64)
     scale = np.maximum(demo_actions.std(0), 1e-6)
-    closed_below = float(demo_actions[:, 6].min() + demo_actions[:, 6].max()) / 2
+    closed_below = get_task(cfg.task).gripper_threshold  # where `--gripper binary` would snap it closed
     records, first = [], None
     try:
         for i, ep in enumerate(episodes):

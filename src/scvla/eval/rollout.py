@@ -230,10 +230,11 @@ class EvalConfig:
     evaluation scale `residual_scale_eval`, Table 8's half of the training scale; `scvla serve` takes the same
     --residual-scale). An evaluation-time choice: pick it on development seeds."""
     gripper: str = "continuous"
-    """"binary": execute the gripper command snapped to -1 / +1, the only two values the motion-planned demos use
-    (`scvla.policies.base.BinaryGripper`); "latch": binary, closing at once but opening only after the policy has
-    asked to open for execute + 1 consecutive executed steps (`GripperLatch`: one chunk's contrary plan cannot
-    drop what the gripper holds); "continuous": as the policy outputs it. An execution-time choice."""
+    """"binary": execute the gripper command snapped to the only two values the motion-planned demos use (open +1,
+    closed -1; LiftPegUpright -0.6; `scvla.policies.base.BinaryGripper`); "latch": binary, closing at once but
+    opening only after the policy has asked to open for execute + 1 consecutive executed steps (`GripperLatch`: one
+    chunk's contrary plan cannot drop what the gripper holds); "continuous": as the policy outputs it. An
+    execution-time choice."""
     flow_noise: float = 1.0
     """SPI and base + residual checkpoints: the scale of the flow's starting noise, a sampling temperature (1: the
     N(0, I) the policy was trained from; 0: one deterministic chunk per observation). An execution-time choice."""

@@ -111,15 +111,18 @@ class Step:
 
 
 class BinaryGripper(BatchedPolicy):
-    """Any policy with its gripper command (the last action dimension) snapped to -1 / +1 (sign; 0 -> +1, open).
+    """Any policy with its gripper command (the last action dimension) snapped to the two values its task's motion
+    planner uses: open +1, closed `closed` (-1; LiftPegUpright -0.6, `TaskSpec.gripper_closed`), at their midpoint.
 
-    Motion-planned demonstrations only ever close (-1) or open (+1) the gripper, but a flow or diffusion policy
-    averages between the two near a decision (-0.4, +0.8, ...): a half-closed command grips with less force and
-    drifts towards release. This executes what the demonstrations did. An execution-time choice, off by default
-    (`scvla eval --gripper binary`); imagination and every other dimension pass through unchanged."""
+    Motion-planned demonstrations only ever give those two commands, but a flow or diffusion policy averages between
+    them near a decision (-0.4, +0.8, ...): a half-closed command grips with less force and drifts towards release,
+    or closes the fingers part-way in the air (LeRobot's DP on the peg tasks, docs/development.md). This executes what
+    the demonstrations did. An execution-time choice, off by default (`scvla eval --gripper binary`); imagination and
+    every other dimension pass through unchanged."""
 
-    def __init__(self, policy: Policy):
-        self.policy, self.info = policy, policy.info
+    def __init__(self, policy: Policy, closed: float = -1.0):
+        self.policy, self.info, self.closed = policy, policy.info, float(closed)
+        self.threshold = (1.0 + self.closed) / 2
 
     def reset(self, envs: Sequence[int] | None = None) -> None:
         self.policy.reset(envs)
@@ -130,14 +133,15 @@ class BinaryGripper(BatchedPolicy):
     def infer_batch(self, obs: Sequence[Obs], envs: Sequence[int] | None = None) -> Chunks:
         chunks = self.policy.infer_batch(obs, envs)
         actions = np.array(chunks.actions, copy=True)
-        actions[..., -1] = np.where(actions[..., -1] < 0, -1.0, 1.0)
+        actions[..., -1] = np.where(actions[..., -1] < self.threshold, self.closed, 1.0)
         return Chunks(actions=actions, progress=chunks.progress, delta_state=chunks.delta_state,
                       planned=chunks.planned)
 
 
 class GripperLatch(BatchedPolicy):
-    """A binary gripper with hysteresis: it closes as soon as the policy commands closing (< 0), and opens only
-    once the policy has commanded opening for `hold` consecutive executed steps.
+    """A binary gripper with hysteresis: it closes (to `closed`, as `BinaryGripper`) as soon as the policy commands
+    closing (below the midpoint of open and closed), and opens only once the policy has commanded opening for `hold`
+    consecutive executed steps.
 
     Why: StackCube failures on development seeds (`results/dev/milestones_e8/`) grasp the cube in 94% of episodes
     but often let it go mid-carry: a new chunk asks to open, the next to close again, so the gripper chatters at
@@ -147,8 +151,9 @@ class GripperLatch(BatchedPolicy):
     per env and advances through the `execute` actions the executor will run of each chunk, so the wrapped policy
     must be driven by a `ChunkExecutor` with that period. Every other dimension and the imagination pass through."""
 
-    def __init__(self, policy: Policy, execute: int, hold: int | None = None):
+    def __init__(self, policy: Policy, execute: int, hold: int | None = None, closed: float = -1.0):
         self.policy, self.info, self.execute = policy, policy.info, execute
+        self.closed, self.threshold = float(closed), (1.0 + float(closed)) / 2
         self.hold = execute + 1 if hold is None else hold
         if self.hold < 1:
             raise ScvlaError(f"gripper latch hold={self.hold}: must be >= 1")
@@ -169,13 +174,13 @@ class GripperLatch(BatchedPolicy):
             closed, opens = self.state.get(env, (False, 0))  # episodes start open, as the demonstrations do
             after_executed = None
             for j in range(actions.shape[1]):
-                if actions[k, j, -1] < 0:
+                if actions[k, j, -1] < self.threshold:
                     closed, opens = True, 0
                 elif closed:
                     opens += 1
                     if opens >= self.hold:
                         closed, opens = False, 0
-                actions[k, j, -1] = -1.0 if closed else 1.0
+                actions[k, j, -1] = self.closed if closed else 1.0
                 if j + 1 == self.execute:
                     after_executed = (closed, opens)
             self.state[env] = after_executed or (closed, opens)
