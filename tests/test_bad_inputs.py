@@ -183,6 +183,15 @@ CASES: dict[str, Case] = {
     "curve-execute-0": Case("curve --run {in}/base --execute 0 --out {out}/c", "--execute 0"),
     "curve-every-0": Case("curve --run {in}/base --every 0 --out {out}/c", "--every 0"),
     "curve-test-seeds": Case("curve --run {in}/base --seed 1000000 --out {out}/c", "development seeds"),
+    # open-loop
+    "open-loop-episodes-0": Case(f"open-loop --checkpoint {BASE} --task {TASK} --episodes 0 --out {{out}}/o.json",
+                                 "--episodes 0"),
+    "open-loop-wrong-task": Case(f"open-loop --checkpoint {BASE} --task StackCube-v1 --out {{out}}/o.json",
+                                 "was trained on"),
+    "open-loop-mislabeled-demos": Case(f"open-loop --checkpoint {BASE} --task {TASK} --demos {{in}}/mislabeled/{TASK} "
+                                       "--out {out}/o.json", "holds StackCube-v1 demonstrations"),
+    "open-loop-too-many": Case(f"open-loop --checkpoint {BASE} --task {TASK} --demos {DEMO} --episodes 99 "
+                               "--out {out}/o.json", "--episodes 2 or fewer"),
     # pipeline
     "pipeline-demos-0": Case(f"{PL} --demos 0", "--demos 0"),
     "pipeline-demo-workers-0": Case(f"{PL} --demo-workers 0", "--demo-workers 0"),
@@ -335,5 +344,6 @@ def test_bad_input_is_one_clear_line(name, ws, capsys, monkeypatch):
 
 def test_table_covers_every_command():
     commands = {c.argv.split()[0] for c in CASES.values()}
-    assert {"demos", "train-base", "train-residual", "eval", "pipeline", "report", "export-lerobot"} <= commands
+    assert {"demos", "train-base", "train-residual", "eval", "pipeline", "report", "export-lerobot",
+            "open-loop"} <= commands
     assert sum(c.pending is None for c in CASES.values()) >= 40

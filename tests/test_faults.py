@@ -252,6 +252,8 @@ def test_readers_take_no_lock(tmp_path, monkeypatch):
     assert _written(["diagnose", "--runs", ckpt]) is None and _written(["bench", "rl"]) is None
     assert _written(["diagnose", "--runs", ckpt, "--out", f"{ckpt}/d.json"]) == (Path(f"{ckpt}/d.json"), True)
     assert _written(["bench", "serve", "--serve.out", f"{ckpt}/s.json"]) == (Path(f"{ckpt}/s.json"), True)
+    assert _written(["open-loop", "--checkpoint", ckpt, "--task", TASK, "--out", f"{ckpt}/o.json"]) == (
+        Path(f"{ckpt}/o.json"), True)
     monkeypatch.setenv("RANK", "1")  # torchrun: rank 0 alone writes (and locks) the run
     assert _written(["train-base", "--task", TASK, "--out", f"{ckpt}/tb"]) is None
 
