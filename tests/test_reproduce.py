@@ -381,6 +381,59 @@ def test_the_plateau_group_trains_past_the_budget_and_tests_the_snapshot_its_cur
         ReproduceConfig(profile="paper", only=("baselines_plateau",))
 
 
+def _episodes(path: Path, successes: list[bool]) -> None:
+    """An evaluation record as far as the s40 rule reads it: its success rate and its episodes by seed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"policy": {"kind": "lerobot", "train_seed": 42},
+                                "summary": {"success_rate": sum(successes) / len(successes)},
+                                "episodes": [{"seed": 3_000_000 + i, "success": x, "length": 100}
+                                             for i, x in enumerate(successes)]}))
+
+
+@pytest.mark.parametrize("binary_wins", [True, False])
+def test_the_gripper_rule_tests_dps_best_binary_snapshot_only_where_it_beats_the_continuous_one(
+        tmp_path, monkeypatch, binary_wins):
+    """The s40 rule (results/dev/preregistration_2026-12-25_s40_dp_gripper.md): once DP's curve is finished, each
+    of its snapshots under `--gripper binary` on the development seeds; binary's best snapshot (ties: the earliest),
+    paired with the curve's continuous result of the same snapshot, goes to the test seeds only if the interval of
+    binary - continuous lies above zero."""
+    from scvla.pipeline.reproduce import dp_binary_dev, gripper_choice
+
+    monkeypatch.chdir(tmp_path)
+    t = "LiftPegUpright-v1"
+    curve = Path("results/dev/LiftPegUpright-v1__dp__s42__24k/curve.json")
+    curve.parent.mkdir(parents=True)
+    curve.write_text(json.dumps({"points": [{"step": k, "success": 0.0, "source": f"step_{k:07d}.json"}
+                                            for k in (8000, 16000, 24000)]}))
+    for k in (8000, 16000, 24000):
+        _episodes(curve.parent / f"step_{k:07d}.json", [False] * 50)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("baselines_plateau",), tasks=t))}
+    dev = by["eval-lerobot/LiftPegUpright-v1/dp/binary/16k"]
+    assert dev.outputs == [Path("results/dev/dp_gripper_LiftPegUpright-v1_0016000/binary.json")]
+    for flag, value in (("--seed", "3000000"), ("--gripper", "binary"), ("--episodes", "50"),
+                        ("--checkpoint", "runs/lerobot/LiftPegUpright-v1__dp__s42__24k/snapshots/step_0016000")):
+        assert dev.argv[dev.argv.index(flag) + 1] == value
+    assert dev.expect == {"policy.steps": 16000, "config.gripper": "binary"}
+    assert "eval-lerobot/LiftPegUpright-v1/dp_binary/plateau" not in by  # its development results are not here yet
+    assert not [n for n in by if "/act/binary" in n]  # the rule is DP's
+    # binary: 8k 0.02, 16k and 24k tie at 0.40 (or 0.04: too few wins to show anything) -> 16k, the earlier
+    high = 20 if binary_wins else 2
+    for k, wins in ((8000, 1), (16000, high), (24000, high)):
+        _episodes(dp_binary_dev(t, k), [i < wins for i in range(50)])
+    step, comparison = gripper_choice(curve, t)
+    assert step == 16000 and comparison["diff"] == pytest.approx(high / 50)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("baselines_plateau",), tasks=t))}
+    row = by.get("eval-lerobot/LiftPegUpright-v1/dp_binary/plateau")
+    if not binary_wins:
+        assert comparison["ci95"][0] <= 0 and row is None
+        return
+    assert comparison["ci95"][0] > 0 and row.needs == ["eval-lerobot/LiftPegUpright-v1/dp/binary/16k"]
+    assert row.outputs == [Path("results/baselines_cpu_plateau/LiftPegUpright-v1__dp_binary.json")]
+    assert row.argv[row.argv.index("--gripper") + 1] == "binary" and "--seed" not in row.argv  # the test seeds
+    assert row.argv[row.argv.index("--checkpoint") + 1].endswith("step_0016000")
+    assert row.expect == {"policy.steps": 16000, "policy.budget": "cpu", "config.gripper": "binary"}
+
+
 def test_reproduce_plans_again_after_a_pass_so_a_curves_choice_is_evaluated_in_the_same_command(tmp_path, monkeypatch):
     from scvla.pipeline import reproduce
 
@@ -398,8 +451,9 @@ def test_reproduce_plans_again_after_a_pass_so_a_curves_choice_is_evaluated_in_t
     monkeypatch.setattr(reproduce.StageRunner, "run", run)
     stages = reproduce.run_reproduce(ReproduceConfig(only=("baselines_plateau",), tasks="LiftPegUpright-v1",
                                                      report=False))
-    assert len(passes) == 2 and len(passes[1]) == len(passes[0]) + 2
+    # the two test rows, and DP's three curve snapshots under the s40 rule's `--gripper binary` (development seeds)
+    assert len(passes) == 2 and len(passes[1]) == len(passes[0]) + 2 + 3
     chosen = {s.name: s.argv[s.argv.index("--checkpoint") + 1].rsplit("/", 1)[1] for s in stages
-              if s.name.startswith("eval-lerobot/")}
+              if s.name.endswith("/plateau")}
     assert chosen == {"eval-lerobot/LiftPegUpright-v1/dp/plateau": "step_0024000",
                       "eval-lerobot/LiftPegUpright-v1/act/plateau": "step_0008000"}

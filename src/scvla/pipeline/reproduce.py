@@ -33,7 +33,10 @@ Groups (`--only`):
                PLATEAU's steps with a checkpoint every 2k, `scvla curve` on development seeds, then the snapshot with
                the highest development success (ties: the earliest) on the test seeds, into
                results/baselines_cpu_plateau/; that last stage is planned once its curve exists (run_reproduce
-               plans again after each pass)
+               plans again after each pass). DP also under the s40 rule (preregistration_2026-12-25_s40_dp_gripper.md):
+               each curve snapshot with `--gripper binary` on development seeds, and where binary's best snapshot
+               beats the continuous one there (paired interval above zero), that snapshot on the test seeds into
+               results/baselines_cpu_plateau/<task>__dp_binary.json
     table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
                the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
                row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
@@ -60,7 +63,9 @@ from typing import Literal, get_args
 from scvla.data.shipped import shipped_folder, shipped_hash
 from scvla.envs.tasks import PAPER_TASK_SPECS, resolve_tasks
 from scvla.errors import ScvlaError
+from scvla.eval.compare import paired_comparison
 from scvla.eval.report import ReportConfig, write_report
+from scvla.eval.rows import seed_result
 from scvla.io import single_writer
 from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
@@ -140,6 +145,34 @@ def plateau_choice(curve: Path, steps: int) -> int | None:
     return max(points, key=lambda p: (p["success"], -p["step"]))["step"]
 
 
+# DP with its gripper command snapped to the planner's two values (`scvla eval --gripper binary`, the s40 rule,
+# results/dev/preregistration_2026-12-25_s40_dp_gripper.md): each curve snapshot again on the development seeds.
+DEV_SEED = 3_000_000
+
+
+def dp_binary_dev(task: str, step: int) -> Path:
+    """Where the s40 rule's development result of DP's snapshot `step` under `--gripper binary` lives."""
+    return Path("results/dev") / f"dp_gripper_{task}_{step:07d}" / "binary.json"
+
+
+def gripper_choice(curve: Path, task: str) -> tuple[int, dict] | None:
+    """The s40 rule on a finished DP curve: the snapshot with the highest development success under `--gripper
+    binary` (ties: the earliest), and binary - continuous there, paired by episode (the curve's own result of that
+    snapshot). Binary is adopted for the task's row where that interval lies above zero (`comparison["ci95"][0] >
+    0`). None while the curve or a binary result is missing."""
+    try:
+        points = json.loads(curve.read_text())["points"]
+        binary = {p["step"]: json.loads(dp_binary_dev(task, p["step"]).read_text()) for p in points}
+        continuous = {p["step"]: json.loads((curve.parent / p["source"]).read_text()) for p in points}
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        return None
+    if not points:
+        return None
+    step = max(binary, key=lambda k: (binary[k]["summary"]["success_rate"], -k))
+    comparison = paired_comparison([seed_result(binary[step])], [seed_result(continuous[step])], min_seeds=1)
+    return (step, comparison) if comparison is not None else None
+
+
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
 TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
 LEROBOT_SHORT = {"diffusion": "dp", "act": "act"}  # a LeRobot policy's name in run folders, stages and result files
@@ -190,9 +223,12 @@ def demo_root(num: int, recovery: int | None = None) -> Path:
 
 
 def _eval(name: str, needs: str, ckpt: Path, task: str, out: Path, prof: ReproduceSettings,
-          expect: dict[str, object], assume: dict[str, object] | None = None, episodes: int | None = None) -> Stage:
+          expect: dict[str, object], assume: dict[str, object] | None = None, episodes: int | None = None,
+          extra: tuple[str, ...] = ()) -> Stage:
+    """`scvla eval` of `ckpt` on `prof.episodes` test episodes (or `episodes`), with `extra` options (a seed, an
+    execution mode)."""
     episodes = prof.episodes if episodes is None else episodes
-    return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(episodes),
+    return Stage(name, ["eval", "--checkpoint", str(ckpt), "--task", task, "--episodes", str(episodes), *extra,
                         "--workers", "1", "--no-progress", "--out", str(out)], [out], needs=[needs], owned=False,
                  expect=expect, assume=assume or {})
 
@@ -360,11 +396,30 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   ["curve", "--run", str(run), "--task", t, "--every", str(every), "--episodes", "50", "--workers", "1",
                    "--no-progress"], [curve], needs=[name], owned=False))
         step = plateau_choice(curve, steps)
-        if step is not None:
-            add(_eval(f"eval-lerobot/{t}/{short}/plateau", f"curve/{t}/{short}/{steps // 1000}k",
-                      run / "snapshots" / f"step_{step:07d}", t,
-                      Path(f"results/baselines_{cfg.profile}_plateau") / f"{t}__{short}.json", prof,
-                      {"policy.steps": step, "policy.budget": budget}))
+        if step is None:
+            return
+        add(_eval(f"eval-lerobot/{t}/{short}/plateau", f"curve/{t}/{short}/{steps // 1000}k",
+                  run / "snapshots" / f"step_{step:07d}", t,
+                  Path(f"results/baselines_{cfg.profile}_plateau") / f"{t}__{short}.json", prof,
+                  {"policy.steps": step, "policy.budget": budget}))
+        if policy != "diffusion":
+            return
+        # The s40 rule: every curve snapshot under `--gripper binary` on the development seeds, then (adopted) the
+        # binary snapshot on the test seeds beside the continuous row.
+        for point in json.loads(curve.read_text())["points"]:
+            k = point["step"]
+            add(_eval(f"eval-lerobot/{t}/dp/binary/{k // 1000}k", f"curve/{t}/{short}/{steps // 1000}k",
+                      run / "snapshots" / f"step_{k:07d}", t, dp_binary_dev(t, k), prof,
+                      {"policy.steps": k, "config.gripper": "binary"}, episodes=50,
+                      extra=("--seed", str(DEV_SEED), "--gripper", "binary")))
+        chosen = gripper_choice(curve, t)
+        if chosen is not None and chosen[1]["ci95"][0] > 0:
+            k = chosen[0]
+            add(_eval(f"eval-lerobot/{t}/dp_binary/plateau", f"eval-lerobot/{t}/dp/binary/{k // 1000}k",
+                      run / "snapshots" / f"step_{k:07d}", t,
+                      Path(f"results/baselines_{cfg.profile}_plateau") / f"{t}__dp_binary.json", prof,
+                      {"policy.steps": k, "policy.budget": budget, "config.gripper": "binary"},
+                      extra=("--gripper", "binary")))
 
     # Group-major order (the headline rows first): with --jobs N, stages start in this order as their inputs appear.
     for group in [g for g in GROUPS if g in cfg.only]:
@@ -492,14 +547,15 @@ def demo_set_notes(tasks: list[str], shipped: Path | None = None) -> list[str]:
 
 
 def dry_run_label(runner: StageRunner, s: Stage, needed: set[str]) -> str:
-    """What `--dry-run` says of a stage. A needed demos or training stage whose outputs already exist (made
-    outside this runner, e.g. by hand with the same command) 'resumes': it finishes at once, it does not redo."""
+    """What `--dry-run` says of a stage. A needed demos, training or curve stage whose outputs already exist (made
+    outside this runner, e.g. by hand with the same command) 'resumes': it finishes at once (a curve reuses its
+    points' results), it does not redo."""
     st = runner.status(s)
     if s.name not in needed:
         return "not needed"
     if st in ("done", "stale"):
         return st
-    if not s.owned and s.argv[0] in ("demos", "train-base", "train-residual") and all(
+    if not s.owned and s.argv[0] in ("demos", "train-base", "train-residual", "train-lerobot", "curve") and all(
             Path(p).exists() for p in s.outputs):
         return "resumes"
     return "to run"
