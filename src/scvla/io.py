@@ -164,6 +164,17 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def write_png_atomic(fig, path: str | os.PathLike, dpi: int) -> Path:
+    """Lay out the matplotlib figure `fig`, write it as a PNG at `path` (atomically) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
 def append_whole(f, data: bytes, sync: bool = True) -> None:
     """Append `data` to the unbuffered binary file `f` whole, or cut the file back to where it ended if a fault
     (a full disk) stops the write part-way: no half record is left for a reader to take for data."""

@@ -22,7 +22,7 @@ from scvla.errors import ScvlaError
 from scvla.eval.compare import paired_comparison
 from scvla.eval.rollout import EvalConfig, run_eval
 from scvla.eval.rows import seed_result
-from scvla.io import atomic_path, write_json_atomic
+from scvla.io import atomic_path, write_json_atomic, write_png_atomic
 from scvla.runfolder.checkpoint_info import LEROBOT, SPI_BASE, describe
 from scvla.seeds import DEV_SEED_START
 
@@ -178,7 +178,4 @@ def _plot(points: list[dict], path: Path, title: str) -> None:
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    write_png_atomic(fig, path, dpi=120)

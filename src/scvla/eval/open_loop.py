@@ -29,7 +29,7 @@ from scvla.envs.tasks import get_task
 from scvla.errors import ScvlaError
 from scvla.eval.factory import PolicySpec, build_policy
 from scvla.eval.rollout import SPEC_KINDS, checkpoint_record
-from scvla.io import write_json_atomic
+from scvla.io import write_json_atomic, write_png_atomic
 from scvla.policies.base import SPI_EXECUTE, ChunkExecutor
 from scvla.provenance import code_version, portable_path
 from scvla.runfolder.checkpoint_info import describe
@@ -118,8 +118,6 @@ def plot_episode(ep: Episode, actions: np.ndarray, out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from scvla.eval.plots import _save
-
     fig, axes = plt.subplots(len(ACTION_NAMES), 1, figsize=(8, 1.5 * len(ACTION_NAMES)), sharex=True)
     for k, (ax, name) in enumerate(zip(axes, ACTION_NAMES)):
         ax.plot(ep.actions[:, k], label="demo", color="black", lw=1.2)
@@ -128,7 +126,7 @@ def plot_episode(ep: Episode, actions: np.ndarray, out: Path) -> Path:
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(f"open loop on demo seed {ep.seed}")
     axes[-1].set_xlabel("step")
-    return _save(fig, out, dpi=100)
+    return write_png_atomic(fig, out, dpi=100)
 
 
 def run_open_loop(cfg: OpenLoopConfig) -> dict:

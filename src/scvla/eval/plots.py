@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scvla.io import atomic_path
+from scvla.io import write_png_atomic
 
 SOURCES = {"train": "episodes.csv", "eval": "eval.csv"}
 
@@ -50,18 +50,6 @@ def curve_from_rows(rows: list[list[float]], source: str = "train", window: int 
     return dict(env_step=step, success_rate=success, length=length)
 
 
-def _save(fig, out: str | Path, dpi: int) -> Path:
-    """Lay `fig` out, write it as a PNG at `out` (atomically) and close it."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return out
-
-
 def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, source: str = "train", window: int = 20,
                          from_step: int = 0, title: str | None = None,
                          ylabels: tuple[str, str] | None = None) -> Path:
@@ -89,7 +77,7 @@ def plot_learning_curves(runs: dict[str, str | Path | dict], out: str | Path, so
     ax_s.legend(loc="best", fontsize="small")
     if title:
         fig.suptitle(title)
-    return _save(fig, out, dpi=120)
+    return write_png_atomic(fig, out, dpi=120)
 
 
 def plot_demo_curves(curves: list[dict], out: str | Path) -> Path:
@@ -119,4 +107,4 @@ def plot_demo_curves(curves: list[dict], out: str | Path) -> Path:
         ax.minorticks_off()
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize="x-small")
-    return _save(fig, out, dpi=110)
+    return write_png_atomic(fig, out, dpi=110)

@@ -71,6 +71,7 @@ from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
 from scvla.rl.config import TABLE8
+from scvla.seeds import DEV_SEED_START
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
 from scvla.train.base import base_run_dir, base_run_tag
 
@@ -147,9 +148,6 @@ def plateau_choice(curve: Path, steps: int) -> int | None:
 
 # DP with its gripper command snapped to the planner's two values (`scvla eval --gripper binary`, the s40 rule,
 # results/dev/preregistration_2026-12-25_s40_dp_gripper.md): each curve snapshot again on the development seeds.
-DEV_SEED = 3_000_000
-
-
 def dp_binary_dev(task: str, step: int) -> Path:
     """Where the s40 rule's development result of DP's snapshot `step` under `--gripper binary` lives."""
     return Path("results/dev") / f"dp_gripper_{task}_{step:07d}" / "binary.json"
@@ -411,7 +409,7 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
             add(_eval(f"eval-lerobot/{t}/dp/binary/{k // 1000}k", f"curve/{t}/{short}/{steps // 1000}k",
                       run / "snapshots" / f"step_{k:07d}", t, dp_binary_dev(t, k), prof,
                       {"policy.steps": k, "config.gripper": "binary"}, episodes=50,
-                      extra=("--seed", str(DEV_SEED), "--gripper", "binary")))
+                      extra=("--seed", str(DEV_SEED_START), "--gripper", "binary")))
         chosen = gripper_choice(curve, t)
         if chosen is not None and chosen[1]["ci95"][0] > 0:
             k = chosen[0]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scvla.io import atomic_path
+from scvla.io import write_png_atomic
 
 FIELDS = ("env_step", "lam", "qf_loss", "q_mean", "alpha", "a_res_abs_mean", "a_res_abs_max", "guide", "guide_term",
           "env", "total", "ds_align_err_m", "train_success", "train_length")
@@ -76,9 +76,4 @@ def plot_diagnostics(run: Path, title: str | None = None) -> Path:
     for ax in axes[-1]:
         ax.set_xlabel("env steps (thousands)")
     fig.suptitle(title or Path(run).name, fontsize=10)
-    fig.tight_layout()
-    path = Path(run) / PLOT
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
-    return path
+    return write_png_atomic(fig, Path(run) / PLOT, dpi=100)
