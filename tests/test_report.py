@@ -26,7 +26,7 @@ def _result(task, ablation, successes, lengths):
                             train_code=dict(commit="abc1234def")),
                 summary=dict(episodes=n, successes=sum(successes), success_rate=sum(successes) / n,
                              success_ci95=[0.1, 0.9], mean_length_success=sum(ok) / len(ok) if ok else None),
-                config=dict(seed=1000000, episodes=n),
+                config=dict(seed=1000000, episodes=n), code=dict(commit="fed9876cba", dirty=True),
                 episodes=[dict(seed=1000000 + i, success=bool(x), length=l) for i, (x, l) in enumerate(zip(successes, lengths))])
 
 
@@ -48,7 +48,8 @@ def test_report_from_stored_json(tmp_path):
     assert "| paper: SC-VLA (SPI) | 0.96 | 1.00 | 0.82 | 0.50 | 0.82 |" in text
     assert "| full | 0.82 | 0.75 | 0.75 | 0.75 | 0.75 | 0.75 |" in text
     assert "| w/o both | 0.72 | 0.50 | — | — | — | — |" in text
-    assert "`abc1234def`" in text
+    # every source names the commit that trained it and the one that evaluated it
+    assert "| `abc1234def` | `fed9876cba` (uncommitted changes) |" in text
 
 
 def test_report_lerobot_rows_come_first(tmp_path):

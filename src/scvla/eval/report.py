@@ -180,16 +180,22 @@ def build_tables(results: list[dict]) -> str:
                   for row, x in left]
     lines += fig6_section(results)
     lines += ["", "## Sources", "", "| file | task | policy | budget | train steps | train seed | demo hash | eval seeds "
-              "| commit |", "|---|---|---|---|---|---|---|---|---|"]
+              "| trained at | evaluated at |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         pol, cfg = r["policy"], r.get("config", {})
-        code = pol.get("train_code") or r.get("code") or {}
-        commit = (code.get("commit") or "?")[:10] + (" (uncommitted changes)" if code.get("dirty") else "")
         lines.append(f"| `{r['_path']}` | {r['task']} | {_name(*row_key(r)[:2])} | {pol.get('budget')} | "
                      f"{pol.get('steps')} | {pol.get('train_seed', '42 (not recorded)')} | "
                      f"{pol.get('demo_hash') or 'not recorded'} | "
-                     f"{cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | `{commit}` |")
+                     f"{cfg.get('seed')}..{cfg.get('seed', 0) + cfg.get('episodes', 0) - 1} | "
+                     f"{_commit(pol.get('train_code'))} | {_commit(r.get('code'))} |")
     return "\n".join(lines) + "\n"
+
+
+def _commit(code: dict | None) -> str:
+    """A code record (`scvla.provenance.code_version`) as the report names it: its commit, and whether it was dirty."""
+    if not code or not code.get("commit"):
+        return "not recorded"
+    return f"`{code['commit'][:10]}`" + (" (uncommitted changes)" if code.get("dirty") else "")
 
 
 def milestone_section(rows: dict[tuple, dict[str, Row]]) -> list[str]:
