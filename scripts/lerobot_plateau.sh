@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # A LeRobot baseline trained past the `cpu` budget, then its learning curve on development seeds
 # (results/dev/preregistration_2026-12-24_s31_lerobot_plateau.md). Resumable: re-run the same command.
+# `scvla reproduce --profile cpu --only baselines_plateau --tasks TASK` runs the same stages, then the chosen
+# snapshot's test row (and for DP the s40 gripper rule); it adopts what this script has made.
 #   bash scripts/lerobot_plateau.sh TASK diffusion|act
 set -euo pipefail
 task=${1:?usage: lerobot_plateau.sh TASK diffusion|act}; policy=${2:?usage: lerobot_plateau.sh TASK diffusion|act}
