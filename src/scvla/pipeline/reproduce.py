@@ -71,8 +71,8 @@ from scvla.pipeline.stages import Stage, StageRunner, assign_keys
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES, ReproduceSettings
 from scvla.rl.config import TABLE8
-from scvla.seeds import DEV_SEED_START
 from scvla.runfolder.variants import DEFAULT_GUIDANCE, FIG6_VARIANTS, REFERENCE_GUIDANCE, file_name
+from scvla.seeds import DEV_SEED_START
 from scvla.train.base import base_run_dir, base_run_tag
 
 Group = Literal["table1", "fig6", "table3", "baselines", "multitask", "relative", "demos300", "demos1000",
