@@ -323,6 +323,34 @@ def test_liftpeg_recovery_rows_train_on_raw_state_from_its_own_seed_start(tmp_pa
     assert not any(s.argv[0] == "eval" and "StackCube" in s.name for s in by.values())
 
 
+def test_table8_refines_each_tasks_strongest_base_in_a_run_folder_named_after_it(tmp_path, monkeypatch):
+    """Table 8's OAR runs refine the README's base of each task: PlaceSphere's shipped-set base, StackCube's and
+    LiftPegUpright's recipes beyond the paper's data (the same trainings as their data groups), each residual in a
+    folder named after the base it refines, both evaluated on the same 100 test episodes."""
+    monkeypatch.chdir(tmp_path)
+    by = {s.name: s for s in build_plan(ReproduceConfig(only=("table8",)))}
+    assert {n.split("/")[1] for n in by if n.startswith("train-residual/")} == {
+        "PlaceSphere-v1", "StackCube-v1", "LiftPegUpright-v1"}  # PegInsertionSide's 3M env steps: a GPU job
+    for task, base, steps in (("PlaceSphere-v1", "PlaceSphere-v1__full__s42", 500_000),
+                              ("StackCube-v1", "StackCube-v1__full__s42__relative__hist2x8__demos1000rec200", 500_000),
+                              ("LiftPegUpright-v1", "LiftPegUpright-v1__full__s42__demos1000rec200", 600_000)):
+        res = by[f"train-residual/{task}/table8/b42"]
+        assert res.argv[res.argv.index("--base") + 1] == f"runs/base/{base}/checkpoint"
+        assert res.argv[res.argv.index("--out") + 1] == (
+            f"runs/residual/{base.replace('__full__s42', '__full__b42')}__e{SPI_EXECUTE}__table8__s0")
+        assert res.expect == {"steps": steps}
+        trained = by[res.needs[0]]  # the training that makes that base
+        assert trained.outputs[0] == Path(f"runs/base/{base}/checkpoint/config.json")
+        for name in (f"eval-base/{task}/table8/s42", f"eval-residual/{task}/table8/b42"):
+            assert by[name].argv[by[name].argv.index("--episodes") + 1] == "100"
+    ev = by["eval-base/LiftPegUpright-v1/table8/s42"]
+    assert (ev.expect["policy.steps"], ev.expect["policy.demos"]) == (30_000, 1200)
+    assert ev.outputs == [Path("results/oar_table8/LiftPegUpright-v1__base__s42.json")]
+    assert "policy.demos" not in by["eval-base/PlaceSphere-v1/table8/s42"].expect
+    assert by["demos/StackCube-v1/1000rec200"].needs[-1] == (
+        "train-base/StackCube-v1/full/s43/relative/hist2/demos1000")  # the recovery set's own chain
+
+
 def test_each_data_group_trains_its_tasks_recipe_at_the_steps_fitted_to_its_demo_count(tmp_path, monkeypatch):
     """A group beyond the paper's data plans only the tasks its recipe was chosen on, each training at the steps
     DEMOS_STEPS fits to the demo count (300 demos: 18k; 1,000: 30k), into folders named by the count."""

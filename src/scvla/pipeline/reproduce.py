@@ -37,10 +37,12 @@ Groups (`--only`):
                each curve snapshot with `--gripper binary` on development seeds, and where binary's best snapshot
                beats the continuous one there (paired interval above zero), that snapshot on the test seeds into
                results/baselines_cpu_plateau/<task>__dp_binary.json
-    table8     (named only) OAR at Table 8's own env steps (500k) on this machine: PlaceSphere and StackCube, on
-               the profile's bases s42 and s43, batch 256 and `--learner async` (the two deviations, named in every
-               row), evaluations on development seeds every 50k steps; then 100 test episodes of each OAR run and
-               of its base, paired by seed, into results/oar_table8/ (about 1.5 h of both cores a run)
+    table8     (named only) OAR at Table 8's own env steps (500k; LiftPegUpright 600k) on this machine:
+               PlaceSphere, StackCube and LiftPegUpright, on each task's strongest base (TABLE8_BASES: PlaceSphere's
+               shipped-set base, the others' recipe beyond the paper's data), seeds s42 and s43, batch 256 and
+               `--learner async` (the two deviations, named in every row), evaluations on development seeds every
+               50k steps; then 100 test episodes of each OAR run and of its base, paired by seed, into
+               results/oar_table8/ (about 2-3 h of both cores a run)
 
 Profiles: `paper` uses the paper's budgets (Stage I 50k steps; Stage II Table 8's 0.5M-3M env steps;
 sized for a GPU); `cpu` what fits a 2-core machine (Stage I 12k steps of the 1.6M-parameter DiT,
@@ -172,7 +174,14 @@ def gripper_choice(curve: Path, task: str) -> tuple[int, dict] | None:
 
 
 FIG6_TASKS = ("PlaceSphere-v1", "PegInsertionSide-v1")
-TABLE8_TASKS = ("PlaceSphere-v1", "StackCube-v1")  # PegInsertionSide's 3M env steps stay a GPU job (README)
+# Table 8's runs refine each task's strongest base, the README's (OAR corrects millimetres, not a missed placement):
+# PlaceSphere's shipped-set base already matches the paper (None: the profile's own base); StackCube and
+# LiftPegUpright refine the recipe beyond the paper's data that development seeds chose. PegInsertionSide's 3M env
+# steps stay a GPU job (README).
+TABLE8_BASES: dict[str, DataRecipe | None] = {"PlaceSphere-v1": None,
+                                              "StackCube-v1": DATA_GROUPS["demos1000_rec"]["StackCube-v1"],
+                                              "LiftPegUpright-v1": DATA_GROUPS["demos1000_rec"]["LiftPegUpright-v1"]}
+TABLE8_TASKS = tuple(TABLE8_BASES)
 LEROBOT_SHORT = {"diffusion": "dp", "act": "act"}  # a LeRobot policy's name in run folders, stages and result files
 TABLE8_EPISODES = 100  # test episodes of each run and of its base, paired by seed
 # Table 8's schedule (`--budget paper`) with what this machine changes: batch 256 (1024's updates cost ~3x), the
@@ -350,10 +359,20 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   assume={"policy.guidance": REFERENCE_GUIDANCE, "policy.base_state_noise": 0.0}))
 
     def oar_table8(t: str, seed: int) -> None:
-        """OAR at Table 8's env steps (TABLE8_FLAGS) on the profile's base, and both evaluated on 100 test episodes."""
-        trained = base(t, "full", seed)
-        ckpt = base_run_dir(t, "full", seed, noise) / "checkpoint"
-        run = Path("runs/residual") / f"{t}__full__b{seed}{base_run_tag(noise)}__e{SPI_EXECUTE}__table8__s0"
+        """OAR at Table 8's env steps (TABLE8_FLAGS) on the task's TABLE8_BASES base, and both evaluated on 100
+        test episodes."""
+        r = TABLE8_BASES[t]
+        if r is None:
+            trained, base_dir, base_expect = base(t, "full", seed), base_run_dir(t, "full", seed, noise), {}
+        else:
+            trained = base(t, "full", seed, r.features, r.demos, r.history, r.recovery, r.recovery_seed_start)
+            base_dir = base_run_dir(t, "full", seed, noise, r.features, r.demos, obs_history=r.history,
+                                    recovery=r.recovery)
+            base_expect = {"policy.demos": r.demos + (r.recovery or 0)}
+        ckpt = base_dir / "checkpoint"
+        # the base's folder name with b<seed> for s<seed>: runs/residual/<task>__full__b42[<recipe>]__e8__table8__s0
+        refines = base_dir.name.replace(f"__full__s{seed}", f"__full__b{seed}", 1)
+        run = Path("runs/residual") / f"{refines}__e{SPI_EXECUTE}__table8__s0"
         out = Path("results/oar_table8")
         add(Stage(f"train-residual/{t}/table8/b{seed}",
                   ["train-residual", "--base", str(ckpt), "--task", t, *TABLE8_FLAGS, "--execute", str(SPI_EXECUTE),
@@ -361,7 +380,8 @@ def build_plan(cfg: ReproduceConfig) -> list[Stage]:
                   [run / "checkpoint" / "config.json", run / "train_summary.json"], needs=[trained], owned=False,
                   expect={"steps": TABLE8[t][0]}))
         add(_eval(f"eval-base/{t}/table8/s{seed}", trained, ckpt, t, out / f"{t}__base__s{seed}.json", prof,
-                  {"policy.steps": base_steps, "config.execute": SPI_EXECUTE}, episodes=TABLE8_EPISODES))
+                  {"policy.steps": steps_for(None if r is None else r.demos), "config.execute": SPI_EXECUTE,
+                   **base_expect}, episodes=TABLE8_EPISODES))
         add(_eval(f"eval-residual/{t}/table8/b{seed}", f"train-residual/{t}/table8/b{seed}", run / "checkpoint", t,
                   out / f"{t}__full__b{seed}.json", prof,
                   {"policy.steps": TABLE8[t][0], "config.execute": SPI_EXECUTE}, episodes=TABLE8_EPISODES))
