@@ -6,7 +6,7 @@ import pytest
 
 from scvla.models.dit import DIT_PRESETS
 from scvla.eval.report import ReportConfig, write_report
-from scvla.eval.rows import fig6_groups, load_results, row_key
+from scvla.eval.rows import fig6_groups, load_results, recipe_label, row_key
 from scvla.policies.base import SPI_EXECUTE
 from scvla.profiles import PROFILES
 
@@ -524,7 +524,13 @@ def test_table8_runs_stand_apart_paired_with_their_own_bases_per_base_and_pooled
         assert c["length_diff"] == pytest.approx(-15) and c["diff"] == 0 and c["verdict"] == "not shown"
         assert c["length_rel"] == pytest.approx(-15 / c["base_length_on_pairs"])
         assert c["shorter_verdict"] == "reproduced" and (c["batch_size"], c["learner"]) == (256, "async")
-    assert "## OAR at Table 8's env steps" in text and "| PlaceSphere | 42, 43 | 500,000 | 256 | async |" in text
+    assert all(c["base_recipe"] == "the paper's (100 demos)" for c in comps)
+    lift = _result("LiftPegUpright-v1", "full", [True], [200])  # a base beyond the paper's data names its recipe
+    lift["policy"].update(demos=1200, recovery_demos=200)
+    assert recipe_label(lift) == ("1,000 demos (beyond the paper's data), + 200 recovery demos (DAgger with the "
+                                  "planner, beyond the paper's data)")
+    assert ("## OAR at Table 8's env steps" in text
+            and "| PlaceSphere | 42, 43 | the paper's (100 demos) | 500,000 | 256 | async |" in text)
     # the 100-episode base re-evaluations do not join Table 1's row of seed 42 (n stays 2)
     row = next(r for r in summary["rows"] if r["method"] == "spi" and r["task"] == "PlaceSphere-v1")
     assert row["episodes"] == 2 and row["sources"] == ["base_cpu/PlaceSphere-v1__full__s42.json"]

@@ -468,8 +468,9 @@ def table8_section(results: list[dict], root: Path) -> list[str]:
              "and completion length on the episodes both succeed in (the paper's Table 2: PlaceSphere 128 -> 110 "
              "steps, -14%, at 500k env steps and batch 1024). One base is a claim about that checkpoint; the pooled "
              "row, over bases, is the claim about the method.", "",
-             "| task | base seed(s) | env steps | batch | learner | success OAR - base [95% CI], p | verdict | "
-             "length of paired successes, OAR - base [95% CI], p (n) | shorter? |", "|---|---|---|---|---|---|---|---|---|"]
+             "| task | base seed(s) | base recipe | env steps | batch | learner | success OAR - base [95% CI], p | "
+             "verdict | length of paired successes, OAR - base [95% CI], p (n) | shorter? |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for c in comps:
         seeds = ", ".join(map(str, c["base_seeds"]))
         if c["length_diff"] is None:
@@ -479,8 +480,8 @@ def table8_section(results: list[dict], root: Path) -> list[str]:
             rel = f" ({100 * c['length_rel']:+.1f}% of {c['base_length_on_pairs']:.0f})" if c["length_rel"] else ""
             length = (f"{c['length_diff']:+.1f}{rel} [{lo:+.1f}, {hi:+.1f}], p {_p(c['length_p_value'])} "
                       f"(n={c['length_pairs']})")
-        lines.append(f"| {SHORT.get(c['task'], c['task'])} | {seeds} | {c['steps']:,} | {c['batch_size']} | "
-                     f"{c['learner']} | {c['diff']:+.2f} [{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}], p {_p(c['p_value'])} "
+        lines.append(f"| {SHORT.get(c['task'], c['task'])} | {seeds} | {c['base_recipe']} | {c['steps']:,} | "
+                     f"{c['batch_size']} | {c['learner']} | {c['diff']:+.2f} [{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}], p {_p(c['p_value'])} "
                      f"| {c['verdict']} | {length} | {c['shorter_verdict']} |")
     curves = sorted(p.relative_to(root).as_posix() for p in (root / "figures").glob("table8_*.png"))
     lines += ["", *[f"![]({c})" for c in curves]]

@@ -509,6 +509,11 @@ def in_tables(r: dict) -> bool:
     return Path(r["_path"]).parts[0] != TABLE8_FOLDER
 
 
+def recipe_label(r: dict) -> str:
+    """A base's Stage I recipe in words (a residual's: its base's): the paper's, or what it adds beyond it."""
+    return "".join(note for _, note in _recipe_notes(r)).removeprefix(", ") or "the paper's (100 demos)"
+
+
 def table8_comparisons(results: list[dict]) -> list[dict]:
     """OAR at Table 8's env steps against the very base it refines, on the same test episodes: per base (a claim
     about that checkpoint) and pooled over the bases (a claim about the method, two seeds or more). Success and
@@ -541,7 +546,8 @@ def table8_comparisons(results: list[dict]) -> list[dict]:
             shorter = (verdict(-lo_hi[1], -lo_hi[0], lengths["length_p_value"], len(seeds),
                                1 if len(seeds) == 1 else 2) if lo_hi else "not shown")
             oar = rs[0][0]["policy"]
-            out.append(dict(task=task, base_seeds=seeds, steps=oar.get("steps"), batch_size=oar.get("batch_size"),
+            out.append(dict(task=task, base_seeds=seeds, base_recipe=recipe_label(rs[0][1]), steps=oar.get("steps"),
+                            batch_size=oar.get("batch_size"),
                             learner=oar.get("learner", "sync"), **c, **lengths, base_length_on_pairs=base_len,
                             length_rel=rel, shorter_verdict=shorter,
                             sources=[x["_path"] for pair in rs for x in pair]))
