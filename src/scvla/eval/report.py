@@ -480,9 +480,10 @@ def table8_section(results: list[dict], root: Path) -> list[str]:
             rel = f" ({100 * c['length_rel']:+.1f}% of {c['base_length_on_pairs']:.0f})" if c["length_rel"] else ""
             length = (f"{c['length_diff']:+.1f}{rel} [{lo:+.1f}, {hi:+.1f}], p {_p(c['length_p_value'])} "
                       f"(n={c['length_pairs']})")
+        lo, hi = c["ci95"]
         lines.append(f"| {SHORT.get(c['task'], c['task'])} | {seeds} | {c['base_recipe']} | {c['steps']:,} | "
-                     f"{c['batch_size']} | {c['learner']} | {c['diff']:+.2f} [{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}], p {_p(c['p_value'])} "
-                     f"| {c['verdict']} | {length} | {c['shorter_verdict']} |")
+                     f"{c['batch_size']} | {c['learner']} | {c['diff']:+.2f} [{lo:+.2f}, {hi:+.2f}], "
+                     f"p {_p(c['p_value'])} | {c['verdict']} | {length} | {c['shorter_verdict']} |")
     curves = sorted(p.relative_to(root).as_posix() for p in (root / "figures").glob("table8_*.png"))
     lines += ["", *[f"![]({c})" for c in curves]]
     return lines

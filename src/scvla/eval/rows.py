@@ -547,9 +547,8 @@ def table8_comparisons(results: list[dict]) -> list[dict]:
                                1 if len(seeds) == 1 else 2) if lo_hi else "not shown")
             oar = rs[0][0]["policy"]
             out.append(dict(task=task, base_seeds=seeds, base_recipe=recipe_label(rs[0][1]), steps=oar.get("steps"),
-                            batch_size=oar.get("batch_size"),
-                            learner=oar.get("learner", "sync"), **c, **lengths, base_length_on_pairs=base_len,
-                            length_rel=rel, shorter_verdict=shorter,
+                            batch_size=oar.get("batch_size"), learner=oar.get("learner", "sync"), **c, **lengths,
+                            base_length_on_pairs=base_len, length_rel=rel, shorter_verdict=shorter,
                             sources=[x["_path"] for pair in rs for x in pair]))
     return out
 
